@@ -1,0 +1,5 @@
+import sys
+
+from qmarl.cli import main
+
+sys.exit(main())

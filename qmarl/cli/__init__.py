@@ -1,0 +1,55 @@
+"""The ``qmarl`` command line: the one place that wires the learner to the factory.
+
+Each subcommand lives in its own module and registers itself with :func:`build_parser`.
+Errors a user can fix (bad flags, files, configs) end as a single line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from qmarl import __version__
+from qmarl.cli import demo
+
+COMMANDS = [demo]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="qmarl",
+        description="Quantum multi-agent actor-critic for a physics-grounded smart factory.",
+    )
+    parser.add_argument("--version", action="version", version=f"qmarl-factory {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMANDS:
+        module.register(sub)
+    return parser
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types that are the user's to fix: printed as one line, no traceback."""
+    import factory3d
+    from qmarl.errors import QmarlError
+
+    return (QmarlError, factory3d.FactoryError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.run(args) or 0)
+    except user_errors() as exc:
+        print(f"qmarl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"qmarl {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
