@@ -1,0 +1,70 @@
+"""The paper's trainable part (§IV-C, Fig. 3): a fixed, non-random stack of VQC blocks.
+
+One block is RX on every qubit, RY on every qubit, RZ on every qubit, then a ring of CZ
+(q0-q1, q1-q2, ..., q_{n-1}-q0; a single CZ for 2 qubits, none for 1). The stack is truncated
+after ``n_rotations`` rotation gates, so the paper's "54 gates" on 8 qubits is two full blocks
+(48 rotations) and the RX layer of qubits 0-5 of a third; a CZ ring follows complete blocks
+only. Parameter ``theta[i]`` belongs to block ``i // (3n)``, axis ``(i // n) % 3``, qubit ``i % n``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from qmarl.quantum.circuit import Op
+from qmarl.quantum.statevector import basis_bits
+
+__all__ = ["Ansatz"]
+
+AXES = ("rx", "ry", "rz")
+
+
+class Ansatz:
+    """Block structure of the VQC: ``n_rotations`` trainable angles on ``n_qubits``."""
+
+    def __init__(self, n_qubits: int, n_rotations: int | None = None, depth: int | None = None):
+        if (n_rotations is None) == (depth is None):
+            raise ValueError("give exactly one of n_rotations or depth")
+        self.n_qubits = n_qubits
+        self.n_rotations = int(n_rotations if n_rotations is not None else 3 * n_qubits * depth)
+        if self.n_rotations < 1:
+            raise ValueError(f"the ansatz needs at least one rotation, got {self.n_rotations}")
+        per_block = 3 * n_qubits
+        self.n_blocks = math.ceil(self.n_rotations / per_block)
+        self.complete = [(b + 1) * per_block <= self.n_rotations for b in range(self.n_blocks)]
+
+    def ring(self) -> list[tuple[int, int]]:
+        """The CZ pairs of one block."""
+        n = self.n_qubits
+        if n == 1:
+            return []
+        if n == 2:
+            return [(0, 1)]
+        return [(q, (q + 1) % n) for q in range(n)]
+
+    def cz_sign(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """The CZ ring as a (2**n,) diagonal of +-1."""
+        bits = basis_bits(self.n_qubits, device)
+        parity = torch.zeros(2**self.n_qubits, dtype=torch.long, device=device)
+        for a, b in self.ring():
+            parity ^= bits[:, a] & bits[:, b]
+        return (1 - 2 * parity).to(dtype)
+
+    def ops(self) -> list[Op]:
+        """The ansatz gate by gate, for the reference path and QASM export."""
+        n, out = self.n_qubits, []
+        for i in range(self.n_rotations):
+            out.append(Op(AXES[(i // n) % 3], (i % n,), ("theta", i)))
+            if (i + 1) % (3 * n) == 0:
+                out.extend(Op("cz", pair) for pair in self.ring())
+        return out
+
+    def block_angles(self, theta: torch.Tensor) -> torch.Tensor:
+        """Angles (..., n_blocks, 3, n) with zeros (identity) past ``n_rotations``."""
+        full = self.n_blocks * 3 * self.n_qubits
+        pad = full - theta.shape[-1]
+        if pad:
+            theta = torch.cat([theta, theta.new_zeros(*theta.shape[:-1], pad)], dim=-1)
+        return theta.reshape(*theta.shape[:-1], self.n_blocks, 3, self.n_qubits)

@@ -1,0 +1,94 @@
+"""State encoders (paper §IV-C, eqs. for U^a_enc and U^c_enc, and §V "Impact on State Encoding").
+
+Input scaling is explicit: an input ``x`` becomes the rotation angle ``scale * x``. The default
+``scale = pi`` maps an input normalised to [0, 1] onto [0, pi], so that with RY encoding
+0 -> |0>, 1 -> |1> and <Z> = cos(pi x) is monotone over the whole input range.
+
+* ``angle`` (1 variable per qubit): ``R_axis(scale x_k)|0>`` on qubit k (RY by default).
+* ``dense2`` (2 per qubit, the critic's): ``R_Y(scale x_{2k+1}) R_X(scale x_{2k})|0>``.
+* ``dense4`` (4 per qubit): ``R_Y(x_{4k+3}) R_Y(x_{4k+2}) R_Z(x_{4k+1}) R_Z(x_{4k})|0>``
+  (RZ, RZ, RY, RY applied in that order, as the paper describes; the RZ pair acts on |0>
+  only as a global phase, which is the information loss the paper's Fig. 6 shows).
+
+Inputs fill the slots qubit by qubit; fewer inputs than slots leave the rest at angle 0 (those
+qubits stay |0> in ``angle`` encoding); more inputs than slots is an error naming both numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from qmarl.quantum.circuit import Op
+from qmarl.quantum.gates import complex_dtype_for
+
+__all__ = ["ENCODINGS", "Encoding"]
+
+ENCODINGS = {"angle": 1, "dense2": 2, "dense4": 4}
+
+
+class Encoding:
+    """A product-state encoder of up to ``n_qubits * slots`` inputs."""
+
+    def __init__(self, kind: str, n_qubits: int, axis: str = "ry", scale: float = math.pi):
+        if kind not in ENCODINGS:
+            raise ValueError(f"unknown encoding {kind!r}; choose one of {sorted(ENCODINGS)}")
+        if axis not in ("rx", "ry", "rz"):
+            raise ValueError(f"unknown encoding axis {axis!r}; choose rx, ry or rz")
+        self.kind, self.n_qubits, self.axis, self.scale = kind, n_qubits, axis, float(scale)
+        self.slots = ENCODINGS[kind]
+        self.gates = {"angle": [axis], "dense2": ["rx", "ry"], "dense4": ["rz", "rz", "ry", "ry"]}[
+            kind
+        ]
+
+    @property
+    def capacity(self) -> int:
+        """The largest number of inputs this encoder takes."""
+        return self.n_qubits * self.slots
+
+    def check(self, n_inputs: int) -> None:
+        """Raise ``ValueError`` when ``n_inputs`` exceeds the encoder's slots."""
+        if n_inputs > self.capacity:
+            raise ValueError(
+                f"{n_inputs} inputs do not fit a {self.kind} encoding of {self.n_qubits} qubits "
+                f"({self.capacity} slots)"
+            )
+
+    def ops(self, n_inputs: int) -> list[Op]:
+        """The encoder as gates, for the gate-by-gate reference and QASM export."""
+        self.check(n_inputs)
+        return [
+            Op(self.gates[j % self.slots], (j // self.slots,), ("x", j, self.scale))
+            for j in range(n_inputs)
+        ]
+
+    def qubit_states(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-qubit states (B, n_qubits, 2) of the encoded product state, no gate simulation."""
+        b, k = x.shape
+        self.check(k)
+        pad = self.capacity - k
+        if pad:
+            x = torch.cat([x, x.new_zeros(b, pad)], dim=1)
+        angles = (self.scale / 2) * x.reshape(b, self.n_qubits, self.slots)
+        cdt = complex_dtype_for(x.dtype)
+        if self.kind == "angle" and self.axis == "ry":  # RY(a)|0> = (cos a/2, sin a/2)
+            return torch.stack([torch.cos(angles[..., 0]), torch.sin(angles[..., 0])], -1).to(cdt)
+        if self.kind == "dense2":  # RY(b) RX(a)|0> = (cb ca + i sb sa, sb ca - i cb sa)
+            c, s = torch.cos(angles), torch.sin(angles)
+            re = torch.stack([c[..., 1] * c[..., 0], s[..., 1] * c[..., 0]], -1)
+            im = torch.stack([s[..., 1] * s[..., 0], -c[..., 1] * s[..., 0]], -1)
+            return torch.complex(re, im)
+        v0 = torch.ones(b, self.n_qubits, dtype=cdt, device=x.device)
+        v1 = torch.zeros_like(v0)
+        for s, gate in enumerate(self.gates):
+            c = torch.cos(angles[:, :, s]).to(cdt)
+            si = torch.sin(angles[:, :, s]).to(cdt)
+            if gate == "ry":
+                v0, v1 = c * v0 - si * v1, si * v0 + c * v1
+            elif gate == "rx":
+                v0, v1 = c * v0 - 1j * si * v1, -1j * si * v0 + c * v1
+            else:  # rz
+                e = c - 1j * si
+                v0, v1 = e * v0, torch.conj(e) * v1
+        return torch.stack([v0, v1], dim=-1)

@@ -1,0 +1,276 @@
+"""A variational quantum circuit module: encoder -> ansatz -> readout, three ways to simulate.
+
+``method``: ``"auto"`` (default) picks ``layered`` below a batch of ``4 * 2**n`` and
+``fused`` from there on (up to 10 qubits), where one large GEMM beats many small ones.
+
+* ``"layered"`` (the fast path, default): the encoded state is a product state, built from
+  two half-register Kronecker products without any gate simulation, and kept as a matrix
+  ``S`` of shape (B, 2**h, 2**(n-h)). A block's rotation layer is ``K1 (x) K2`` (Kronecker of
+  the per-qubit 2x2 gates of each half), applied as ``K1 @ S @ K2^T`` -- two small GEMMs over
+  the whole batch -- and its CZ ring is a fixed +-1 mask. All blocks' 2x2 gates are built in
+  one vectorised step. Per block that is O(B 2^n (2^h + 2^(n-h))) work in ~4 kernels.
+* ``"fused"``: the input-independent ansatz fused into one 2**n x 2**n unitary per forward,
+  applied as one GEMM. Batch-independent cost to build; kept for comparison (benchmarks).
+* ``"reference"``: gate by gate through :class:`~qmarl.quantum.circuit.Circuit`.
+
+``grad``: ``"backprop"`` (autograd through the simulator) or ``"parameter_shift"`` (paper
+eqs. for dL/dtheta_i: ``d<O>/dtheta_i = (<O>(theta + pi/2 e_i) - <O>(theta - pi/2 e_i)) / 2``,
+all 2P shifted circuits evaluated as one parameter-batched forward, as hardware would run them).
+The paper writes the rule without the 1/2; with gates ``exp(-i theta P / 2)`` the 1/2 is exact.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from qmarl.quantum.ansatz import Ansatz
+from qmarl.quantum.circuit import Circuit
+from qmarl.quantum.encoding import Encoding
+from qmarl.quantum.measure import Readout, expectations, sample_expectations
+from qmarl.quantum.statevector import basis_bits, product_state
+
+__all__ = ["VQC"]
+
+METHODS = ("auto", "layered", "fused", "reference")
+FUSED_MAX_QUBITS = 10  # a fused unitary of 2**10 x 2**10 complex64 is 8 MiB
+GRADS = ("backprop", "parameter_shift")
+
+
+def _kron_rows(mats: torch.Tensor) -> torch.Tensor:
+    """Kronecker product of (..., k, 2, 2) along k -> (..., 2**k, 2**k), factor 0 first."""
+    out = mats[..., 0, :, :]
+    for q in range(1, mats.shape[-3]):
+        m = mats[..., q, :, :]
+        d = out.shape[-1]
+        out = (out[..., :, None, :, None] * m[..., None, :, None, :]).reshape(
+            *out.shape[:-2], 2 * d, 2 * d
+        )
+    return out
+
+
+class VQC(nn.Module):
+    """Encoder + the paper's VQC ansatz + a diagonal readout, batched and differentiable.
+
+    Maps inputs (B, n_inputs) to outputs (B, n_outputs) (expectations, before any scaling).
+    """
+
+    def __init__(
+        self,
+        n_qubits: int,
+        n_inputs: int,
+        encoding: str = "angle",
+        n_rotations: int | None = None,
+        depth: int | None = None,
+        readout: Readout | None = None,
+        input_scale: float = math.pi,
+        encoding_axis: str = "ry",
+        seed: int = 0,
+        grad: str = "backprop",
+        method: str = "auto",
+        shots: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ):
+        super().__init__()
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+        if grad not in GRADS:
+            raise ValueError(f"unknown grad {grad!r}; choose one of {GRADS}")
+        self.n_qubits, self.n_inputs = n_qubits, n_inputs
+        self.encoder = Encoding(encoding, n_qubits, encoding_axis, input_scale)
+        self.encoder.check(n_inputs)
+        if n_rotations is None and depth is None:
+            depth = 2
+        self.ansatz = Ansatz(n_qubits, n_rotations=n_rotations, depth=depth)
+        self.readout = readout or Readout("z", qubits=list(range(n_qubits)))
+        self.method, self.grad, self.shots = method, grad, shots
+        g = torch.Generator().manual_seed(seed)
+        init = (
+            torch.rand(self.ansatz.n_rotations, generator=g, dtype=torch.float64) * 2 - 1
+        ) * math.pi
+        self.theta = nn.Parameter(init.to(dtype))
+        self.register_buffer("observable", self.readout.matrix(n_qubits, dtype), persistent=False)
+        self.register_buffer("cz", self.ansatz.cz_sign(dtype=dtype), persistent=False)
+        self.seed = seed
+        self.shot_generator: torch.Generator | None = None  # made on the data's device
+        h = n_qubits // 2
+        for name, k in (("_bits_left", h), ("_bits_right", n_qubits - h), ("_bits_all", n_qubits)):
+            self.register_buffer(
+                name, basis_bits(k).T.contiguous() if k else None, persistent=False
+            )
+
+    # -- description ------------------------------------------------------------------------
+    @property
+    def n_outputs(self) -> int:
+        return self.readout.n_outputs
+
+    @property
+    def measured_qubits(self) -> list:
+        """The qubit index (pair for ZZ, basis index for probs) of each output column."""
+        return self.readout.measured_qubits
+
+    @property
+    def n_params(self) -> int:
+        return self.theta.numel()
+
+    def circuit(self) -> Circuit:
+        """The whole circuit gate by gate (encoder then ansatz)."""
+        c = Circuit(self.n_qubits)
+        c.ops = self.encoder.ops(self.n_inputs) + self.ansatz.ops()
+        return c
+
+    def summary(self) -> dict:
+        c = self.circuit()
+        return {
+            "qubits": self.n_qubits,
+            "inputs": self.n_inputs,
+            "encoding": self.encoder.kind,
+            "gates": len(c.ops),
+            "gate_counts": c.gate_counts(),
+            "depth": c.depth(),
+            "trainable_parameters": self.n_params,
+            "blocks": self.ansatz.n_blocks,
+            "readout": self.readout.kind,
+            "outputs": self.n_outputs,
+            "measured_qubits": [
+                list(m) if isinstance(m, tuple) else m for m in self.measured_qubits
+            ],
+        }
+
+    def to_qasm(self, x) -> str:
+        """OpenQASM 2.0 for one input (qubit q is q[q]), current parameters bound."""
+        x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)
+        return self.circuit().to_qasm(x, self.theta.detach())
+
+    # -- simulation ------------------------------------------------------------------------
+    def _layer_gates(self, theta: torch.Tensor) -> torch.Tensor:
+        """Per-block, per-qubit gate RZ(c) RY(b) RX(a) in closed form: (..., n_blocks, n, 2, 2)."""
+        half = self.ansatz.block_angles(theta) / 2
+        cos, sin = torch.cos(half), torch.sin(half)
+        cx, cy, cz = cos.unbind(-2)
+        sx, sy, sz = sin.unbind(-2)
+        cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
+        a = cz * cycx + sz * sysx
+        b = cz * sysx - sz * cycx
+        c = cz * sycx + sz * cysx
+        d = sz * sycx - cz * cysx
+        re = torch.stack([a, -c, c, a], dim=-1)
+        im = torch.stack([b, d, d, -b], dim=-1)
+        return torch.complex(re, im).reshape(*a.shape, 2, 2)
+
+    def _probs_layered(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """Basis probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
+        h = self.n_qubits // 2
+        qs = self.encoder.qubit_states(x)
+        b = x.shape[0]
+        if h == 0:  # one qubit: a 1 x 2 matrix
+            state = qs[:, 0, None, :]
+        else:
+            left = product_state(qs[:, :h], self._bits_left)
+            right = product_state(qs[:, h:], self._bits_right)
+            state = left[:, :, None] * right[:, None, :]
+        s_par = theta.shape[0]
+        d1, d2 = state.shape[-2], state.shape[-1]
+        state = state.unsqueeze(0).expand(s_par, b, d1, d2)
+        gates = self._layer_gates(theta)  # (S, L, n, 2, 2)
+        k2t = _kron_rows(gates[..., h:, :, :]).transpose(-1, -2)  # (S, L, D2, D2)
+        k1t = _kron_rows(gates[..., :h, :, :]).transpose(-1, -2) if h else None
+        cz = self.cz.reshape(d1, d2).to(state.real.dtype)
+        # Every product is one GEMM over the whole batch: the factor acting on the last axis is
+        # applied, the state transposed, the other factor applied; layouts alternate per block.
+        flipped = False
+        for layer, complete in enumerate(self.ansatz.complete):
+            first, second = (k1t, k2t) if flipped else (k2t, k1t)
+            rows, cols = state.shape[-2], state.shape[-1]
+            state = (state.reshape(s_par, b * rows, cols) @ first[:, layer]).reshape(
+                s_par, b, rows, cols
+            )
+            if second is not None:
+                state = state.transpose(-1, -2).reshape(s_par, b * cols, rows) @ second[:, layer]
+                state = state.reshape(s_par, b, cols, rows)
+                flipped = not flipped
+            if complete:
+                state = state * (cz.T if flipped else cz)
+        if flipped:
+            state = state.transpose(-1, -2)
+        probs = state.real**2 + state.imag**2
+        return probs.reshape(theta.shape[0], b, -1)
+
+    def _probs_fused(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        gates = self._layer_gates(theta)  # (S, L, n, 2, 2)
+        full = _kron_rows(gates)  # (S, L, D, D)
+        cz = self.cz.to(full.dtype)
+        u = None
+        for layer, complete in enumerate(self.ansatz.complete):
+            m = full[:, layer] * cz[:, None] if complete else full[:, layer]
+            u = m if u is None else m @ u
+        psi0 = product_state(self.encoder.qubit_states(x), self._bits_all)  # (B, D)
+        psi = psi0.unsqueeze(0) @ u.transpose(-1, -2)  # (S, B, D)
+        return psi.real**2 + psi.imag**2
+
+    def _probs_reference(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        c = self.circuit()
+        out = []
+        for s in range(theta.shape[0]):
+            psi = c.state(x, theta[s])
+            out.append(psi.real**2 + psi.imag**2)
+        return torch.stack(out)
+
+    def probs(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
+        """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
+        method = method or self.method
+        if method == "auto":
+            big = x.shape[0] >= 4 * 2**self.n_qubits
+            method = "fused" if big and self.n_qubits <= FUSED_MAX_QUBITS else "layered"
+        fn = {
+            "layered": self._probs_layered,
+            "fused": self._probs_fused,
+            "reference": self._probs_reference,
+        }[method]
+        return fn(x, theta)
+
+    def expectations(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
+        """Exact outputs (S, B, n_out) for a parameter batch ``theta`` (S, P)."""
+        return expectations(self.probs(x, theta, method), self.observable)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 2 or x.shape[1] != self.n_inputs:
+            raise ValueError(f"expected inputs of shape (B, {self.n_inputs}), got {tuple(x.shape)}")
+        x = x.to(self.theta.dtype)
+        if self.grad == "parameter_shift":
+            out = _ParameterShift.apply(x, self.theta, self)
+        else:
+            out = self.expectations(x, self.theta[None])[0]
+        if self.shots:
+            if self.shot_generator is None or self.shot_generator.device != x.device:
+                self.shot_generator = torch.Generator(x.device).manual_seed(self.seed + 1)
+            with torch.no_grad():
+                probs = self.probs(x, self.theta.detach()[None])[0]
+                est = sample_expectations(probs, self.observable, self.shots, self.shot_generator)
+            out = out + (est - out).detach()  # the estimate's value, the exact gradient
+        return out
+
+
+class _ParameterShift(torch.autograd.Function):
+    """Forward: exact outputs. Backward: the parameter-shift rule over all 2P shifted circuits."""
+
+    @staticmethod
+    def forward(ctx, x, theta, module):
+        ctx.module = module
+        ctx.save_for_backward(x, theta)
+        with torch.no_grad():
+            return module.expectations(x, theta[None])[0]
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, theta = ctx.saved_tensors
+        p = theta.numel()
+        eye = torch.eye(p, dtype=theta.dtype, device=theta.device) * (math.pi / 2)
+        shifted = torch.cat([theta + eye, theta - eye])  # (2P, P)
+        with torch.no_grad():
+            vals = ctx.module.expectations(x, shifted)  # (2P, B, n_out)
+        d_out = (vals[:p] - vals[p:]) / 2  # d<O>/dtheta_i, (P, B, n_out)
+        grad_theta = torch.einsum("pbo,bo->p", d_out, grad_out)
+        return None, grad_theta, None

@@ -1,0 +1,233 @@
+"""The state-vector simulator against closed forms, known states and its own reference path."""
+
+import math
+import re
+
+import pytest
+import torch
+
+from qmarl.quantum import VQC, Circuit, Encoding, Readout, paper_circuit
+from qmarl.quantum import gates as G
+from qmarl.quantum.statevector import apply_single, zero_state
+
+C128 = torch.complex128
+
+
+def _unitary_error(u: torch.Tensor) -> float:
+    eye = torch.eye(u.shape[-1], dtype=u.dtype)
+    return (u @ u.conj().transpose(-1, -2) - eye).abs().max().item()
+
+
+def test_every_gate_is_unitary():
+    t = torch.linspace(-7, 7, 11, dtype=torch.float64)
+    for name in ("rx", "ry", "rz"):
+        assert _unitary_error(G.rotation(name, t)) < 1e-12
+        assert _unitary_error(G.controlled(G.rotation(name, t))) < 1e-12
+    for name in G.FIXED_GATES:
+        assert _unitary_error(G.fixed(name, torch.float64)) < 1e-12
+
+
+def test_bell_and_ghz_states():
+    bell = Circuit(2).add("h", 0).add("cnot", 0, 1).state(dtype=torch.float64)[0]
+    assert torch.allclose(bell, torch.tensor([1, 0, 0, 1], dtype=C128) / math.sqrt(2))
+    ghz = Circuit(3).add("h", 0).add("cnot", 0, 1).add("cnot", 1, 2).state(dtype=torch.float64)[0]
+    expected = torch.zeros(8, dtype=C128)
+    expected[0] = expected[7] = 1 / math.sqrt(2)
+    assert torch.allclose(ghz, expected)
+
+
+def test_controlled_rotations_and_general_unitary():
+    # CRX(pi) maps |10> to -i|11>; with the control at |0> nothing happens.
+    c = Circuit(2).add("x", 0).add("crx", 0, 1, param=math.pi)
+    assert torch.allclose(c.state(dtype=torch.float64)[0], torch.tensor([0, 0, 0, -1j], dtype=C128))
+    idle = Circuit(2).add("cry", 0, 1, param=1.0).add("crz", 0, 1, param=2.0)
+    assert torch.allclose(
+        idle.state(dtype=torch.float64)[0], torch.tensor([1, 0, 0, 0], dtype=C128)
+    )
+    u = torch.linalg.qr(torch.randn(2, 2, dtype=C128))[0]
+    psi = Circuit(1).unitary(u, 0).state(dtype=torch.float64)[0]
+    assert torch.allclose(psi, u[:, 0])
+    s_then_s = Circuit(1).add("h", 0).add("s", 0).add("s", 0).state(dtype=torch.float64)[0]
+    z_after_h = Circuit(1).add("h", 0).add("z", 0).state(dtype=torch.float64)[0]
+    assert torch.allclose(s_then_s, z_after_h)
+    t4 = Circuit(1).add("h", 0).add("t", 0).add("t", 0).state(dtype=torch.float64)[0]
+    assert torch.allclose(t4, Circuit(1).add("h", 0).add("s", 0).state(dtype=torch.float64)[0])
+
+
+def test_closed_forms_of_the_encoders():
+    t = torch.linspace(0, 1, 9, dtype=torch.float64)[:, None]
+    angle = VQC(1, 1, "angle", depth=1, dtype=torch.float64)
+    probs = angle.probs(t, torch.zeros(1, 3, dtype=torch.float64))[0]
+    assert torch.allclose(probs[:, 0] - probs[:, 1], torch.cos(math.pi * t[:, 0]))  # <Z>=cos(pi x)
+    ab = torch.rand(16, 2, dtype=torch.float64)
+    dense = VQC(1, 2, "dense2", depth=1, dtype=torch.float64)
+    p = dense.probs(ab, torch.zeros(1, 3, dtype=torch.float64))[0]
+    expected = torch.cos(math.pi * ab[:, 0]) * torch.cos(math.pi * ab[:, 1])  # RX(a) then RY(b)
+    assert torch.allclose(p[:, 0] - p[:, 1], expected)
+
+
+def test_encoders_reject_too_many_inputs_and_pad_with_zero():
+    with pytest.raises(ValueError, match="9 inputs .* 8 qubits .*8 slots"):
+        Encoding("angle", 8).check(9)
+    with pytest.raises(ValueError, match="17 inputs"):
+        VQC(8, 17, "dense2")
+    enc = Encoding("dense4", 3).qubit_states(torch.rand(5, 4, dtype=torch.float64))
+    assert torch.allclose(enc[:, 1:, 0].abs(), torch.ones(5, 2, dtype=torch.float64))  # still |0>
+
+
+def _random_vqc(n, rng, dtype):
+    enc = ["angle", "dense2", "dense4"][int(rng.integers(3))]
+    n_inputs = int(rng.integers(1, n * {"angle": 1, "dense2": 2, "dense4": 4}[enc] + 1))
+    pairs = [(0, n - 1)] if n > 1 else []
+    readout = Readout("z+zz", qubits=list(range(n)), pairs=pairs)
+    axis = ["rx", "ry", "rz"][int(rng.integers(3))]
+    return VQC(
+        n,
+        n_inputs,
+        enc,
+        n_rotations=int(rng.integers(1, 7 * n)),
+        readout=readout,
+        encoding_axis=axis,
+        seed=int(rng.integers(1000)),
+        dtype=dtype,
+    )
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
+@pytest.mark.parametrize("batch", [1, 7, 256])
+def test_fast_paths_equal_gate_by_gate_reference(dtype, tol, batch):
+    import numpy as np
+
+    rng = np.random.default_rng(batch)
+    for n in range(1, 11):
+        vqc = _random_vqc(n, rng, dtype)
+        x = torch.rand(batch, vqc.n_inputs, dtype=dtype, generator=torch.Generator().manual_seed(n))
+        theta = torch.stack([vqc.theta.detach(), vqc.theta.detach() * -0.7])
+        ref = vqc.expectations(x, theta, "reference")
+        for method in ("layered", "fused", "auto"):
+            fast = vqc.expectations(x, theta, method)
+            assert (fast - ref).abs().max().item() < tol, (n, method)
+
+
+def test_sixteen_qubits_match_reference():
+    vqc = VQC(16, 16, "angle", n_rotations=40, dtype=torch.float64)
+    x = torch.rand(2, 16, dtype=torch.float64)
+    ref = vqc.expectations(x, vqc.theta.detach()[None], "reference")
+    assert (vqc.expectations(x, vqc.theta.detach()[None], "layered") - ref).abs().max() < 1e-12
+
+
+def test_batched_equals_per_sample_loop():
+    vqc = paper_circuit("critic", dtype=torch.float64)
+    x = torch.rand(9, 16, dtype=torch.float64)
+    batched = vqc(x)
+    loop = torch.cat([vqc(x[i : i + 1]) for i in range(9)])
+    assert torch.allclose(batched, loop, atol=1e-13)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+def test_parameter_shift_equals_autograd(kind, dtype, tol):
+    vqc = paper_circuit(kind, seed=3, dtype=dtype)
+    x = torch.rand(6, vqc.n_inputs, dtype=dtype, generator=torch.Generator().manual_seed(0))
+    weights = torch.randn(6, vqc.n_outputs, dtype=dtype)
+    (g_ad,) = torch.autograd.grad((vqc(x) * weights).sum(), vqc.theta)
+    vqc.grad = "parameter_shift"
+    (g_ps,) = torch.autograd.grad((vqc(x) * weights).sum(), vqc.theta)
+    assert (g_ad - g_ps).abs().max().item() < tol
+
+
+def test_finite_shots_converge_within_four_standard_errors():
+    vqc = paper_circuit("actor", seed=1, dtype=torch.float64)
+    x = torch.rand(4, 8, dtype=torch.float64)
+    exact = vqc(x).detach()
+    vqc.shots = 4000
+    est = vqc(x).detach()
+    se = torch.sqrt((1 - exact**2) / 4000)
+    assert ((est - exact).abs() <= 4 * se + 1e-12).all()
+    assert not torch.equal(est, exact)
+
+
+def test_readouts_on_known_states():
+    bell = Circuit(2).add("h", 0).add("cnot", 0, 1).state(dtype=torch.float64)
+    probs = bell.abs() ** 2
+    zz = Readout("zz", pairs=[(0, 1)]).matrix(2, torch.float64)
+    z = Readout("z", qubits=[0, 1]).matrix(2, torch.float64)
+    assert torch.allclose(probs @ zz, torch.ones(1, 1, dtype=torch.float64))
+    assert torch.allclose(probs @ z, torch.zeros(1, 2, dtype=torch.float64), atol=1e-15)
+    p = Readout("probs", n_outputs=4).matrix(2, torch.float64)
+    assert torch.allclose(probs @ p, torch.tensor([[0.5, 0, 0, 0.5]], dtype=torch.float64))
+
+
+def test_paper_circuits_shape_and_deterministic_init():
+    actor, critic = paper_circuit("actor"), paper_circuit("critic")
+    assert (actor.n_inputs, actor.n_outputs, actor.n_params) == (8, 8, 54)
+    assert (critic.n_inputs, critic.n_outputs, critic.n_params) == (16, 1, 54)
+    assert actor.measured_qubits == list(range(8)) and critic.measured_qubits == [0]
+    assert torch.equal(paper_circuit("actor", seed=5).theta, paper_circuit("actor", seed=5).theta)
+    assert not torch.equal(paper_circuit("actor", seed=5).theta, actor.theta)
+    s = actor.summary()
+    assert s["qubits"] == 8 and s["trainable_parameters"] == 54
+    assert s["gate_counts"]["cz"] == 16 and s["gate_counts"]["ry"] == 8 + 16
+    out = actor(torch.rand(3, 8))
+    assert out.shape == (3, 8) and (out.abs() <= 1 + 1e-6).all()
+
+
+_QASM_GATE = re.compile(r"^(\w+)(?:\(([^)]*)\))? (q\[\d+\](?:,q\[\d+\])*);$")
+
+
+def _simulate_qasm(text: str) -> torch.Tensor:
+    """A small independent OpenQASM 2.0 reader for the gates our export uses."""
+    lines = [ln.strip() for ln in text.strip().splitlines()]
+    assert lines[0] == "OPENQASM 2.0;" and lines[1] == 'include "qelib1.inc";'
+    n = int(re.match(r"qreg q\[(\d+)\];", lines[2]).group(1))
+    psi = zero_state(n, 1, torch.float64)
+    for ln in lines[4:]:
+        if ln.startswith("measure"):
+            continue
+        name, args, wires = _QASM_GATE.match(ln).groups()
+        qs = [int(w) for w in re.findall(r"\d+", wires)]
+        if name in ("rx", "ry", "rz"):
+            psi = apply_single(
+                psi, G.rotation(name, torch.tensor(float(args), dtype=torch.float64)), qs[0], n
+            )
+        elif name == "cz":
+            idx = torch.arange(2**n)
+            b0, b1 = (idx >> (n - 1 - qs[0])) & 1, (idx >> (n - 1 - qs[1])) & 1
+            psi = psi * (1 - 2 * (b0 & b1)).to(C128)
+        else:
+            raise AssertionError(f"unexpected gate {name}")
+    return psi
+
+
+def test_qasm_export_parses_back_to_the_same_state():
+    actor = paper_circuit("actor", seed=2, dtype=torch.float64)
+    x = torch.rand(8, dtype=torch.float64)
+    qasm = actor.to_qasm(x)
+    assert qasm.count("cz ") == 16 and "qreg q[8];" in qasm
+    psi = _simulate_qasm(qasm)
+    ref = actor.circuit().state(x[None], actor.theta.detach())
+    assert torch.allclose(psi, ref, atol=1e-12)
+
+
+def test_two_qubit_qasm_matches_hand_written():
+    c = (
+        Circuit(2)
+        .add("ry", 0, param=("x", 0, 1.0))
+        .add("rx", 1, param=("theta", 0))
+        .add("cz", 0, 1)
+    )
+    text = c.to_qasm(torch.tensor([0.5]), torch.tensor([0.25]))
+    assert text == (
+        'OPENQASM 2.0;\ninclude "qelib1.inc";\nqreg q[2];\ncreg c[2];\n'
+        "ry(0.5) q[0];\nrx(0.25) q[1];\ncz q[0],q[1];\nmeasure q -> c;\n"
+    )
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_cuda_matches_cpu():
+    vqc = paper_circuit("actor", dtype=torch.float64)
+    x = torch.rand(32, 8, dtype=torch.float64)
+    cpu = vqc(x)
+    gpu = vqc.to("cuda")(x.cuda())
+    assert gpu.device.type == "cuda"
+    assert torch.allclose(cpu, gpu.cpu(), atol=1e-12)
