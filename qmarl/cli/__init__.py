@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import demo
+from qmarl.cli import circuit, demo
 
-COMMANDS = [demo]
+COMMANDS = [demo, circuit]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,270 @@
+"""Trajectory planning on the floor plan: occupancy grid, shortest paths, drivable lanes.
+
+1. :class:`OccupancyGrid` rasterises every static obstacle footprint (boxes, cylinders,
+   spheres, capsules, ellipsoids; meshes by the convex hull of their trimesh footprint) at
+   ``resolution`` metres and computes each free cell's clearance (distance to the nearest
+   obstacle, scipy's exact Euclidean distance transform). Cells with clearance below the AMR's
+   circumscribed radius plus a margin are inflated (not drivable).
+2. :class:`RoutePlanner` runs Dijkstra (scipy's csgraph) on the 8-connected drivable cells from
+   every station's exit point, with a step cost that grows as clearance drops below
+   ``preferred_clearance`` (paths keep to the middle of aisles). Paths are cached per pair.
+   Station lanes (the docked AMR's place) are keep-out zones: routes end at their entry and
+   start at their exit but never cut across a dock or a parked AMR's bay.
+3. Each grid path is shortened by line-of-sight shortcuts that never lower its clearance, then
+   shifted right of the direction of travel by up to ``lane_offset`` (right-hand traffic, so two
+   AMRs meeting in an aisle pass each other), tapered to zero at both ends, and resampled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib.path import Path as MplPath
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+__all__ = ["Footprint", "OccupancyGrid", "RoutePlanner", "path_length"]
+
+FLOOR_EDGE = -2
+FREE = -1
+
+
+@dataclass
+class Footprint:
+    """A static obstacle's 2D footprint: a polygon (k, 2) or a circle (center, radius)."""
+
+    name: str
+    polygon: np.ndarray | None = None
+    center: np.ndarray | None = None
+    radius: float = 0.0
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        if self.polygon is not None:
+            lo, hi = self.polygon.min(0), self.polygon.max(0)
+            return lo[0], lo[1], hi[0], hi[1]
+        c, r = self.center, self.radius
+        return c[0] - r, c[1] - r, c[0] + r, c[1] + r
+
+
+class OccupancyGrid:
+    """Obstacle labels and clearance on a regular grid over the floor rectangle."""
+
+    def __init__(
+        self,
+        bounds: tuple[float, float, float, float],
+        footprints: list[Footprint],
+        robot_radius: float,
+        resolution: float = 0.1,
+        margin: float = 0.05,
+    ):
+        self.x0, self.y0, x1, y1 = bounds
+        self.res = resolution
+        self.nx = max(1, int(round((x1 - self.x0) / resolution)))
+        self.ny = max(1, int(round((y1 - self.y0) / resolution)))
+        self.footprints = footprints
+        self.inflation = robot_radius + margin
+        label = np.full((self.ny, self.nx), FREE, dtype=np.int32)
+        xs = self.x0 + (np.arange(self.nx) + 0.5) * resolution
+        ys = self.y0 + (np.arange(self.ny) + 0.5) * resolution
+        for k, fp in enumerate(footprints):
+            bx0, by0, bx1, by1 = fp.bounds()
+            i0, i1 = np.searchsorted(xs, bx0 - resolution), np.searchsorted(xs, bx1 + resolution)
+            j0, j1 = np.searchsorted(ys, by0 - resolution), np.searchsorted(ys, by1 + resolution)
+            if i1 <= i0 or j1 <= j0:
+                continue
+            gx, gy = np.meshgrid(xs[i0:i1], ys[j0:j1])
+            if fp.polygon is not None:
+                pts = np.column_stack([gx.ravel(), gy.ravel()])
+                inside = MplPath(fp.polygon).contains_points(pts, radius=1e-9).reshape(gx.shape)
+            else:
+                inside = (gx - fp.center[0]) ** 2 + (gy - fp.center[1]) ** 2 <= fp.radius**2
+            sub = label[j0:j1, i0:i1]
+            sub[inside & (sub == FREE)] = k
+        # the floor's edge is an obstacle too: pad with a ring of FLOOR_EDGE cells
+        padded = np.pad(label, 1, constant_values=FLOOR_EDGE)
+        dist, (iy, ix) = ndimage.distance_transform_edt(padded == FREE, return_indices=True)
+        self.label = label
+        self.clearance = dist[1:-1, 1:-1] * resolution
+        self.nearest = padded[iy, ix][1:-1, 1:-1]  # label of the closest obstacle cell
+        self.free = self.clearance > self.inflation
+
+    # -- coordinates -------------------------------------------------------------------------
+    def cell(self, p) -> tuple[int, int]:
+        """(row, col) of a world point (clipped to the grid)."""
+        i = int(np.clip((p[0] - self.x0) / self.res, 0, self.nx - 1))
+        j = int(np.clip((p[1] - self.y0) / self.res, 0, self.ny - 1))
+        return j, i
+
+    def point(self, j, i) -> np.ndarray:
+        return np.array([self.x0 + (i + 0.5) * self.res, self.y0 + (j + 0.5) * self.res])
+
+    def clearance_at(self, pts: np.ndarray) -> np.ndarray:
+        """Clearance (m) at world points (k, 2)."""
+        i = np.clip(((pts[:, 0] - self.x0) / self.res).astype(int), 0, self.nx - 1)
+        j = np.clip(((pts[:, 1] - self.y0) / self.res).astype(int), 0, self.ny - 1)
+        return self.clearance[j, i]
+
+    def inside(self, p) -> bool:
+        return self.x0 <= p[0] <= self.x0 + self.nx * self.res and self.y0 <= p[1] <= (
+            self.y0 + self.ny * self.res
+        )
+
+    def blocker(self, p) -> str:
+        """Name of the obstacle closest to world point ``p`` (or 'the floor edge')."""
+        j, i = self.cell(p)
+        k = self.nearest[j, i]
+        return "the floor edge" if k < 0 else f"geom '{self.footprints[k].name}'"
+
+    def segment_clear(self, a, b, min_clearance: float) -> bool:
+        """True when every cell on the segment a-b has at least ``min_clearance``."""
+        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (self.res / 2))) + 1)
+        pts = np.linspace(a, b, n)
+        return bool((self.clearance_at(pts) >= min_clearance).all())
+
+
+def path_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+class RoutePlanner:
+    """Shortest drivable paths between points of the floor plan, cached per (source, target)."""
+
+    def __init__(
+        self,
+        grid: OccupancyGrid,
+        preferred_clearance: float = 1.4,
+        clearance_weight: float = 3.0,
+        lane_offset: float = 0.45,
+        spacing: float = 0.2,
+        keepout: list[tuple[np.ndarray, np.ndarray, float]] = (),
+    ):
+        self.grid, self.lane_offset, self.spacing = grid, lane_offset, spacing
+        g = grid
+        ny, nx = g.ny, g.nx
+        self.drivable = g.free.copy()
+        xs = g.x0 + (np.arange(nx) + 0.5) * g.res
+        ys = g.y0 + (np.arange(ny) + 0.5) * g.res
+        px, py = np.meshgrid(xs, ys)
+        for a, b, radius in keepout:  # station lanes: routes may end at them, never cross them
+            ab = np.subtract(b, a)
+            t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab @ ab, 1e-12), 0, 1)
+            near = (px - a[0] - t * ab[0]) ** 2 + (py - a[1] - t * ab[1]) ** 2 <= radius**2
+            self.drivable &= ~near
+        idx = np.arange(ny * nx).reshape(ny, nx)
+        cost = 1.0 + clearance_weight * np.clip(
+            (preferred_clearance - g.clearance) / preferred_clearance, 0, 1
+        )
+        rows, cols, w = [], [], []
+        for dj, di in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            j0, j1 = max(0, -dj), ny - max(0, dj)
+            i0, i1 = max(0, -di), nx - max(0, di)
+            a = (slice(j0, j1), slice(i0, i1))
+            b = (slice(j0 + dj, j1 + dj), slice(i0 + di, i1 + di))
+            free = self.drivable
+            ok = free[a] & free[b]
+            if dj and di:  # no corner cutting past inflated cells
+                ok &= free[j0 + dj : j1 + dj, i0:i1] & free[j0:j1, i0 + di : i1 + di]
+            step = g.res * math.hypot(dj, di)
+            rows.append(idx[a][ok])
+            cols.append(idx[b][ok])
+            w.append(step * 0.5 * (cost[a][ok] + cost[b][ok]))
+        r, c, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+        self.graph = csr_matrix(
+            (np.concatenate([ww, ww]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+            shape=(ny * nx, ny * nx),
+        )
+        self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple, np.ndarray | None] = {}
+
+    def _node(self, p) -> int:
+        j, i = self.grid.cell(p)
+        return j * self.grid.nx + i
+
+    def _tree(self, source: int):
+        if source not in self._trees:
+            dist, pred = dijkstra(self.graph, indices=source, return_predecessors=True)
+            self._trees[source] = (dist, pred)
+        return self._trees[source]
+
+    def reachable(self, a, b) -> bool:
+        """Whether a drivable path exists from point a to point b."""
+        s, t = self._node(a), self._node(b)
+        if not (self.drivable.flat[s] and self.drivable.flat[t]):
+            return False
+        return bool(np.isfinite(self._tree(s)[0][t]))
+
+    def grid_path(self, a, b) -> np.ndarray | None:
+        """Cell-centre path from a to b (k, 2), or None when unreachable."""
+        s, t = self._node(a), self._node(b)
+        if not self.reachable(a, b):
+            return None
+        pred = self._tree(s)[1]
+        nodes = [t]
+        while nodes[-1] != s:
+            nodes.append(pred[nodes[-1]])
+        nodes.reverse()
+        j, i = np.divmod(np.asarray(nodes), self.grid.nx)
+        pts = np.column_stack([self.grid.x0 + (i + 0.5) * self.grid.res, self.grid.y0 + (j + 0.5) * self.grid.res])
+        pts[0], pts[-1] = a, b
+        return pts
+
+    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
+        """Greedy line-of-sight shortening that keeps the path's own minimum clearance."""
+        clear = self.grid.clearance_at(pts)
+        out, k = [pts[0]], 0
+        while k < len(pts) - 1:
+            best = k + 1
+            for m in range(len(pts) - 1, k + 1, -1):
+                need = min(clear[k : m + 1].min(), 1.4)
+                if self._segment_drivable(pts[k], pts[m], need):
+                    best = m
+                    break
+            out.append(pts[best])
+            k = best
+        return np.asarray(out)
+
+    def _segment_drivable(self, a, b, min_clearance: float) -> bool:
+        g = self.grid
+        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (g.res / 2))) + 1)
+        pts = np.linspace(a, b, n)
+        i = np.clip(((pts[:, 0] - g.x0) / g.res).astype(int), 0, g.nx - 1)
+        j = np.clip(((pts[:, 1] - g.y0) / g.res).astype(int), 0, g.ny - 1)
+        return bool(self.drivable[j, i].all() and (g.clearance[j, i] >= min_clearance).all())
+
+    def _resample(self, pts: np.ndarray) -> np.ndarray:
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        s = np.concatenate([[0], np.cumsum(seg)])
+        n = max(2, int(math.ceil(s[-1] / self.spacing)) + 1)
+        q = np.linspace(0, s[-1], n)
+        return np.column_stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])])
+
+    def _lane(self, pts: np.ndarray, taper: float = 1.2) -> np.ndarray:
+        """Shift right of travel by up to ``lane_offset``, within clearance, tapered at the ends."""
+        if len(pts) < 3 or self.lane_offset <= 0:
+            return pts
+        tangent = np.gradient(pts, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
+        right = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        ramp = np.clip(np.minimum(s, s[-1] - s) / taper, 0, 1)
+        room = np.clip(self.grid.clearance_at(pts) - self.grid.inflation - 0.05, 0, None)
+        offset = np.minimum(self.lane_offset, room) * ramp
+        offset = np.convolve(np.pad(offset, 3, mode="edge"), np.ones(7) / 7, mode="valid")
+        shifted = pts + offset[:, None] * right
+        g = self.grid
+        i = np.clip(((shifted[:, 0] - g.x0) / g.res).astype(int), 0, g.nx - 1)
+        j = np.clip(((shifted[:, 1] - g.y0) / g.res).astype(int), 0, g.ny - 1)
+        ok = self.drivable[j, i] | (ramp < 1)
+        shifted[~ok] = pts[~ok]
+        return shifted
+
+    def route(self, a, b) -> np.ndarray | None:
+        """A drivable, lane-shifted, resampled path from point a to point b (cached)."""
+        key = (tuple(np.round(a, 3)), tuple(np.round(b, 3)))
+        if key not in self._cache:
+            raw = self.grid_path(np.asarray(a, float), np.asarray(b, float))
+            self._cache[key] = None if raw is None else self._lane(self._resample(self._shortcut(raw)))
+        return self._cache[key]
