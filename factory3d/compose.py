@@ -27,12 +27,15 @@ from factory3d.scenario import ASSETS, Scenario
 
 __all__ = ["DRIVES", "FactoryModel", "amr_colors", "compose"]
 
-DRIVES = {"wheels": 0.005, "planar": 0.01}  # drive model -> physics timestep (s)
+# drive model -> (physics timestep in s, default control rate in Hz)
+DRIVES = {"wheels": (0.005, 10.0), "planar": (0.01, 5.0)}
 
 
 def amr_colors(n: int) -> np.ndarray:
     """Distinct, saturated RGBA colours for n robots."""
-    return np.array([[*colorsys.hsv_to_rgb((0.07 + k / max(n, 1)) % 1, 0.85, 0.95), 1] for k in range(n)])
+    return np.array(
+        [[*colorsys.hsv_to_rgb((0.07 + k / max(n, 1)) % 1, 0.85, 0.95), 1] for k in range(n)]
+    )
 
 
 @dataclass
@@ -64,7 +67,7 @@ def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar"
             f"{scenario.path}: {n} AMRs requested but the floor plan has {len(scenario.spawns)} spawn poses"
         )
     arena = mjcf.from_path(str(scenario.path))
-    arena.option.timestep = DRIVES[drive]
+    arena.option.timestep = DRIVES[drive][0]
     arena.option.integrator = "implicitfast"
     colors = amr_colors(n)
     frames = []
@@ -72,9 +75,11 @@ def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar"
         amr = mjcf.from_path(str(ASSETS / "amr.xml"))
         amr.model = f"amr{k}"
         amr.find("geom", "chassis").rgba = colors[k]
-        if drive == "planar":
+        if drive == "planar":  # wheels are rigid and inert: no actuators, no wheel joints
             for act in amr.find_all("actuator"):
                 act.remove()
+            for joint in amr.find_all("joint"):
+                joint.remove()
         frame = arena.attach(amr)
         if drive == "wheels":
             frame.add("freejoint", name="base")

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from factory3d.compose import FactoryModel, compose
+from factory3d.compose import DRIVES, FactoryModel, compose
 from factory3d.errors import PhysicsError
-from factory3d.scenario import Scenario, Station
+from factory3d.scenario import AMR_HALF, Scenario, Station
 
 __all__ = ["Errand", "PhysicsRunner", "RoundResult", "Stop", "speed_profile", "free_flow_time"]
 
@@ -41,6 +41,11 @@ OMEGA_MAX = 2.0  # rad/s
 QUEUE_RADIUS = 7.0  # m of path before a shared station at which an AMR joins its queue
 QUEUE_SPACING = 1.4  # m between queued AMRs
 STOP_TOL = 0.08  # m, arrival tolerance at a station
+BACKOFF_TIME = 1.5  # s a robot reverses to resolve a mutual block
+BACKOFF_SPEED = 0.25  # m/s
+HEALTH_EVERY = 5  # control ticks between full health checks
+CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
+APPROACH_HOLD = 1.6  # m before a busy station where the first queued AMR waits
 VELOCITY_GAIN = 0.0  # wheels: proportional correction on the body-velocity error
 DRIVE, DWELL, DONE = 0, 1, 2
 
@@ -82,7 +87,11 @@ def speed_profile(path: np.ndarray, v_max: float = CRUISE) -> np.ndarray:
     v = np.full(n, v_max)
     if n >= 3:
         a, b, c = path[:-2], path[1:-1], path[2:]
-        ab, bc, ac = (np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(c - a, axis=1))
+        ab, bc, ac = (
+            np.linalg.norm(b - a, axis=1),
+            np.linalg.norm(c - b, axis=1),
+            np.linalg.norm(c - a, axis=1),
+        )
         cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
         kappa = 2 * cross / np.maximum(ab * bc * ac, 1e-9)
         v[1:-1] = np.minimum(v_max, np.sqrt(LAT_ACCEL / np.maximum(kappa, 1e-6)))
@@ -114,7 +123,7 @@ class PhysicsRunner:
         scenario: Scenario,
         n_amrs: int | None = None,
         drive: str = "planar",
-        control_hz: float = 10.0,
+        control_hz: float | None = None,
         frame_interval: float | None = None,
     ):
         self.scenario = scenario
@@ -125,18 +134,31 @@ class PhysicsRunner:
         self.drive = drive
         self.homes = scenario.spawns[: self.n]
         dt = self.model.opt.timestep
+        control_hz = control_hz or DRIVES[drive][1]
         self.nstep = max(1, int(round(1.0 / (control_hz * dt))))
         self.tick = self.nstep * dt
         self.frame_interval = frame_interval
         self.timeout = float(scenario.constants["round_timeout"])
         self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        a = self.fm.qpos_adr
+        self._pose_idx = np.column_stack([a, a + 1, a + 2])
+        self._quat_idx = np.column_stack([a + 3, a + 4, a + 5, a + 6])
+        x0, y0, x1, y1 = scenario.bounds
+        self._floor = (x0 - 0.5, y0 - 0.5, x1 + 0.5, y1 + 0.5)
         self.shared = [*scenario.warehouses, scenario.qc, scenario.defect]
         self.reset()
 
     # -- setup ----------------------------------------------------------------------------
     def reset(self) -> None:
-        """Every AMR parked in its home bay, at rest."""
+        """Every AMR parked in its home bay, at rest; the clock back at zero."""
         mujoco.mj_resetData(self.model, self.data)
+        self.park_all()
+        self.sim_time = 0.0
+
+    def park_all(self) -> None:
+        """Put every AMR back in its home bay at rest (after a time-out, say), keeping the clock."""
+        self.data.qvel[:] = 0.0
+        self.data.ctrl[:] = 0.0
         q = self.data.qpos
         for k, home in enumerate(self.homes):
             a = self.fm.qpos_adr[k]
@@ -146,7 +168,6 @@ class PhysicsRunner:
                 q[a : a + 3] = [home.pos[0], home.pos[1], 0.0]
                 q[a + 3 : a + 7] = [math.cos(home.yaw / 2), 0, 0, math.sin(home.yaw / 2)]
         mujoco.mj_forward(self.model, self.data)
-        self.sim_time = 0.0
 
     def leg(self, a: Station, b: Station) -> tuple[np.ndarray, np.ndarray]:
         """(path, speed profile) from station a to station b, cached."""
@@ -174,255 +195,66 @@ class PhysicsRunner:
     # -- state -----------------------------------------------------------------------------
     def poses(self) -> np.ndarray:
         """(N, 3) x, y, yaw of every AMR."""
-        q, a = self.data.qpos, self.fm.qpos_adr
+        q = self.data.qpos
         if self.drive == "planar":
-            return np.column_stack([q[a], q[a + 1], q[a + 2]])
-        w, x, y, z = q[a + 3], q[a + 4], q[a + 5], q[a + 6]
+            return q[self._pose_idx]
+        quat = q[self._quat_idx]  # (N, 4) w, x, y, z
+        w, x, y, z = quat.T
         yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return np.column_stack([q[a], q[a + 1], yaw])
+        out = q[self._pose_idx]
+        out[:, 2] = yaw
+        return out
 
-    def _health(self) -> None:
+    def _health(self, full: bool = True) -> None:
+        """Raise :class:`PhysicsError` on NaN state, a robot off the floor or tipped over.
+
+        NaNs are checked every control tick; position and tilt every ``HEALTH_EVERY`` ticks
+        (``full``), so a fault is reported within a second of simulated time.
+        """
         d = self.data
-        if not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)):
-            bad = [k for k in range(self.n) if not np.all(np.isfinite(d.qpos[self.fm.qpos_adr[k] : self.fm.qpos_adr[k] + 3]))]
-            who = f"amr{bad[0]}" if bad else "the model"
+        if not np.isfinite(d.qpos).all():
+            q = d.qpos[self._pose_idx]
+            bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
+            who = f"amr{bad[0]}" if len(bad) else "the model"
             raise PhysicsError(f"NaN in the simulation state of {who} at t = {self.sim_time:.2f} s")
-        x0, y0, x1, y1 = self.scenario.bounds
-        pos = d.xpos[self.fm.base_body]
-        for k in range(self.n):
-            px, py, pz = pos[k]
-            if not (x0 - 0.5 <= px <= x1 + 0.5 and y0 - 0.5 <= py <= y1 + 0.5) or not -0.2 < pz < 0.5:
-                raise PhysicsError(
-                    f"amr{k} left the floor at t = {self.sim_time:.2f} s (position {np.round(pos[k], 2).tolist()})"
-                )
+        if not full:
+            return
+        x0, y0, x1, y1 = self._floor
+        q = d.qpos[self._pose_idx]
+        off = (q[:, 0] < x0) | (q[:, 0] > x1) | (q[:, 1] < y0) | (q[:, 1] > y1)
         if self.drive == "wheels":
-            up = d.xmat[self.fm.base_body][:, 8]
-            tipped = np.flatnonzero(up < 0.8)
-            if len(tipped):
-                k = int(tipped[0])
-                raise PhysicsError(f"amr{k} tipped over at t = {self.sim_time:.2f} s (tilt {math.degrees(math.acos(min(1, up[k]))):.0f} deg)")
+            z = d.qpos[self._pose_idx[:, 0] + 2]
+            off |= (z < -0.2) | (z > 0.5)
+        if off.any():
+            k = int(np.flatnonzero(off)[0])
+            raise PhysicsError(
+                f"amr{k} left the floor at t = {self.sim_time:.2f} s "
+                f"(position {np.round(q[k, :2], 2).tolist()})"
+            )
+        if self.drive == "wheels":
+            quat = d.qpos[self._quat_idx]
+            up = 1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2)  # z of the body's z axis
+            if up.min() < 0.8:
+                k = int(up.argmin())
+                tilt = math.degrees(math.acos(max(-1.0, min(1.0, up[k]))))
+                raise PhysicsError(
+                    f"amr{k} tipped over at t = {self.sim_time:.2f} s (tilt {tilt:.0f} deg)"
+                )
 
     # -- one round ---------------------------------------------------------------------------
     def run_round(
         self, errands: list[Errand], frame_callback: Callable[[float], None] | None = None
     ) -> RoundResult:
-        """Drive every AMR through its errand; return the measured trip facts."""
+        """Drive every AMR through its errand; return the measured trip facts.
+
+        ``frame_callback(sim_time)`` is called every ``frame_interval`` simulated seconds.
+        """
         if len(errands) != self.n:
             raise ValueError(f"expected {self.n} errands, got {len(errands)}")
-        n, m, d, fm = self.n, self.model, self.data, self.fm
-        start_time = self.sim_time
-        travel = np.zeros(n)
-        dist = np.zeros(n)
-        wait = np.zeros(n)
-        rr = np.zeros(n, dtype=int)
-        ro = np.zeros(n, dtype=int)
-        phase = np.full(n, DRIVE)
-        dwell_until = np.zeros(n)
-        stop_idx = np.zeros(n, dtype=int)
-        here: list[Station] = [self.homes[k] for k in range(n)]
-        order: dict[str, list[int]] = {}
-        queues: dict[str, list[int]] = {s.name: [] for s in self.shared}
-        occupant: dict[str, int] = {s.name: -1 for s in self.shared}
-        shared_names = set(queues)
-        # per-robot current leg, padded arrays for the vectorised controller
-        paths: list[np.ndarray] = [None] * n  # type: ignore[list-item]
-        profiles: list[np.ndarray] = [None] * n  # type: ignore[list-item]
-        kmax = 1
-        s_along = np.zeros(n)
-        prog = np.zeros(n, dtype=int)
-        v_cmd = np.zeros(n)
-        blocked_for = np.zeros(n)
-        backing = np.zeros(n)
-        prev_contacts: set[tuple[int, int]] = set()
-
-        def start_leg(k: int) -> None:
-            nonlocal kmax
-            target = errands[k].stops[stop_idx[k]].station
-            paths[k], profiles[k] = self.leg(here[k], target)
-            prog[k] = 0
-            s_along[k] = 0.0
-            kmax = max(kmax, len(paths[k]))
-
-        for k in range(n):
-            if errands[k].stops:
-                start_leg(k)
-            else:
-                phase[k] = DONE
-        next_frame = self.sim_time
-        last_pos = self.poses()[:, :2].copy()
-        timed_out = False
-        while True:
-            if frame_callback is not None and self.frame_interval and self.sim_time >= next_frame - 1e-9:
-                frame_callback(self.sim_time)
-                next_frame += self.frame_interval
-            if np.all(phase == DONE):
-                break
-            if self.sim_time - start_time > self.timeout:
-                timed_out = True
-                break
-            pose = self.poses()
-            xy, yaw = pose[:, :2], pose[:, 2]
-            heading = np.column_stack([np.cos(yaw), np.sin(yaw)])
-            # progress along the current path (windowed nearest point) and the speed limit
-            look = np.zeros((n, 2))
-            remaining = np.zeros(n)
-            v_lim = np.zeros(n)
-            for k in range(n):
-                if phase[k] != DRIVE:
-                    continue
-                p = paths[k]
-                lo, hi = prog[k], min(len(p), prog[k] + 12)
-                j = lo + int(np.argmin(np.sum((p[lo:hi] - xy[k]) ** 2, axis=1)))
-                prog[k] = j
-                seg = np.linalg.norm(np.diff(p[j:], axis=0), axis=1)
-                rem = float(seg.sum()) + float(np.linalg.norm(p[j] - xy[k])) * (j == len(p) - 1)
-                remaining[k] = rem
-                la = 0.5 + 0.5 * abs(v_cmd[k])
-                cum = np.cumsum(seg)
-                t = j + int(np.searchsorted(cum, la)) + 1
-                look[k] = p[min(t, len(p) - 1)]
-                v_lim[k] = profiles[k][j]
-            # docks: queue, hold, grant
-            hold = np.full(n, -1.0)
-            for k in range(n):
-                if phase[k] != DRIVE:
-                    continue
-                st = errands[k].stops[stop_idx[k]].station
-                if st.name not in shared_names:
-                    continue
-                q = queues[st.name]
-                if k not in q and remaining[k] <= QUEUE_RADIUS:
-                    q.append(k)
-                if k in q and occupant[st.name] != k:
-                    if occupant[st.name] == -1 and q[0] == k:
-                        occupant[st.name] = k
-                    else:
-                        pos_in_q = q.index(k) + (occupant[st.name] != -1 and occupant[st.name] not in q)
-                        hold[k] = st.radius + 1.3 + 0.3 + QUEUE_SPACING * max(pos_in_q - 1, 0) + (
-                            0.0 if pos_in_q else 0.0
-                        )
-            # speed command from the profile, stopping distance and the hold point
-            stop_dist = np.where(hold >= 0, remaining - hold, remaining)
-            v_des = np.minimum(v_lim, np.sqrt(2 * ACCEL * np.clip(stop_dist - 0.02, 0, None)))
-            v_des = np.where(stop_dist < 0.02, 0.0, np.maximum(v_des, np.where(stop_dist > STOP_TOL, 0.12, 0.0)))
-            held = (hold >= 0) & (stop_dist < 0.3)
-            # yielding: another robot in the corridor ahead
-            rel = xy[None, :, :] - xy[:, None, :]
-            fx = np.einsum("ijk,ik->ij", rel, heading)
-            fy = rel[..., 0] * -heading[:, None, 1] + rel[..., 1] * heading[:, None, 0]
-            reach = 1.25 + 0.9 * np.abs(v_cmd)[:, None]
-            ahead = (fx > 0.2) & (fx < reach) & (np.abs(fy) < 0.72)
-            np.fill_diagonal(ahead, False)
-            moving = phase == DRIVE
-            ahead &= moving[:, None]
-            mutual = ahead & ahead.T
-            idx = np.arange(n)
-            yields = ahead & ~(mutual & (idx[:, None] < idx[None, :]))
-            blocked = yields.any(axis=1)
-            blocked_for = np.where(blocked & moving, blocked_for + self.tick, 0.0)
-            backing = np.where(mutual.any(axis=1) & (blocked_for > 2.0), 1.0, np.maximum(backing - self.tick, 0))
-            v_des = np.where(blocked, 0.0, v_des)
-            v_des = np.where((backing > 0) & blocked, -0.25, v_des)
-            v_des = np.where(moving, v_des, 0.0)
-            wait += np.where(moving & (blocked | held), self.tick, 0.0)
-            # pure pursuit
-            to = look - xy
-            lx = np.einsum("ij,ij->i", to, heading)
-            ly = -to[:, 0] * heading[:, 1] + to[:, 1] * heading[:, 0]
-            l2 = np.maximum(lx**2 + ly**2, 1e-6)
-            alpha = np.arctan2(ly, lx)
-            turn_in_place = np.abs(alpha) > 1.2
-            v_des = np.where(turn_in_place & (v_des > 0), 0.0, v_des)
-            v_new = np.clip(v_des, v_cmd - ACCEL * self.tick, v_cmd + ACCEL * self.tick)
-            omega = np.where(
-                turn_in_place,
-                np.sign(alpha) * 1.2,
-                2 * ly / l2 * np.maximum(np.abs(v_new), 0.25) * np.sign(v_new + 1e-9),
-            )
-            omega = np.clip(omega, -OMEGA_MAX, OMEGA_MAX)
-            omega = np.where(moving, omega, 0.0)
-            v_cmd = v_new
-            self._actuate(v_cmd, omega, yaw)
-            mujoco.mj_step(m, d, nstep=self.nstep)
-            self.sim_time += self.tick
-            self._health()
-            # contacts (onsets)
-            now = set()
-            if d.ncon:
-                g = d.contact.geom
-                o1, o2 = fm.geom_owner[g[:, 0]], fm.geom_owner[g[:, 1]]
-                for a_, b_ in zip(o1.tolist(), o2.tolist(), strict=True):
-                    if a_ >= 0 and b_ >= 0 and a_ != b_:
-                        now.add((min(a_, b_), max(a_, b_)))
-                    elif a_ >= 0 and b_ == -1:
-                        now.add((a_, -1))
-                    elif b_ >= 0 and a_ == -1:
-                        now.add((b_, -1))
-            for pair in now - prev_contacts:
-                if pair[1] == -1:
-                    ro[pair[0]] += 1
-                else:
-                    rr[pair[0]] += 1
-                    rr[pair[1]] += 1
-            prev_contacts = now
-            new_pos = self.poses()[:, :2]
-            dist += np.linalg.norm(new_pos - last_pos, axis=1)
-            last_pos = new_pos.copy()
-            # arrivals, dwell, departures
-            for k in range(n):
-                if phase[k] == DRIVE:
-                    st = errands[k].stops[stop_idx[k]].station
-                    granted = st.name not in shared_names or occupant[st.name] == k
-                    at_end = remaining[k] < STOP_TOL or (
-                        remaining[k] < 0.25 and np.linalg.norm(xy[k] - paths[k][-1]) < 0.25 and abs(v_cmd[k]) < 0.15
-                    )
-                    if granted and at_end:
-                        phase[k] = DWELL
-                        dwell_until[k] = self.sim_time + errands[k].stops[stop_idx[k]].dwell
-                        order.setdefault(st.name, []).append(k)
-                        if st.name in shared_names:
-                            queues[st.name].remove(k) if k in queues[st.name] else None
-                        v_cmd[k] = 0.0
-                elif phase[k] == DWELL and self.sim_time >= dwell_until[k]:
-                    here[k] = errands[k].stops[stop_idx[k]].station
-                    stop_idx[k] += 1
-                    if stop_idx[k] >= len(errands[k].stops):
-                        phase[k] = DONE
-                        travel[k] = self.sim_time - start_time
-                    else:
-                        phase[k] = DRIVE
-                        start_leg(k)
-            # release a dock once its occupant has driven clear of it
-            for name, k in occupant.items():
-                if k >= 0 and (phase[k] == DONE or (phase[k] == DRIVE and here[k].name == name and s_clear(xy[k], here[k]))):
-                    occupant[name] = -1
-        self._actuate(np.zeros(n), np.zeros(n), self.poses()[:, 2])
-        cause = ""
-        if timed_out:
-            out = np.flatnonzero(phase != DONE)
-            travel[out] = self.sim_time - start_time
-            parts = []
-            for k in out:
-                st = errands[k].stops[stop_idx[k]].station
-                what = "dwelling at" if phase[k] == DWELL else "driving to"
-                if st.name in queues and k in queues[st.name] and occupant[st.name] != k:
-                    what = f"queued (position {queues[st.name].index(k) + 1}) for"
-                elif blocked_for[k] > 0:
-                    what = f"blocked for {blocked_for[k]:.0f} s on the way to"
-                parts.append(f"amr{k} {what} {st.name}")
-            cause = f"round timed out after {self.timeout:.0f} s: " + "; ".join(parts)
-        return RoundResult(
-            travel_time=travel,
-            distance=dist,
-            wait_time=wait,
-            robot_contacts=rr,
-            obstacle_contacts=ro,
-            timed_out=(phase != DONE),
-            sim_time=self.sim_time - start_time,
-            steps=int(round((self.sim_time - start_time) / m.opt.timestep)),
-            timeout_cause=cause,
-            stop_order=order,
-        )
+        result = _Fleet(self, errands).run(frame_callback)
+        if result.timed_out.any():  # the fleet manager recovers the robots to their bays
+            self.park_all()
+        return result
 
     def _actuate(self, v: np.ndarray, omega: np.ndarray, yaw: np.ndarray) -> None:
         c, a = self.data.ctrl, self.fm.ctrl_adr
@@ -437,12 +269,370 @@ class PhysicsRunner:
         v_meas = qv[dv] * np.cos(yaw) + qv[dv + 1] * np.sin(yaw)
         moving = np.abs(v) > 1e-6
         v = np.where(moving, v + VELOCITY_GAIN * (v - v_meas), 0.0)
-        omega = np.where(moving | (np.abs(omega) > 1e-6), omega + VELOCITY_GAIN * (omega - qv[dv + 5]), 0.0)
+        omega = np.where(
+            moving | (np.abs(omega) > 1e-6), omega + VELOCITY_GAIN * (omega - qv[dv + 5]), 0.0
+        )
         r, half = self.fm.wheel_radius, self.fm.wheel_base / 2
         c[a] = (v - omega * half) / r
         c[a + 1] = (v + omega * half) / r
 
 
-def s_clear(xy: np.ndarray, station: Station) -> bool:
-    """Whether an AMR leaving ``station`` has driven clear of its dock."""
-    return float(np.linalg.norm(xy - station.pos)) > 1.2
+CORRIDOR_HALF_WIDTH = (
+    0.85  # m: half width of a robot (0.3) plus the circumscribed radius of another (0.54)
+)
+SAFE_DISTANCE = 1.25  # m between centres that predicted tracks must keep
+HORIZON = 2.5  # s of constant-velocity prediction
+
+
+def _yield(z, h, v_intent, v_now, moving, offdiag, lower, docked):
+    """Who must stop: ``(stop, waits_for, touching)``, or Nones when nobody is near.
+
+    (1) Never drive into a robot in the corridor ahead. (2) Give way to a higher-priority
+    (lower-index) robot whose constant-velocity track comes closer than ``SAFE_DISTANCE``
+    within ``HORIZON``, unless already standing in its way (then it stops for us). A robot that
+    stands still has no track to yield to; robot i's track uses the speed it wants, j's what it
+    drives. ``waits_for[i, j]``: i is stopped because of j (the fleet resolves cycles of it);
+    ``touching``: robots with another one right at their nose (a stop even with right of way).
+    Positions ``z`` and headings ``h`` are complex numbers (x + iy, e^{i yaw}).
+    """
+    rel = z[None, :] - z[:, None]  # rel[i, j] = z_j - z_i
+    near = offdiag & (np.abs(rel) < 6.0) & moving[:, None]
+    if not near.any():
+        return None, None, None
+    loc = rel * np.conj(h)[:, None]  # j in i's frame: forward (real), left (imag)
+    fx, fy = loc.real, np.abs(loc.imag)
+    # j's footprint seen from i: half extents along and across i's heading
+    turn = h[None, :] * np.conj(h)[:, None]
+    c, sn = np.abs(turn.real), np.abs(turn.imag)
+    along = AMR_HALF[0] * c + AMR_HALF[1] * sn
+    across = AMR_HALF[0] * sn + AMR_HALF[1] * c
+    half_width = AMR_HALF[1] + across + 0.06  # i's half width, j's extent, a margin
+    reach = AMR_HALF[0] + along + 0.3 + 1.2 * np.abs(v_now)[:, None]
+    touching = near & (fx > 0.2) & (fx < AMR_HALF[0] + along + 0.12) & (fy < half_width)
+    # robots standing at a station are kept clear by the planner's keep-out lanes: only an
+    # imminent touch stops a robot passing them
+    ahead = np.where(
+        docked[None, :], touching, near & (fx > 0.2) & (fx < reach) & (fy < half_width)
+    )
+    blocked = ahead.any(axis=1)
+    mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
+    speed_j = np.where(moving & ~blocked & (v_now > 0.05), v_now, 0.0)
+    dv = (h * speed_j)[None, :] - mine[:, None]
+    t = np.minimum(
+        np.maximum(-(rel * np.conj(dv)).real / np.maximum(np.abs(dv) ** 2, 1e-9), 0), HORIZON
+    )
+    conflict = near & (np.abs(rel + dv * t) < SAFE_DISTANCE) & (speed_j > 0)[None, :]
+    in_its_way = (fx.T > 0.0) & (fx.T < 2.5) & (fy.T < half_width.T)
+    waits_for = ahead | (conflict & lower & ~in_its_way)
+    return waits_for.any(axis=1), waits_for, touching.any(axis=1)
+
+
+def _waits_closure(waits_for: np.ndarray) -> np.ndarray:
+    """(N, N) bool: i waits for j, directly or through others (transitive closure)."""
+    reach = waits_for.copy()
+    for _ in range(int(np.ceil(np.log2(max(len(reach), 2)))) + 1):
+        reach = reach | ((reach.astype(np.int32) @ reach.astype(np.int32)) > 0)
+    return reach
+
+
+class _Fleet:
+    """State of one round: every AMR's leg, progress, phase and the dock queues (vectorised)."""
+
+    def __init__(self, runner: PhysicsRunner, errands: list[Errand]):
+        self.r, self.errands = runner, errands
+        n = self.n = runner.n
+        self.start_time = runner.sim_time
+        self.travel, self.dist, self.wait = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.rr, self.ro = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+        self.phase = np.full(n, DRIVE)
+        self.dwell_until = np.zeros(n)
+        self.stop_idx = np.zeros(n, dtype=int)
+        self.here: list[Station] = list(runner.homes)
+        self.order: dict[str, list[int]] = {}
+        self.shared = {s.name: i for i, s in enumerate(runner.shared)}
+        self.queues: list[list[int]] = [[] for _ in runner.shared]
+        self.occupant = np.full(len(runner.shared), -1)
+        self.target = np.full(n, -1)  # index of the shared station a robot drives to, or -1
+        self.granted = np.zeros(n, dtype=bool)
+        self.prog = np.zeros(n, dtype=int)
+        self.v_cmd = np.zeros(n)
+        self.blocked_for = np.zeros(n)
+        self.backing = np.zeros(n)  # sim time until which a robot backs off
+        self.right_of_way = np.zeros(n)  # sim time until which a robot ignores yielding
+        self.contacts: set[tuple[int, int]] = set()
+        self.k_cap = 64
+        self.P = np.zeros((n, self.k_cap), dtype=complex)  # path points as x + iy
+        self.S = np.zeros((n, self.k_cap))
+        self.V = np.zeros((n, self.k_cap))
+        self.last = np.zeros(n, dtype=int)  # index of each path's last point
+        self.length = np.zeros(n)  # length of each robot's current path
+        for k in range(n):
+            if errands[k].stops:
+                self._start_leg(k)
+            else:
+                self.phase[k] = DONE
+
+    def _station(self, k: int) -> Station:
+        return self.errands[k].stops[self.stop_idx[k]].station
+
+    def _start_leg(self, k: int) -> None:
+        target = self._station(k)
+        path, profile = self.r.leg(self.here[k], target)
+        if len(path) > self.k_cap:
+            grow = len(path) - self.k_cap + 64
+            self.P = np.pad(self.P, ((0, 0), (0, grow)), mode="edge")
+            self.S = np.pad(self.S, ((0, 0), (0, grow)), mode="edge")
+            self.V = np.pad(self.V, ((0, 0), (0, grow)))
+            self.k_cap += grow
+        m = len(path)
+        zpath = path[:, 0] + 1j * path[:, 1]
+        self.P[k, :m], self.P[k, m:] = zpath, zpath[-1]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        self.S[k, :m], self.S[k, m:] = s, s[-1]
+        self.V[k, :m], self.V[k, m:] = profile, 0.0
+        self.last[k] = m - 1
+        self.length[k] = s[-1]
+        self.prog[k] = 0
+        self.target[k] = self.shared.get(target.name, -1)
+        self.granted[k] = self.target[k] < 0
+
+    def run(self, frame_callback) -> RoundResult:
+        r, n = self.r, self.n
+        m, d = r.model, r.data
+        rows = np.arange(n)
+        window = np.arange(12)
+        spacing = r.scenario.planner.spacing
+        offdiag = ~np.eye(n, dtype=bool)
+        lower = np.tri(n, n, -1, dtype=bool)  # lower[i, j]: j < i, so j outranks i
+        dv_max = ACCEL * r.tick
+        next_frame = r.sim_time
+        pose = r.poses()
+        timed_out = False
+        tick = 0
+        while True:
+            if frame_callback is not None and r.frame_interval and r.sim_time >= next_frame - 1e-9:
+                frame_callback(r.sim_time)
+                next_frame += r.frame_interval
+            moving = self.phase == DRIVE
+            if not moving.any() and not (self.phase == DWELL).any():
+                break
+            if r.sim_time - self.start_time > r.timeout:
+                timed_out = True
+                break
+            z = pose[:, 0] + 1j * pose[:, 1]
+            h = np.exp(1j * pose[:, 2])
+            # progress along the path: nearest point in a window ahead of the last one
+            win = np.minimum(self.prog[:, None] + window, self.last[:, None])
+            self.prog = win[rows, np.abs(self.P[rows[:, None], win] - z[:, None]).argmin(axis=1)]
+            remaining = self.length - self.S[rows, self.prog]
+            ahead = (0.5 + 0.5 * np.abs(self.v_cmd)) * (1 / spacing) + 1
+            look = self.P[rows, np.minimum(self.prog + ahead.astype(int), self.last)]
+            # speed: the path's profile, braking to the end or to the queue's hold point
+            hold = self._queue(moving, remaining)
+            stop_dist = (
+                remaining if hold is None else np.where(hold >= 0, remaining - hold, remaining)
+            )
+            v_des = np.minimum(
+                self.V[rows, self.prog], np.sqrt(np.maximum(2 * ACCEL * (stop_dist - 0.02), 0.0))
+            )
+            v_des = np.where(
+                stop_dist < 0.02, 0.0, np.maximum(v_des, CREEP * (stop_dist > STOP_TOL))
+            )
+            waiting = moving & ((hold >= 0) & (stop_dist < 0.3) if hold is not None else False)
+            if n > 1:
+                docked = self.phase != DRIVE
+                stop, waits_for, touching = _yield(
+                    z, h, v_des, self.v_cmd, moving, offdiag, lower, docked
+                )
+                if stop is not None:
+                    self.blocked_for = np.where(stop & moving, self.blocked_for + r.tick, 0.0)
+                    if (self.blocked_for > 1.0).any():
+                        self._break_deadlocks(waits_for, z, h)
+                    passing = self.right_of_way > r.sim_time
+                    stop = np.where(passing, touching, stop)
+                    back = self.backing > r.sim_time
+                    if back.any():
+                        back &= self._room_behind(z, h)
+                        self.backing = np.where(
+                            back, self.backing, np.minimum(self.backing, r.sim_time)
+                        )
+                    v_des = np.where(back, -BACKOFF_SPEED, np.where(stop, 0.0, v_des))
+                    waiting |= moving & (stop | back)
+                else:
+                    self.blocked_for[:] = 0.0
+            self.wait += waiting * r.tick
+            # pure pursuit towards the look-ahead point
+            local = (look - z) * np.conj(h)
+            lx, ly = local.real, local.imag
+            turn = np.abs(np.angle(local)) > 1.2  # target far off the nose: turn in place
+            v_des = np.where(moving & ~(turn & (v_des > 0)), v_des, 0.0)
+            v = np.minimum(np.maximum(v_des, self.v_cmd - dv_max), self.v_cmd + dv_max)
+            curv = 2 * ly / np.maximum(lx * lx + ly * ly, 1e-6)
+            omega = np.where(
+                turn, np.sign(ly) * 1.2, curv * np.maximum(np.abs(v), 0.25) * np.sign(v + 1e-9)
+            )
+            omega = np.where(moving, np.minimum(np.maximum(omega, -OMEGA_MAX), OMEGA_MAX), 0.0)
+            self.v_cmd = v
+            r._actuate(v, omega, pose[:, 2])
+            mujoco.mj_step(m, d, nstep=r.nstep)
+            r.sim_time += r.tick
+            tick += 1
+            r._health(full=tick % HEALTH_EVERY == 0)
+            if d.ncon:
+                self._count_contacts()
+            pose = r.poses()
+            self.dist += np.abs(pose[:, 0] + 1j * pose[:, 1] - z)
+            self._arrive(moving, remaining, pose)
+        r._actuate(np.zeros(n), np.zeros(n), pose[:, 2])
+        return self._result(timed_out)
+
+    def _break_deadlocks(self, waits_for: np.ndarray, z: np.ndarray, h: np.ndarray) -> None:
+        """In every cycle of robots waiting for each other, the highest index that has room
+        behind it reverses for ``BACKOFF_TIME`` (or, if none has, the highest of the robots
+        waiting behind the cycle); if none can, the lowest index gets the right of way for as
+        long (it stops only when about to touch)."""
+        r = self.r
+        reach = _waits_closure(waits_for)
+        cyc = reach & reach.T  # i and j wait for each other: a deadlock
+        stuck = np.diag(cyc) & (self.blocked_for > 1.0) & (self.backing <= r.sim_time)
+        if not stuck.any():
+            return
+        can_back = self._room_behind(z, h)
+        done: set[int] = set()
+        for i in np.flatnonzero(stuck):
+            members = [int(j) for j in np.flatnonzero(cyc[i])]
+            if done.intersection(members):
+                continue
+            done.update(members)
+            # robots queued up behind the cycle may have to make room first
+            upstream = [
+                int(j) for j in np.flatnonzero(reach[:, members].any(axis=1)) if j not in members
+            ]
+            for j in sorted(members, reverse=True) + sorted(upstream, reverse=True):
+                if can_back[j]:
+                    self.backing[j] = r.sim_time + BACKOFF_TIME
+                    self.blocked_for[j] = 0.0
+                    break
+            else:  # nobody can reverse: the first of them drives on, stopping only at contact
+                j = members[0]
+                if self.blocked_for[j] > 3.0:
+                    self.right_of_way[j] = r.sim_time + BACKOFF_TIME
+                    self.blocked_for[j] = 0.0
+
+    def _room_behind(self, z: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """Robots that can reverse: no obstacle and no other robot just behind them."""
+        grid = self.r.scenario.planner.grid
+        behind = z - 0.75 * h
+        room = grid.clearance_at(np.column_stack([behind.real, behind.imag])) > AMR_HALF[1] + 0.05
+        rel = (z[None, :] - z[:, None]) * np.conj(h)[:, None]
+        near_rear = (rel.real < -0.2) & (rel.real > -1.5) & (np.abs(rel.imag) < CORRIDOR_HALF_WIDTH)
+        return room & ~near_rear.any(axis=1)
+
+    def _queue(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
+        """Join FIFO queues near shared stations and grant docks; return each robot's hold
+        distance before its path's end (-1: go on), or None when nobody has to hold."""
+        waiting = np.flatnonzero(
+            moving & (self.target >= 0) & ~self.granted & (remaining <= QUEUE_RADIUS)
+        )
+        if not len(waiting):
+            return None
+        hold = np.full(self.n, -1.0)
+        for k in waiting:
+            st = self.target[k]
+            q = self.queues[st]
+            if k not in q:
+                q.append(k)
+            if self.occupant[st] == -1 and q[0] == k:
+                self.occupant[st] = k
+                self.granted[k] = True
+                continue
+            ahead = q.index(k) + (self.occupant[st] >= 0)
+            station = self.r.shared[st]
+            hold[k] = station.radius + APPROACH_HOLD + QUEUE_SPACING * max(ahead - 1, 0)
+        return hold
+
+    def _arrive(self, moving: np.ndarray, remaining: np.ndarray, pose: np.ndarray) -> None:
+        """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
+        r = self.r
+        rows = np.arange(self.n)
+        close = moving & self.granted & (remaining < 0.25)
+        if close.any():
+            end = self.P[rows, self.last]
+            near = np.abs(pose[:, 0] + 1j * pose[:, 1] - end) < 0.25
+            at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
+            for k in np.flatnonzero(at_end):
+                stop = self.errands[k].stops[self.stop_idx[k]]
+                self.phase[k] = DWELL
+                self.dwell_until[k] = r.sim_time + stop.dwell
+                self.order.setdefault(stop.station.name, []).append(int(k))
+                st = self.target[k]
+                if st >= 0 and k in self.queues[st]:
+                    self.queues[st].remove(k)
+                self.v_cmd[k] = 0.0
+        done = (self.phase == DWELL) & (self.dwell_until <= r.sim_time)
+        for k in np.flatnonzero(done) if done.any() else ():
+            self.here[k] = self._station(k)
+            self.stop_idx[k] += 1
+            if self.stop_idx[k] >= len(self.errands[k].stops):
+                self.phase[k] = DONE
+                self.travel[k] = r.sim_time - self.start_time
+            else:
+                self.phase[k] = DRIVE
+                self._start_leg(k)
+        # a dock is free again once its occupant has driven clear of it
+        for st in [i for i, k in enumerate(self.occupant.tolist()) if k >= 0]:
+            k = self.occupant[st]
+            station = r.shared[st]
+            left = self.here[k].name == station.name and self.phase[k] != DWELL
+            if self.phase[k] == DONE or (left and math.dist(pose[k, :2], station.pos) > 1.2):
+                self.occupant[st] = -1
+
+    def _count_contacts(self) -> None:
+        d, owner = self.r.data, self.r.fm.geom_owner
+        g = d.contact.geom
+        o1, o2 = owner[g[:, 0]], owner[g[:, 1]]
+        robot_robot = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
+        robot_obst = ((o1 >= 0) & (o2 == -1)) | ((o2 >= 0) & (o1 == -1))
+        now = set()
+        for a, b in zip(o1[robot_robot].tolist(), o2[robot_robot].tolist(), strict=True):
+            now.add((min(a, b), max(a, b)))
+        for a, b in zip(o1[robot_obst].tolist(), o2[robot_obst].tolist(), strict=True):
+            now.add((max(a, b), -1))
+        for a, b in now - self.contacts:
+            if b == -1:
+                self.ro[a] += 1
+            else:
+                self.rr[a] += 1
+                self.rr[b] += 1
+        self.contacts = now
+
+    def _result(self, timed_out: bool) -> RoundResult:
+        r = self.r
+        elapsed = r.sim_time - self.start_time
+        cause = ""
+        if timed_out:
+            out = np.flatnonzero(self.phase != DONE)
+            self.travel[out] = elapsed
+            parts = []
+            for k in out:
+                st = self._station(k)
+                what = "dwelling at" if self.phase[k] == DWELL else "driving to"
+                q = self.target[k]
+                if q >= 0 and k in self.queues[q] and not self.granted[k]:
+                    what = f"queued (position {self.queues[q].index(k) + 1}) for"
+                elif self.blocked_for[k] > 0:
+                    what = f"blocked for {self.blocked_for[k]:.0f} s on the way to"
+                parts.append(f"amr{k} {what} {st.name}")
+            cause = f"round timed out after {r.timeout:.0f} s: " + "; ".join(parts)
+        return RoundResult(
+            travel_time=self.travel,
+            distance=self.dist,
+            wait_time=self.wait,
+            robot_contacts=self.rr,
+            obstacle_contacts=self.ro,
+            timed_out=self.phase != DONE,
+            sim_time=elapsed,
+            steps=int(round(elapsed / r.model.opt.timestep)),
+            timeout_cause=cause,
+            stop_order=self.order,
+        )

@@ -207,7 +207,9 @@ class RoutePlanner:
             nodes.append(pred[nodes[-1]])
         nodes.reverse()
         j, i = np.divmod(np.asarray(nodes), self.grid.nx)
-        pts = np.column_stack([self.grid.x0 + (i + 0.5) * self.grid.res, self.grid.y0 + (j + 0.5) * self.grid.res])
+        pts = np.column_stack(
+            [self.grid.x0 + (i + 0.5) * self.grid.res, self.grid.y0 + (j + 0.5) * self.grid.res]
+        )
         pts[0], pts[-1] = a, b
         return pts
 
@@ -266,5 +268,7 @@ class RoutePlanner:
         key = (tuple(np.round(a, 3)), tuple(np.round(b, 3)))
         if key not in self._cache:
             raw = self.grid_path(np.asarray(a, float), np.asarray(b, float))
-            self._cache[key] = None if raw is None else self._lane(self._resample(self._shortcut(raw)))
+            self._cache[key] = (
+                None if raw is None else self._lane(self._resample(self._shortcut(raw)))
+            )
         return self._cache[key]

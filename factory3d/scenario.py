@@ -33,7 +33,7 @@ BUILTIN = {"lcd_factory": "lcd_factory.xml", "lcd_factory_xl": "lcd_factory_xl.x
 AMR_HALF = (0.45, 0.3)
 AMR_RADIUS = math.hypot(*AMR_HALF)  # circumscribed radius of the 0.9 m x 0.6 m footprint
 APPROACH = 1.3  # m, straight drive-through segment before and after a station
-KEEPOUT = AMR_HALF[1] + AMR_RADIUS + 0.05  # m, a docked AMR's half-width plus a passing one
+KEEPOUT = AMR_HALF[1] + AMR_RADIUS + 0.12  # m, a docked AMR's half-width, a passing one, margin
 MAX_EXTENT = 1000.0  # m, larger sizes are rejected as nonsense
 
 # key: (default, minimum, maximum, integer?, description)
@@ -132,7 +132,7 @@ class Scenario:
         if self._planner is None:
             grid = OccupancyGrid(self.bounds, self.footprints, AMR_RADIUS)
             keepout = [
-                (st.pos - 0.3 * st.direction, st.pos + 0.3 * st.direction, KEEPOUT)
+                (st.pos - 0.2 * st.direction, st.pos + 0.2 * st.direction, KEEPOUT)
                 for st in self.stations
                 if st.kind != "pickup"
             ]
@@ -149,9 +149,11 @@ class Scenario:
         pts = np.vstack([start[:-1], mid, [b.pos]]) if len(start) > 1 else np.vstack([mid, [b.pos]])
         return self._round_corners(_densify(pts, self.planner.spacing))
 
-    def _round_corners(self, pts: np.ndarray, window: int = 15, keep: float = 0.5) -> np.ndarray:
+    def _round_corners(
+        self, pts: np.ndarray, window: int = 15, keep_start: float = 0.5, keep_end: float = 1.1
+    ) -> np.ndarray:
         """Moving-average corner rounding, keeping the straight station segments at both ends
-        and every point whose rounded position would lose the AMR's clearance."""
+        (the drive-in whole, so AMRs dock aligned) and every point that would lose clearance."""
         if len(pts) < window + 2:
             return pts
         half = window // 2
@@ -159,7 +161,7 @@ class Scenario:
         kernel = np.ones(window) / window
         smooth = np.column_stack([np.convolve(padded[:, i], kernel, "valid") for i in (0, 1)])
         s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        fixed = (s < keep) | (s > s[-1] - keep)
+        fixed = (s < keep_start) | (s > s[-1] - keep_end)
         grid = self.planner.grid
         fixed |= grid.clearance_at(smooth) <= grid.inflation
         return np.where(fixed[:, None], pts, smooth)
@@ -216,7 +218,9 @@ def _parse(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
     floor_bounds = _floor(model, data, where)
     footprints, names = _footprints(model, data, where)
 
-    stations: dict[str, list[Station]] = {k: [] for k in ("pickup", "warehouse", "qc", "defect", "spawn")}
+    stations: dict[str, list[Station]] = {
+        k: [] for k in ("pickup", "warehouse", "qc", "defect", "spawn")
+    }
     seen: set[str] = set()
     for i in range(model.nsite):
         site = model.site(i)
@@ -240,7 +244,9 @@ def _parse(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
         pos = data.site_xpos[i][:2].copy()
         mat = data.site_xmat[i].reshape(3, 3)
         if not np.all(np.isfinite(pos)) or np.abs(pos).max() > MAX_EXTENT:
-            raise ScenarioError(f"{where}: <site name='{full}'>: position is not finite or too large")
+            raise ScenarioError(
+                f"{where}: <site name='{full}'>: position is not finite or too large"
+            )
         yaw = math.atan2(mat[1, 0], mat[0, 0])
         cap = 0.0
         if kind == "warehouse":
@@ -269,7 +275,9 @@ def _parse(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
     if n_amrs is not None:
         lo, hi = CONSTANTS["n_amrs"][1:3]
         if not (isinstance(n_amrs, int | np.integer) and lo <= n_amrs <= hi):
-            raise ScenarioError(f"{where}: n_amrs must be an integer in [{lo:g}, {hi:g}], got {n_amrs!r}")
+            raise ScenarioError(
+                f"{where}: n_amrs must be an integer in [{lo:g}, {hi:g}], got {n_amrs!r}"
+            )
         constants["n_amrs"] = int(n_amrs)
     if constants["n_amrs"] > len(spawns):
         raise ScenarioError(
@@ -450,7 +458,9 @@ def _validate_geometry(s: Scenario, where: str) -> None:
         label = f"<site name='{tag.get(st.kind, '')}{st.name}'>"
         for what, p in (("position", st.pos), ("entry", st.entry), ("exit", st.exit)):
             if not grid.inside(p):
-                raise ScenarioError(f"{where}: {label}: {what} {np.round(p, 2).tolist()} is off the floor")
+                raise ScenarioError(
+                    f"{where}: {label}: {what} {np.round(p, 2).tolist()} is off the floor"
+                )
         checks = [("position", st.pos)]
         if st.kind != "pickup":
             checks += [("entry", st.entry), ("exit", st.exit)]
@@ -484,4 +494,6 @@ def _validate_geometry(s: Scenario, where: str) -> None:
                 f"(aisles must be wider than {2 * grid.inflation:.2f} m)"
             )
         if not planner.reachable(st.exit, origin.entry):
-            raise ScenarioError(f"{where}: station {st.name!r}: no drivable path back from its exit")
+            raise ScenarioError(
+                f"{where}: station {st.name!r}: no drivable path back from its exit"
+            )

@@ -121,8 +121,10 @@ def tensorcircuit(kind: str):
         x = jnp.asarray(torch.rand(batch, vqc.n_inputs).numpy())
         fwd_j(x, theta).block_until_ready()  # compile for this shape before timing
         grad_j(x, theta)[1].block_until_ready()
-        return (lambda: fwd_j(x, theta).block_until_ready(),
-                lambda: grad_j(x, theta)[1].block_until_ready())
+        return (
+            lambda: fwd_j(x, theta).block_until_ready(),
+            lambda: grad_j(x, theta)[1].block_until_ready(),
+        )
 
     return make
 
@@ -136,9 +138,14 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     batches = [int(b) for b in args.batches.split(",")]
-    paths = {"reference": lambda k: ours(k, "reference"), "layered": lambda k: ours(k, "layered"),
-             "fused": lambda k: ours(k, "fused"), "auto": lambda k: ours(k, "auto"),
-             "pennylane": pennylane, "tensorcircuit": tensorcircuit}
+    paths = {
+        "reference": lambda k: ours(k, "reference"),
+        "layered": lambda k: ours(k, "layered"),
+        "fused": lambda k: ours(k, "fused"),
+        "auto": lambda k: ours(k, "auto"),
+        "pennylane": pennylane,
+        "tensorcircuit": tensorcircuit,
+    }
     for kind in args.kinds.split(","):
         results: dict[str, dict[int, tuple[float, float]]] = {}
         for name, factory in paths.items():
@@ -149,10 +156,14 @@ def main() -> None:
             results[name] = {}
             for b in batches:
                 fwd, fwd_bwd = make(b)
-                results[name][b] = (b / median_time(fwd, args.repeats),
-                                    b / median_time(fwd_bwd, args.repeats))
-        print(f"\n## {kind} (8 qubits, 54 rotations), samples/s, median of {args.repeats}, "
-              f"{args.threads} threads")
+                results[name][b] = (
+                    b / median_time(fwd, args.repeats),
+                    b / median_time(fwd_bwd, args.repeats),
+                )
+        print(
+            f"\n## {kind} (8 qubits, 54 rotations), samples/s, median of {args.repeats}, "
+            f"{args.threads} threads"
+        )
         head = "| path | " + " | ".join(f"fwd b={b} | fwd+bwd b={b}" for b in batches) + " |"
         print(head)
         print("|" + "---|" * (1 + 2 * len(batches)))
@@ -163,7 +174,9 @@ def main() -> None:
         for name, row in results.items():
             if name != "auto":
                 r = [results["auto"][b][1] / row[b][1] for b in batches]
-                print(f"  auto / {name}: " + ", ".join(f"b={b}: {v:.1f}x" for b, v in zip(batches, r)))
+                print(
+                    f"  auto / {name}: " + ", ".join(f"b={b}: {v:.1f}x" for b, v in zip(batches, r, strict=True))
+                )
         b1 = results["auto"][batches[0]][0]
         print(f"  auto forward latency at batch {batches[0]}: {1e3 * batches[0] / b1:.3f} ms")
 

@@ -46,9 +46,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
-    print(f"{args.kind} circuit: {summary['qubits']} qubits, {summary['gates']} gates, "
-          f"depth {summary['depth']}, {summary['trainable_parameters']} trainable parameters")
-    print(f"encoding {summary['encoding']}, readout {summary['readout']} on {summary['measured_qubits']}")
+    print(
+        f"{args.kind} circuit: {summary['qubits']} qubits, {summary['gates']} gates, "
+        f"depth {summary['depth']}, {summary['trainable_parameters']} trainable parameters"
+    )
+    print(
+        f"encoding {summary['encoding']}, readout {summary['readout']} on {summary['measured_qubits']}"
+    )
     print(vqc.circuit().draw())
     print("expectations: " + ", ".join(f"{v:+.4f}" for v in out))
     if args.qasm:
