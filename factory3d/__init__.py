@@ -9,14 +9,52 @@ _configure_gl()  # must precede every `import mujoco`
 
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
 from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
+from factory3d.physics import (  # noqa: E402
+    Errand,
+    PhysicsRunner,
+    RoundResult,
+    Stop,
+    reference_time,
+)
+from factory3d.plan_image import draw_plan  # noqa: E402
+from factory3d.scenario import BUILTIN, Scenario, builtin_path  # noqa: E402
 
 __version__ = "0.1.0"
+
+
+def list_scenarios() -> list[str]:
+    """Names of the built-in floor plans."""
+    return list(BUILTIN)
+
+
+def load_scenario(name_or_path: str, **kw) -> Scenario:
+    """A built-in floor plan by name, or a user's MJCF file by path."""
+    if name_or_path in BUILTIN:
+        return Scenario.builtin(name_or_path, **kw)
+    if not name_or_path.endswith(".xml"):
+        raise ScenarioError(
+            f"unknown scenario {name_or_path!r}: not a built-in ({', '.join(BUILTIN)}) "
+            "and not an .xml file"
+        )
+    return Scenario.from_mjcf(name_or_path, **kw)
+
+
 __all__ = [
     "ActionError",
+    "Errand",
     "FactoryError",
     "GLBackendError",
     "PhysicsError",
+    "PhysicsRunner",
+    "RoundResult",
+    "Scenario",
     "ScenarioError",
+    "Stop",
     "__version__",
+    "builtin_path",
+    "draw_plan",
     "gl_backend",
+    "list_scenarios",
+    "load_scenario",
+    "reference_time",
 ]

@@ -28,7 +28,7 @@ from factory3d.scenario import ASSETS, Scenario
 __all__ = ["DRIVES", "FactoryModel", "amr_colors", "compose"]
 
 # drive model -> (physics timestep in s, default control rate in Hz)
-DRIVES = {"wheels": (0.005, 10.0), "planar": (0.01, 5.0)}
+DRIVES = {"wheels": (0.005, 10.0), "planar": (0.01, 4.0)}
 
 
 def amr_colors(n: int) -> np.ndarray:
@@ -91,6 +91,8 @@ def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar"
                 arena.actuator.add("velocity", name=f"amr{k}_{j.name}", joint=j, kv=kv)
         frames.append(frame)
     model = mujoco.MjModel.from_xml_string(arena.to_xml_string(), arena.get_assets())
+    # a NaN must reach the health check (and be reported), not be silently reset by MuJoCo
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return _index(model, scenario, n, drive)
 
 

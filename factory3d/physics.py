@@ -32,7 +32,15 @@ from factory3d.compose import DRIVES, FactoryModel, compose
 from factory3d.errors import PhysicsError
 from factory3d.scenario import AMR_HALF, Scenario, Station
 
-__all__ = ["Errand", "PhysicsRunner", "RoundResult", "Stop", "speed_profile", "free_flow_time"]
+__all__ = [
+    "Errand",
+    "PhysicsRunner",
+    "RoundResult",
+    "Stop",
+    "free_flow_time",
+    "reference_time",
+    "speed_profile",
+]
 
 CRUISE = 1.2  # m/s, cruise speed (the AMR's top speed is 1.5 m/s)
 ACCEL = 2.0  # m/s^2, longitudinal acceleration and deceleration limit
@@ -78,7 +86,8 @@ class RoundResult:
     sim_time: float  # s simulated this round
     steps: int  # physics steps taken
     timeout_cause: str = ""
-    stop_order: dict[str, list[int]] = field(default_factory=dict)  # station -> arrival order
+    stop_order: dict[str, list[int]] = field(default_factory=dict)  # station -> docking order
+    queue_order: dict[str, list[int]] = field(default_factory=dict)  # station -> joining order
 
 
 def speed_profile(path: np.ndarray, v_max: float = CRUISE) -> np.ndarray:
@@ -115,6 +124,21 @@ def free_flow_time(path: np.ndarray, v_max: float = CRUISE) -> float:
     return float((ds / mid).sum())
 
 
+def reference_time(scenario: Scenario, n_amrs: int | None = None) -> float:
+    """``tau_ref``: free-flow seconds of the reference trip pick-up -> nearest warehouse ->
+    pick-up with no other robots, from the planner's paths and speed profile, including the
+    unloading dwell; averaged over the home bays of the first ``n_amrs`` AMRs."""
+    dwell = float(scenario.constants["dwell_dock"])
+    times = []
+    for home in scenario.spawns[: n_amrs or scenario.n_amrs]:
+        best = min(
+            free_flow_time(scenario.leg(home, w)) + free_flow_time(scenario.leg(w, home))
+            for w in scenario.warehouses
+        )
+        times.append(best + dwell)
+    return float(np.mean(times))
+
+
 class PhysicsRunner:
     """The factory in MuJoCo: reset robots to their bays and run one errand per AMR per round."""
 
@@ -138,6 +162,7 @@ class PhysicsRunner:
         self.nstep = max(1, int(round(1.0 / (control_hz * dt))))
         self.tick = self.nstep * dt
         self.frame_interval = frame_interval
+        self.control_log: list[np.ndarray] | None = None  # set to [] to record every tick's ctrl
         self.timeout = float(scenario.constants["round_timeout"])
         self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         a = self.fm.qpos_adr
@@ -178,19 +203,8 @@ class PhysicsRunner:
         return self._leg_cache[key]
 
     def tau_ref(self) -> float:
-        """Free-flow time (s) of the reference trip: bay -> nearest warehouse -> bay, no traffic.
-
-        Averaged over the AMRs' home bays; includes the unloading dwell.
-        """
-        dwell = float(self.scenario.constants["dwell_dock"])
-        times = []
-        for home in self.homes:
-            best = min(
-                free_flow_time(self.leg(home, w)[0]) + free_flow_time(self.leg(w, home)[0])
-                for w in self.scenario.warehouses
-            )
-            times.append(best + dwell)
-        return float(np.mean(times))
+        """Free-flow time (s) of the reference trip; see :func:`reference_time`."""
+        return reference_time(self.scenario, self.n)
 
     # -- state -----------------------------------------------------------------------------
     def poses(self) -> np.ndarray:
@@ -205,11 +219,11 @@ class PhysicsRunner:
         out[:, 2] = yaw
         return out
 
-    def _health(self, full: bool = True) -> None:
+    def _health(self) -> None:
         """Raise :class:`PhysicsError` on NaN state, a robot off the floor or tipped over.
 
-        NaNs are checked every control tick; position and tilt every ``HEALTH_EVERY`` ticks
-        (``full``), so a fault is reported within a second of simulated time.
+        Rounds call it every ``HEALTH_EVERY`` control ticks, so a fault is reported within
+        about a second of simulated time of its onset.
         """
         d = self.data
         if not np.isfinite(d.qpos).all():
@@ -217,8 +231,6 @@ class PhysicsRunner:
             bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
             who = f"amr{bad[0]}" if len(bad) else "the model"
             raise PhysicsError(f"NaN in the simulation state of {who} at t = {self.sim_time:.2f} s")
-        if not full:
-            return
         x0, y0, x1, y1 = self._floor
         q = d.qpos[self._pose_idx]
         off = (q[:, 0] < x0) | (q[:, 0] > x1) | (q[:, 1] < y0) | (q[:, 1] > y1)
@@ -262,7 +274,13 @@ class PhysicsRunner:
             c[a] = v * np.cos(yaw)
             c[a + 1] = v * np.sin(yaw)
             c[a + 2] = omega
-            return
+        else:
+            self._wheel_speeds(v, omega, yaw)
+        if self.control_log is not None:
+            self.control_log.append(c.copy())
+
+    def _wheel_speeds(self, v: np.ndarray, omega: np.ndarray, yaw: np.ndarray) -> None:
+        c, a = self.data.ctrl, self.fm.ctrl_adr
         # wheel speeds from (v, omega), with a proportional loop on the measured body velocity
         # that compensates wheel-floor creep (as a real AMR closes its loop on odometry)
         qv, dv = self.data.qvel, self.fm.qvel_adr
@@ -348,12 +366,15 @@ class _Fleet:
         self.dwell_until = np.zeros(n)
         self.stop_idx = np.zeros(n, dtype=int)
         self.here: list[Station] = list(runner.homes)
-        self.order: dict[str, list[int]] = {}
+        self.order: dict[str, list[int]] = {}  # station -> robots in the order they docked
+        self.joined: dict[str, list[int]] = {}  # shared station -> robots in queue-join order
         self.shared = {s.name: i for i, s in enumerate(runner.shared)}
         self.queues: list[list[int]] = [[] for _ in runner.shared]
         self.occupant = np.full(len(runner.shared), -1)
         self.target = np.full(n, -1)  # index of the shared station a robot drives to, or -1
         self.granted = np.zeros(n, dtype=bool)
+        self.needs_dock = np.zeros(n, dtype=bool)  # driving to a shared station not yet granted
+        self.occupied: set[int] = set()  # shared stations with an occupant
         self.prog = np.zeros(n, dtype=int)
         self.v_cmd = np.zeros(n)
         self.blocked_for = np.zeros(n)
@@ -395,6 +416,7 @@ class _Fleet:
         self.prog[k] = 0
         self.target[k] = self.shared.get(target.name, -1)
         self.granted[k] = self.target[k] < 0
+        self.needs_dock[k] = not self.granted[k]
 
     def run(self, frame_callback) -> RoundResult:
         r, n = self.r, self.n
@@ -477,7 +499,8 @@ class _Fleet:
             mujoco.mj_step(m, d, nstep=r.nstep)
             r.sim_time += r.tick
             tick += 1
-            r._health(full=tick % HEALTH_EVERY == 0)
+            if tick % HEALTH_EVERY == 0:
+                r._health()
             if d.ncon:
                 self._count_contacts()
             pose = r.poses()
@@ -542,9 +565,12 @@ class _Fleet:
             q = self.queues[st]
             if k not in q:
                 q.append(k)
+                self.joined.setdefault(self.r.shared[st].name, []).append(int(k))
             if self.occupant[st] == -1 and q[0] == k:
                 self.occupant[st] = k
+                self.occupied.add(int(st))
                 self.granted[k] = True
+                self.needs_dock[k] = False
                 continue
             ahead = q.index(k) + (self.occupant[st] >= 0)
             station = self.r.shared[st]
@@ -580,12 +606,13 @@ class _Fleet:
                 self.phase[k] = DRIVE
                 self._start_leg(k)
         # a dock is free again once its occupant has driven clear of it
-        for st in [i for i, k in enumerate(self.occupant.tolist()) if k >= 0]:
+        for st in list(self.occupied):
             k = self.occupant[st]
             station = r.shared[st]
             left = self.here[k].name == station.name and self.phase[k] != DWELL
             if self.phase[k] == DONE or (left and math.dist(pose[k, :2], station.pos) > 1.2):
                 self.occupant[st] = -1
+                self.occupied.discard(st)
 
     def _count_contacts(self) -> None:
         d, owner = self.r.data, self.r.fm.geom_owner
@@ -635,4 +662,5 @@ class _Fleet:
             steps=int(round(elapsed / r.model.opt.timestep)),
             timeout_cause=cause,
             stop_order=self.order,
+            queue_order=self.joined,
         )

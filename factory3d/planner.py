@@ -214,16 +214,32 @@ class RoutePlanner:
         return pts
 
     def _shortcut(self, pts: np.ndarray) -> np.ndarray:
-        """Greedy line-of-sight shortening that keeps the path's own minimum clearance."""
+        """Greedy line-of-sight shortening that keeps the path's own minimum clearance.
+
+        From each kept point, the farthest visible later point is found by doubling the jump
+        and then bisecting (visibility along a grid path is nearly monotone), so a path of k
+        cells costs O(k log k) segment checks instead of O(k^2).
+        """
         clear = self.grid.clearance_at(pts)
+        last = len(pts) - 1
+
+        def visible(k: int, m: int) -> bool:
+            return self._segment_drivable(pts[k], pts[m], min(clear[k : m + 1].min(), 1.4))
+
         out, k = [pts[0]], 0
-        while k < len(pts) - 1:
-            best = k + 1
-            for m in range(len(pts) - 1, k + 1, -1):
-                need = min(clear[k : m + 1].min(), 1.4)
-                if self._segment_drivable(pts[k], pts[m], need):
-                    best = m
-                    break
+        while k < last:
+            step, best = 1, k + 1
+            while k + step <= last and visible(k, k + step):
+                best = k + step
+                step *= 2
+            lo, hi = best, min(k + step, last + 1)
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if visible(k, mid):
+                    lo = mid
+                else:
+                    hi = mid
+            best = lo
             out.append(pts[best])
             k = best
         return np.asarray(out)

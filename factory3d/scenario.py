@@ -29,7 +29,7 @@ from factory3d.planner import Footprint, OccupancyGrid, RoutePlanner
 __all__ = ["ASSETS", "AMR_RADIUS", "CONSTANTS", "Scenario", "Station", "builtin_path"]
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "mjcf"
-BUILTIN = {"lcd_factory": "lcd_factory.xml", "lcd_factory_xl": "lcd_factory_xl.xml"}
+BUILTIN: dict[str, str] = {"lcd_factory": "lcd_factory.xml", "lcd_factory_xl": "lcd_factory_xl.xml"}
 AMR_HALF = (0.45, 0.3)
 AMR_RADIUS = math.hypot(*AMR_HALF)  # circumscribed radius of the 0.9 m x 0.6 m footprint
 APPROACH = 1.3  # m, straight drive-through segment before and after a station

@@ -175,7 +175,8 @@ def main() -> None:
             if name != "auto":
                 r = [results["auto"][b][1] / row[b][1] for b in batches]
                 print(
-                    f"  auto / {name}: " + ", ".join(f"b={b}: {v:.1f}x" for b, v in zip(batches, r, strict=True))
+                    f"  auto / {name}: "
+                    + ", ".join(f"b={b}: {v:.1f}x" for b, v in zip(batches, r, strict=True))
                 )
         b1 = results["auto"][batches[0]][0]
         print(f"  auto forward latency at batch {batches[0]}: {1e3 * batches[0] / b1:.3f} ms")

@@ -1,5 +1,5 @@
 <!-- A larger LCD plant: M = 3 warehouses, N = 12 AMRs in a 40 m x 24 m hall.
-     The pick-up dock has two rows of six drive-through bays facing away from a shared middle
+     The pick-up dock has two rows of twelve drive-through bays (24 spawn poses) facing away from a shared middle
      aisle; W1 sits in the north-west, W2 on the east wall and W3 in the south-east, with QC and
      the defect point in the south. Same station convention as lcd_factory.xml. -->
 <mujoco model="lcd_factory_xl">
@@ -43,18 +43,31 @@
     <geom name="tft_line_north" class="machine" pos="-13 9.5 0.9" size="5 1.2 0.9"/>
     <geom name="cf_line_south" class="machine" pos="-13 -9.5 0.9" size="5 1.2 0.9"/>
     <site name="pickup" class="station" pos="-13.25 0 0.01" size="0.5 0.005" rgba="0.2 0.5 1 0.6"/>
+    <!-- 24 bays: AMRs 0-11 in the north row, 12-23 in the south row (12 in use by default) -->
     <site name="spawn:0" class="station" pos="-17.00 3 0.01" euler="0 0 90"/>
     <site name="spawn:1" class="station" pos="-15.50 3 0.01" euler="0 0 90"/>
     <site name="spawn:2" class="station" pos="-14.00 3 0.01" euler="0 0 90"/>
     <site name="spawn:3" class="station" pos="-12.50 3 0.01" euler="0 0 90"/>
     <site name="spawn:4" class="station" pos="-11.00 3 0.01" euler="0 0 90"/>
     <site name="spawn:5" class="station" pos="-9.50 3 0.01" euler="0 0 90"/>
-    <site name="spawn:6" class="station" pos="-17.00 -3 0.01" euler="0 0 -90"/>
-    <site name="spawn:7" class="station" pos="-15.50 -3 0.01" euler="0 0 -90"/>
-    <site name="spawn:8" class="station" pos="-14.00 -3 0.01" euler="0 0 -90"/>
-    <site name="spawn:9" class="station" pos="-12.50 -3 0.01" euler="0 0 -90"/>
-    <site name="spawn:10" class="station" pos="-11.00 -3 0.01" euler="0 0 -90"/>
-    <site name="spawn:11" class="station" pos="-9.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:6" class="station" pos="-8.00 3 0.01" euler="0 0 90"/>
+    <site name="spawn:7" class="station" pos="-6.50 3 0.01" euler="0 0 90"/>
+    <site name="spawn:8" class="station" pos="-5.00 3 0.01" euler="0 0 90"/>
+    <site name="spawn:9" class="station" pos="-3.50 3 0.01" euler="0 0 90"/>
+    <site name="spawn:10" class="station" pos="-2.00 3 0.01" euler="0 0 90"/>
+    <site name="spawn:11" class="station" pos="-0.50 3 0.01" euler="0 0 90"/>
+    <site name="spawn:12" class="station" pos="-17.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:13" class="station" pos="-15.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:14" class="station" pos="-14.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:15" class="station" pos="-12.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:16" class="station" pos="-11.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:17" class="station" pos="-9.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:18" class="station" pos="-8.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:19" class="station" pos="-6.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:20" class="station" pos="-5.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:21" class="station" pos="-3.50 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:22" class="station" pos="-2.00 -3 0.01" euler="0 0 -90"/>
+    <site name="spawn:23" class="station" pos="-0.50 -3 0.01" euler="0 0 -90"/>
     <!-- W1: north-west racks, driven through westward -->
     <geom name="w1_rack" class="rack" pos="-2 10.9 1.2" size="3 0.6 1.2"/>
     <site name="warehouse:W1" class="station" pos="-2 8.6 0.01" euler="0 0 180"/>

@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo
+from qmarl.cli import circuit, demo, scenario
 
-COMMANDS = [demo, circuit]
+COMMANDS = [demo, circuit, scenario]
 
 
 def build_parser() -> argparse.ArgumentParser:

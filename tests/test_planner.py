@@ -1,0 +1,49 @@
+"""Planned routes keep clear of inflated obstacles and connect every pair of stations."""
+
+import numpy as np
+import pytest
+
+from factory3d import load_scenario
+from factory3d.physics import free_flow_time, speed_profile
+from factory3d.planner import path_length
+
+
+@pytest.mark.parametrize("name", ["lcd_factory", "lcd_factory_xl"])
+def test_every_station_pair_is_connected_by_a_clear_path(name):
+    sc = load_scenario(name)
+    grid = sc.planner.grid
+    stations = [s for s in sc.stations if s.kind != "pickup"]
+    worst = np.inf
+    for a in stations:
+        for b in stations:
+            if a is b:
+                continue
+            path = sc.leg(a, b)
+            assert np.allclose(path[0], a.pos) and np.allclose(path[-1], b.pos)
+            clearance = grid.clearance_at(path)
+            worst = min(worst, clearance.min())
+            steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+            assert steps.max() < 0.35  # dense enough to follow
+    assert worst > grid.inflation  # never inside an inflated obstacle
+
+
+def test_routes_avoid_other_stations_and_keep_right():
+    sc = load_scenario("lcd_factory")
+    out = sc.leg(sc.spawns[0], sc.warehouses[1])
+    back = sc.leg(sc.warehouses[1], sc.spawns[0])
+    for other in sc.spawns[1:]:  # no route cuts through another AMR's bay
+        assert np.linalg.norm(out - other.pos, axis=1).min() > 0.9
+        assert np.linalg.norm(back - other.pos, axis=1).min() > 0.9
+    # in the long aisle the two directions use different lanes
+    mid_out = out[np.abs(out[:, 0] - 5.0) < 0.2][:, 1].mean()
+    mid_back = back[np.abs(back[:, 0] - 5.0) < 0.2][:, 1].mean()
+    assert abs(mid_out - mid_back) > 0.6
+
+
+def test_speed_profile_brakes_to_a_stop_and_free_flow_time_is_consistent():
+    sc = load_scenario("lcd_factory")
+    path = sc.leg(sc.spawns[0], sc.warehouses[0])
+    v = speed_profile(path)
+    assert v[-1] == 0 and v.max() <= 1.2 + 1e-9 and (v >= 0).all()
+    t = free_flow_time(path)
+    assert path_length(path) / 1.2 < t < 1.5 * path_length(path) / 1.2
