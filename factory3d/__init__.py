@@ -7,6 +7,7 @@ from factory3d.gl import configure_gl as _configure_gl
 
 _configure_gl()  # must precede every `import mujoco`
 
+from factory3d.env import FactoryConfig, FactoryEnv, make_env  # noqa: E402
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
 from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
 from factory3d.physics import (  # noqa: E402
@@ -42,6 +43,8 @@ def load_scenario(name_or_path: str, **kw) -> Scenario:
 __all__ = [
     "ActionError",
     "Errand",
+    "FactoryConfig",
+    "FactoryEnv",
     "FactoryError",
     "GLBackendError",
     "PhysicsError",
@@ -56,5 +59,6 @@ __all__ = [
     "gl_backend",
     "list_scenarios",
     "load_scenario",
+    "make_env",
     "reference_time",
 ]

@@ -44,7 +44,7 @@ CONSTANTS: dict[str, tuple[float, float, float, bool, str]] = {
     "lcd_weight": (6, 1e-9, 1e6, False, "weight of one LCD panel, kg"),
     "b_max": (200, 0, 1e9, False, "b_max of the intake b ~ U(0, w_load b_max), kg per round"),
     "w_load": (1, 0, 1e3, False, "w_load of the intake b ~ U(0, w_load b_max)"),
-    "outflow_mean": (250, 0, 1e9, False, "mean warehouse outflow to downstream, kg per round"),
+    "outflow_mean": (300, 0, 1e9, False, "mean warehouse outflow to downstream, kg per round"),
     "outflow_std": (50, 0, 1e9, False, "std of the warehouse outflow (normal, clipped at 0)"),
     "tau_qual": (3, 0, 1e3, False, "tau_qual, delay of a quality-control request, rounds"),
     "round_minutes": (1, 1e-9, 1e6, False, "minutes of processing time per round"),

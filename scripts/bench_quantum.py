@@ -67,12 +67,12 @@ def pennylane(kind: str):
     @qml.qnode(dev, interface="torch", diff_method="backprop")
     def circuit(x, theta):
         for op in ops:
-            kind_, idx = op.param[0], op.param[1]
-            angle = x[:, idx] * op.param[2] if kind_ == "x" else theta[idx]
             if op.name == "cz":
                 qml.CZ(wires=list(op.wires))
-            else:
-                getattr(qml, op.name.upper())(angle, wires=op.wires[0])
+                continue
+            kind_, idx = op.param[0], op.param[1]
+            angle = x[:, idx] * op.param[2] if kind_ == "x" else theta[idx]
+            getattr(qml, op.name.upper())(angle, wires=op.wires[0])
         return [qml.expval(qml.PauliZ(q)) for q in wires_out]
 
     theta = vqc.theta.detach().clone().requires_grad_(True)

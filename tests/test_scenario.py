@@ -119,3 +119,15 @@ def test_missing_file_and_unknown_name():
         Scenario.from_mjcf("/nonexistent/plan.xml")
     with pytest.raises(ScenarioError, match="unknown scenario 'nope'"):
         load_scenario("nope")
+
+
+def test_the_documented_minimal_plan_is_valid(tmp_path):
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).parent.parent / "docs" / "scenarios.md").read_text()
+    xml = re.search(r"```xml\n(.*?)```", doc, re.S).group(1)
+    path = tmp_path / "tiny.xml"
+    path.write_text(xml)
+    sc = Scenario.from_mjcf(path)
+    assert (sc.n_amrs, sc.n_warehouses, sc.warehouses[0].capacity) == (2, 1, 1500.0)

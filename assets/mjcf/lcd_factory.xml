@@ -32,7 +32,7 @@
     <numeric name="lcd_weight" data="6"/>
     <numeric name="b_max" data="200"/>
     <numeric name="w_load" data="1"/>
-    <numeric name="outflow_mean" data="250"/>
+    <numeric name="outflow_mean" data="300"/>
     <numeric name="outflow_std" data="50"/>
     <numeric name="tau_qual" data="3"/>
     <numeric name="round_minutes" data="1"/>

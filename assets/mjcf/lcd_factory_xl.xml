@@ -25,7 +25,7 @@
     <numeric name="capacity:W1" data="2000"/>
     <numeric name="capacity:W2" data="2500"/>
     <numeric name="capacity:W3" data="1500"/>
-    <numeric name="outflow_mean" data="330"/>
+    <numeric name="outflow_mean" data="400"/>
     <numeric name="outflow_std" data="60"/>
     <numeric name="dwell_dock" data="3"/>
     <numeric name="dwell_qc" data="4"/>

@@ -1,0 +1,420 @@
+"""The paper's smart-factory POMDP (§IV-B) as a PettingZoo ``ParallelEnv`` driven by physics.
+
+One ``step`` is one decision round: every AMR's action is decoded into (destination
+warehouse ``i``, conveyed quantity level ``p``, quality-control request ``q``), turned into an
+errand (bay -> [QC bay -> defect point] -> warehouse dock -> bay), driven in MuJoCo, and the
+measured trips feed the logistics model of :mod:`factory3d.logistics`.
+
+Observation of AMR n (all in [0, 1], one RY-encoded qubit each): its index in binary
+(``ceil(log2 N)`` bits), its load / c^A_max, every warehouse's load / c^W_max, the precision of
+its load, and the episode's progress t / T. State (for the centralised critic): every AMR's
+load / c^A_max and last delay (``-u^d / DELAY_SCALE``, clipped to 1), every warehouse's load /
+c^W_max, the mean precision of the AMRs' loads, and t / T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from factory3d import logistics as L
+from factory3d.errors import ActionError, ScenarioError
+from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
+from factory3d.scenario import BUILTIN, Scenario
+
+__all__ = ["DELAY_SCALE", "FactoryConfig", "FactoryEnv", "make_env"]
+
+DELAY_SCALE = 8.0  # -u^d of 8 (e.g. a 5x trip with QC) maps to 1 in the state
+TABLE4 = (
+    "amr_load",
+    "warehouse_load",
+    "amr_overflow",
+    "warehouse_overflow",
+    "amr_underflow",
+    "warehouse_underflow",
+    "precision",
+    "processing_time",
+)
+
+
+@dataclass
+class FactoryConfig:
+    """Everything that defines a factory environment (defaults: the paper's Table II)."""
+
+    scenario: str = "lcd_factory"
+    """built-in floor plan name or path to an MJCF file"""
+    n_amrs: int | None = None
+    """AMRs (None: the floor plan's ``n_amrs``)"""
+    drive: str = "planar"
+    """physics drive model: 'planar' (cheap) or 'wheels' (wheel-ground contact)"""
+    seed: int | None = None
+    """seed of the environment's random draws (intake, outflow, precision, initial loads)"""
+    quantity_levels: int = 2
+    """|P|, the number of conveyed-quantity levels"""
+    p_min: float = 60.0
+    """smallest conveyed quantity, kg (10 LCDs)"""
+    p_max: float = 180.0
+    """largest conveyed quantity, kg (30 LCDs)"""
+    w_d: float = 0.1
+    """reward weight of the delay utility"""
+    w_b: float = 1.0
+    """reward weight of the AMR load-balance utility"""
+    w_W: float = 10.0
+    """reward weight of the warehouse load-balance utility"""
+    episode_rounds: int | None = None
+    """rounds per episode (None: the floor plan's ``episode_rounds``, 30)"""
+    precisions: tuple[float, ...] = L.DEFAULT_PRECISIONS
+    """precisions of the incoming goods, drawn per AMR and round"""
+    render_mode: str | None = None
+    """None or 'rgb_array'"""
+    frame_interval: float = 0.1
+    """simulated seconds between rendered frames during a round (10 fps of sim time)"""
+    debug_dir: str | None = None
+    """folder for debug images of time-outs, collisions and physics faults"""
+
+    def validate(self) -> None:
+        if self.drive not in ("planar", "wheels"):
+            raise ScenarioError(f"drive must be 'planar' or 'wheels', got {self.drive!r}")
+        if not (isinstance(self.quantity_levels, int) and 1 <= self.quantity_levels <= 16):
+            raise ScenarioError(
+                f"quantity_levels must be an integer in [1, 16], got {self.quantity_levels!r}"
+            )
+        if not (0 < self.p_min <= self.p_max) or not math.isfinite(self.p_max):
+            raise ScenarioError(
+                f"need 0 < p_min <= p_max, got p_min={self.p_min}, p_max={self.p_max}"
+            )
+        for name in ("w_d", "w_b", "w_W"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ScenarioError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.episode_rounds is not None and not (
+            isinstance(self.episode_rounds, int) and self.episode_rounds >= 1
+        ):
+            raise ScenarioError(
+                f"episode_rounds must be an integer >= 1, got {self.episode_rounds!r}"
+            )
+        if self.render_mode not in (None, "rgb_array"):
+            raise ScenarioError(
+                f"render_mode must be None or 'rgb_array', got {self.render_mode!r}"
+            )
+        if not all(0 < p <= 1 for p in self.precisions):
+            raise ScenarioError(f"precisions must be in (0, 1], got {self.precisions}")
+
+
+def make_env(scenario: str = "lcd_factory", **overrides) -> FactoryEnv:
+    """A factory environment for a built-in floor plan name or an MJCF path.
+
+    ``overrides`` are :class:`FactoryConfig` fields (``n_amrs``, ``drive``, ``seed``, ...).
+    """
+    names = {f.name for f in fields(FactoryConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ScenarioError(
+            f"unknown environment option {unknown[0]!r}; known: {', '.join(sorted(names))}"
+        )
+    return FactoryEnv(FactoryConfig(scenario=str(scenario), **overrides))
+
+
+class FactoryEnv(ParallelEnv):
+    """N AMR agents, one shared reward, physics rounds. See the module docstring."""
+
+    metadata = {
+        "render_modes": ["rgb_array"],
+        "name": "factory3d_lcd_v0",
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, config: FactoryConfig | None = None):
+        self.config = cfg = config or FactoryConfig()
+        cfg.validate()
+        path = cfg.scenario if cfg.scenario not in BUILTIN else None
+        self.scenario = (
+            Scenario.from_mjcf(Path(path), n_amrs=cfg.n_amrs)
+            if path
+            else Scenario.builtin(cfg.scenario, n_amrs=cfg.n_amrs)
+        )
+        sc = self.scenario
+        self.n, self.m = sc.n_amrs, sc.n_warehouses
+        self.horizon = cfg.episode_rounds or int(sc.constants["episode_rounds"])
+        self.levels = np.linspace(cfg.p_min, cfg.p_max, cfg.quantity_levels)
+        self.n_actions = self.m * cfg.quantity_levels * 2
+        self.bits = max(1, math.ceil(math.log2(self.n)))
+        self.possible_agents = [f"amr{k}" for k in range(self.n)]
+        self.agents: list[str] = []
+        self.render_mode = cfg.render_mode
+        self.physics = PhysicsRunner(
+            sc, drive=cfg.drive, frame_interval=cfg.frame_interval if cfg.render_mode else None
+        )
+        self.tau_ref = self.physics.tau_ref()
+        obs_dim = self.bits + 1 + self.m + 2
+        self._obs_space = spaces.Box(0.0, 1.0, shape=(obs_dim,), dtype=np.float32)
+        self._act_space = spaces.Discrete(self.n_actions)
+        self.state_space = spaces.Box(0.0, 1.0, shape=(2 * self.n + self.m + 2,), dtype=np.float32)
+        self._index_bits = np.array(
+            [[(k >> (self.bits - 1 - b)) & 1 for b in range(self.bits)] for k in range(self.n)],
+            dtype=np.float32,
+        )
+        self.c_amr_max = float(sc.constants["amr_capacity"])
+        self.c_wh_max = np.array([w.capacity for w in sc.warehouses])
+        self.schedule = L.PrecisionSchedule([(0, tuple(cfg.precisions))])
+        self.rng = np.random.default_rng(cfg.seed)
+        self._renderer = None
+        self.scheme_name = ""  # shown on rendered frames
+        self._init_state()
+
+    # -- PettingZoo API ----------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return self._act_space
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode. ``options``: ``{"precision_schedule": PrecisionSchedule}``."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        options = options or {}
+        self.schedule = options.get("precision_schedule") or L.PrecisionSchedule(
+            [(0, tuple(self.config.precisions))]
+        )
+        self.physics.reset()
+        self._init_state()
+        self.agents = list(self.possible_agents)
+        return self._observations(), {a: {} for a in self.agents}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise ActionError("step() called on a finished episode; call reset() first")
+        decoded = self._check_actions(actions)  # raises before anything changes
+        dest, level, qc = decoded.T
+        result = self.physics.run_round(self._errands(dest, qc), self._frame_callback)
+        metrics, rewards_value = self._apply_round(dest, level, qc, result)
+        self.t += 1
+        self._reward_total += rewards_value
+        done = self.t >= self.horizon
+        obs = self._observations()
+        infos = self._infos(metrics, result, done)
+        agents = list(self.agents)
+        if done:
+            self.agents = []
+        rewards = {a: rewards_value for a in agents}
+        terminations = {a: False for a in agents}
+        truncations = {a: done for a in agents}
+        return obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        delay = np.minimum(-self.last_delay / DELAY_SCALE, 1.0)
+        return np.concatenate(
+            [
+                self.c_amr / self.c_amr_max,
+                delay,
+                self.c_wh / self.c_wh_max,
+                [self.p_amr.mean(), self.t / self.horizon],
+            ]
+        ).astype(np.float32)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self._get_renderer().frame(self)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- actions ----------------------------------------------------------------------------
+    def decode_action(self, action: int) -> tuple[int, float, int]:
+        """Action index -> (warehouse index i, quantity in kg, QC request q).
+
+        ``action = (i * |P| + p) * 2 + q`` with ``i < M``, ``p < |P|``, ``q in {0, 1}``.
+        """
+        a = int(action)
+        if not 0 <= a < self.n_actions:
+            raise ActionError(f"action {action!r} out of range [0, {self.n_actions})")
+        q = a % 2
+        p = (a // 2) % self.config.quantity_levels
+        i = a // (2 * self.config.quantity_levels)
+        return i, float(self.levels[p]), q
+
+    def encode_action(self, warehouse: int, level: int, qc: int) -> int:
+        return (warehouse * self.config.quantity_levels + level) * 2 + qc
+
+    def _check_actions(self, actions: dict) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ActionError(f"actions must be a dict agent -> int, got {type(actions).__name__}")
+        unknown = sorted(set(actions) - set(self.agents))
+        if unknown:
+            raise ActionError(
+                f"unknown agent id {unknown[0]!r}; agents are {self.agents[0]}..{self.agents[-1]}"
+            )
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ActionError(f"missing action for agent {missing[0]!r}")
+        out = np.zeros((self.n, 3), dtype=int)
+        for k, agent in enumerate(self.possible_agents):
+            a = actions[agent]
+            if isinstance(a, np.ndarray) and a.shape == ():
+                a = a.item()
+            if isinstance(a, bool) or not isinstance(a, int | np.integer):
+                raise ActionError(f"action of {agent} must be an integer, got {a!r}")
+            if not 0 <= a < self.n_actions:
+                raise ActionError(f"action {a} of {agent} out of range [0, {self.n_actions})")
+            q = a % 2
+            p = (a // 2) % self.config.quantity_levels
+            out[k] = (a // (2 * self.config.quantity_levels), p, q)
+        return out
+
+    def _errands(self, dest: np.ndarray, qc: np.ndarray) -> list[Errand]:
+        sc, c = self.scenario, self.scenario.constants
+        out = []
+        for k in range(self.n):
+            stops = []
+            if qc[k]:
+                stops += [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
+            stops += [
+                Stop(sc.warehouses[dest[k]], c["dwell_dock"]),
+                Stop(self.physics.homes[k], c["dwell_dock"]),
+            ]
+            out.append(Errand(stops))
+        return out
+
+    # -- the paper's model --------------------------------------------------------------------
+    def _init_state(self) -> None:
+        self.t = 0
+        self.c_amr = self.rng.uniform(0.0, 0.5, self.n) * self.c_amr_max
+        self.p_amr = self.schedule.draw_initial(self.rng, self.n)
+        self.c_wh = self.rng.uniform(0.25, 0.75, self.m) * self.c_wh_max
+        self.last_delay = np.full(self.n, -1.0)
+        self._reward_total = 0.0
+        self._episode = {k: 0.0 for k in TABLE4} | {
+            "timeouts": 0,
+            "robot_contacts": 0,
+            "obstacle_contacts": 0,
+        }
+        self._round_reward = 0.0
+
+    def _apply_round(self, dest, level, qc, result: RoundResult):
+        c = self.scenario.constants
+        requested = self.levels[level]
+        load, prec, defects = L.quality_control(self.c_amr, self.p_amr, qc)
+        delivered = np.minimum(requested, load)
+        amr_under = requested - delivered  # asked to convey more than was on board
+        inflow = np.bincount(dest, weights=delivered, minlength=self.m)
+        outflow = L.warehouse_outflow(self.rng, self.m, c["outflow_mean"], c["outflow_std"])
+        self.c_wh, wh_over, wh_under = L.clip_load(self.c_wh, outflow, inflow, self.c_wh_max)
+        intake = L.amr_intake(self.rng, self.n, c["w_load"], c["b_max"])
+        p_new = self.schedule.draw(self.rng, self.t, self.n)
+        remaining = load - delivered
+        self.c_amr, amr_over, _ = L.clip_load(remaining, 0.0, intake, self.c_amr_max)
+        kept = intake - amr_over
+        self.p_amr = L.mix_precision(remaining, prec, kept, p_new)
+        u_q = L.precision_utility(prec)
+        u_d = L.delay_utility(result.travel_time, self.tau_ref, qc, c["tau_qual"])
+        u_b = L.amr_balance_utility(amr_over, amr_under, self.c_amr_max)
+        u_w = L.warehouse_balance_utility(wh_over, wh_under, self.c_wh_max)
+        cfg = self.config
+        r = L.reward(u_q, u_d, u_b, u_w, cfg.w_d, cfg.w_b, cfg.w_W)
+        self.last_delay = u_d
+        metrics = {
+            "amr_load": float(self.c_amr.mean()),
+            "warehouse_load": float(self.c_wh.mean()),
+            "amr_overflow": float(amr_over.sum()),
+            "warehouse_overflow": float(wh_over.sum()),
+            "amr_underflow": float(amr_under.sum()),
+            "warehouse_underflow": float(wh_under.sum()),
+            "precision": float(100.0 * prec.mean()),
+            "processing_time": float(-u_d.sum() * c["round_minutes"]),
+            "reward": r,
+            "qc_requests": int(qc.sum()),
+            "defects_removed": float(defects.sum()),
+        }
+        self._per_agent = {
+            "load": self.c_amr.copy(),
+            "precision": prec,
+            "delivered": delivered,
+            "overflow": amr_over,
+            "underflow": amr_under,
+            "u_q": u_q,
+            "u_d": u_d,
+            "u_b": u_b,
+            "destination": dest,
+            "quantity": requested,
+            "qc": qc,
+        }
+        for k in TABLE4:
+            self._episode[k] += metrics[k]
+        self._episode["timeouts"] += int(result.timed_out.any())
+        self._episode["robot_contacts"] += int(result.robot_contacts.sum() // 2)
+        self._episode["obstacle_contacts"] += int(result.obstacle_contacts.sum())
+        self._round_reward = r
+        return metrics, r
+
+    def _observations(self) -> dict:
+        wh = (self.c_wh / self.c_wh_max).astype(np.float32)
+        progress = np.float32(self.t / self.horizon)
+        out = {}
+        for k, agent in enumerate(self.possible_agents):
+            own = np.float32(self.c_amr[k] / self.c_amr_max)
+            out[agent] = np.concatenate(
+                [self._index_bits[k], [own], wh, [np.float32(self.p_amr[k]), progress]]
+            ).astype(np.float32)
+        return out
+
+    def _infos(self, metrics: dict, result: RoundResult, done: bool) -> dict:
+        factory = dict(metrics) | {
+            "round": self.t,
+            "sim_time": float(result.sim_time),
+            "timed_out": bool(result.timed_out.any()),
+            "timeout_cause": result.timeout_cause,
+            "robot_contacts": int(result.robot_contacts.sum() // 2),
+            "obstacle_contacts": int(result.obstacle_contacts.sum()),
+        }
+        if done:
+            n = self.horizon
+            ep = dict(self._episode)
+            for k in ("amr_load", "warehouse_load", "precision"):
+                ep[k] /= n  # averages over rounds; the rest are totals
+            ep["total_reward"] = self._reward_total
+            factory["episode"] = ep
+        out = {}
+        pa = self._per_agent
+        for k, agent in enumerate(self.possible_agents):
+            out[agent] = {
+                "load": float(pa["load"][k]),
+                "precision": float(100 * pa["precision"][k]),
+                "delivered": float(pa["delivered"][k]),
+                "amr_overflow": float(pa["overflow"][k]),
+                "amr_underflow": float(pa["underflow"][k]),
+                "destination": self.scenario.warehouses[int(pa["destination"][k])].name,
+                "quantity": float(pa["quantity"][k]),
+                "qc": int(pa["qc"][k]),
+                "u_q": float(pa["u_q"][k]),
+                "u_d": float(pa["u_d"][k]),
+                "u_b": float(pa["u_b"][k]),
+                "travel_time": float(result.travel_time[k]),
+                "distance": float(result.distance[k]),
+                "wait_time": float(result.wait_time[k]),
+                "robot_contacts": int(result.robot_contacts[k]),
+                "obstacle_contacts": int(result.obstacle_contacts[k]),
+                "timed_out": bool(result.timed_out[k]),
+                "factory": factory,
+            }
+        return out
+
+    # -- rendering hooks (filled in by factory3d.render) ----------------------------------------
+    def _frame_callback(self, sim_time: float) -> None:
+        if self.render_mode == "rgb_array" and self._renderer is not None:
+            self._renderer.capture(self, sim_time)
+
+    def _get_renderer(self):
+        if self._renderer is None:
+            from factory3d.render import FactoryRenderer
+
+            self._renderer = FactoryRenderer(self)
+        return self._renderer
