@@ -7,11 +7,11 @@ from factory3d import ScenarioError, list_scenarios, load_scenario
 from factory3d.scenario import Scenario
 
 
-@pytest.mark.parametrize("name,m,n", [("lcd_factory", 2, 6), ("lcd_factory_xl", 3, 12)])
-def test_builtin_plans_load_with_their_stations(name, m, n):
+@pytest.mark.parametrize("name,m,n,poses", [("lcd_factory", 2, 6, 6), ("lcd_factory_xl", 3, 12, 24)])
+def test_builtin_plans_load_with_their_stations(name, m, n, poses):
     sc = load_scenario(name)
     assert name in list_scenarios()
-    assert (sc.n_warehouses, sc.n_amrs, len(sc.spawns)) == (m, n, n)
+    assert (sc.n_warehouses, sc.n_amrs, len(sc.spawns)) == (m, n, poses)
     assert {s.kind for s in sc.stations} == {"pickup", "warehouse", "qc", "defect", "spawn"}
     assert all(w.capacity > 0 for w in sc.warehouses)
     x0, y0, x1, y1 = sc.bounds
