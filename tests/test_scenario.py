@@ -7,7 +7,9 @@ from factory3d import ScenarioError, list_scenarios, load_scenario
 from factory3d.scenario import Scenario
 
 
-@pytest.mark.parametrize("name,m,n,poses", [("lcd_factory", 2, 6, 6), ("lcd_factory_xl", 3, 12, 24)])
+@pytest.mark.parametrize(
+    "name,m,n,poses", [("lcd_factory", 2, 6, 6), ("lcd_factory_xl", 3, 12, 24)]
+)
 def test_builtin_plans_load_with_their_stations(name, m, n, poses):
     sc = load_scenario(name)
     assert name in list_scenarios()

@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo, scenario
+from qmarl.cli import circuit, demo, evaluate, scenario, train
 
-COMMANDS = [demo, circuit, scenario]
+COMMANDS = [demo, train, evaluate, circuit, scenario]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,70 @@
+"""``qmarl evaluate``: greedy evaluation of a trained run, the paper's Table IV metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+LABELS = {
+    "total_reward": "total reward",
+    "amr_load": "(a) avg. load of AMR [kg]",
+    "warehouse_load": "(b) avg. load of warehouse [kg]",
+    "amr_overflow": "(c) overflowed load in AMR [kg]",
+    "warehouse_overflow": "(d) overflowed load in warehouse [kg]",
+    "amr_underflow": "(e) underflowed load in AMR [kg]",
+    "warehouse_underflow": "(f) underflowed load in warehouse [kg]",
+    "precision": "(g) avg. precision of load [%]",
+    "processing_time": "(h) processing time [min]",
+    "timeouts": "physics: rounds timed out",
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="greedy evaluation of a trained run (Table IV metrics)")
+    p.add_argument("run_dir", help="a run directory written by qmarl train")
+    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(run=run)
+
+
+def evaluate_run(
+    run_dir: str, episodes: int, seed: int, device: str = "cpu", progress: bool = True
+) -> dict:
+    from qmarl.cli.common import env_factory
+    from qmarl.envpool import EnvPool
+    from qmarl.evaluate import evaluate_policy, load_policy, summarize
+
+    cfg, actor = load_policy(run_dir, device=device)
+    env_fn = env_factory(cfg)
+    with EnvPool(env_fn, 1, 0) as pool:
+        sizes = [pool.n_agents, pool.obs_dim, pool.state_dim, pool.n_actions]
+    load_policy(run_dir, sizes=sizes, device=device)  # refuses a checkpoint of another size
+    eps = evaluate_policy(actor, env_fn, episodes, seed, device=device, progress=progress)
+    return {
+        "run": str(run_dir),
+        "scheme": cfg.scheme,
+        "scenario": cfg.scenario,
+        "episodes": episodes,
+        "metrics": summarize(eps),
+    }
+
+
+def print_table(result: dict) -> None:
+    print(f"{result['scheme']} on {result['scenario']}: greedy, {result['episodes']} episodes")
+    print(f"  {'metric':42s} {'mean':>10s} {'std':>10s}")
+    for key, label in LABELS.items():
+        m = result["metrics"][key]
+        print(f"  {label:42s} {m['mean']:10.2f} {m['std']:10.2f}")
+
+
+def run(args: argparse.Namespace) -> int:
+    result = evaluate_run(
+        args.run_dir, args.episodes, args.seed, args.device, progress=not args.json
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+    return 0

@@ -1,0 +1,80 @@
+"""``qmarl train``: Algorithm 1 for one scheme on a factory scenario."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import fields
+from pathlib import Path
+
+from qmarl.config import TrainConfig, load_config
+
+FLAGS = {
+    "scheme": str,
+    "scenario": str,
+    "episodes": int,
+    "envs": int,
+    "seed": int,
+    "device": str,
+    "grad": str,
+    "workers": int,
+    "drive": str,
+    "n_amrs": int,
+    "episode_rounds": int,
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a scheme (Algorithm 1) on a factory scenario")
+    p.add_argument("--scheme", help="proposed | comp1 | comp2 | comp3 | comp4")
+    p.add_argument("--config", help="TOML file of TrainConfig fields (see configs/)")
+    p.add_argument("--scenario", help="built-in floor plan name or MJCF path (default lcd_factory)")
+    p.add_argument("--episodes", type=int, help="training episodes (default 1000)")
+    p.add_argument("--envs", type=int, help="environments stepped in lockstep (default 1)")
+    p.add_argument("--workers", type=int, help="worker processes stepping environments (default 0)")
+    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--device", help="cpu or cuda")
+    p.add_argument("--grad", help="backprop or parameter_shift (quantum circuits)")
+    p.add_argument("--drive", help="planar or wheels")
+    p.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the floor plan's)")
+    p.add_argument("--episode-rounds", dest="episode_rounds", type=int, help="rounds per episode")
+    p.add_argument("--out", default="runs/latest", help="run directory (default runs/latest)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--force", action="store_true", help="replace a run already in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    out = Path(args.out)
+    if args.resume and (out / "config.toml").exists():
+        cfg = load_config(out / "config.toml")
+    elif args.config:
+        cfg = load_config(args.config)
+    else:
+        cfg = TrainConfig()
+    names = {f.name for f in fields(TrainConfig)}
+    values = {
+        k: getattr(args, k) for k in FLAGS if getattr(args, k, None) is not None and k in names
+    }
+    for k, v in values.items():
+        setattr(cfg, k, v)
+    return cfg.validate("command line")
+
+
+def run(args: argparse.Namespace) -> int:
+    from qmarl.cli.common import env_factory
+    from qmarl.ctde import Trainer
+
+    cfg = resolve_config(args)
+    trainer = Trainer(cfg, env_factory(cfg), out=args.out, progress=not args.quiet)
+    rows = trainer.train(resume=args.resume, force=args.force)
+    t = trainer.timing
+    total = sum(t.values()) or 1.0
+    if rows:
+        last = rows[-1]
+        print(
+            f"done: {len(rows)} episodes in {args.out}; last total reward {float(last['total_reward']):.2f}; "
+            f"time env {t['env']:.1f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.1f} s, "
+            f"update {t['update']:.1f} s"
+        )
+    return 0

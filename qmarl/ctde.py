@@ -1,0 +1,417 @@
+"""The CTDE quantum multi-agent actor-critic: the paper's Algorithm 1, top to bottom.
+
+For each episode: collect one episode from every one of K environments in lockstep (one batched
+actor forward per round for all agents of all environments, actions sampled); then for every
+time step the TD error ``y_t = r_t + gamma V_target(s_{t+1}) - V(s_t)`` (eq. for y_t; 0 bootstrap
+at the episode's end), actor loss ``-sum_t sum_n y_t log pi(a_t^n | z_t^n)`` (y detached, the
+paper's MAPG eq. for L_actor), critic loss ``sum_t y_t^2`` (eq. for L_critic), one Adam step each;
+the target critic is copied every ``target_update`` episodes. Quantum circuits get their
+gradients by autograd or, with ``grad = "parameter_shift"``, by the parameter-shift rule.
+"""
+
+from __future__ import annotations
+
+import copy
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qmarl.config import TrainConfig, dump_toml
+from qmarl.envpool import EnvPool
+from qmarl.errors import CheckpointError, QmarlError
+from qmarl.io import atomic_write_text
+from qmarl.nets import RandomActor, count_parameters
+from qmarl.runlog import RunDir
+from qmarl.schemes import get_scheme
+
+__all__ = ["Policy", "Trainer", "build_models", "td_errors"]
+
+TABLE4_KEYS = (
+    "amr_load",
+    "warehouse_load",
+    "amr_overflow",
+    "warehouse_overflow",
+    "amr_underflow",
+    "warehouse_underflow",
+    "precision",
+    "processing_time",
+)
+
+
+def build_models(cfg: TrainConfig, n_obs: int, n_state: int, n_actions: int):
+    """Actor, critic and target critic of ``cfg.scheme`` (critic None for the random walk)."""
+    scheme = get_scheme(cfg.scheme)
+    vqc = {"n_rotations": cfg.n_rotations, "grad": cfg.grad} if scheme.quantum else {}
+    actor, critic = scheme.build(n_obs, n_state, n_actions, cfg.seed, **vqc)
+    if scheme.quantum:
+        actor.beta = cfg.beta_actor
+        if hasattr(critic, "beta"):
+            critic.beta = cfg.beta_critic
+    device = torch.device(cfg.device)
+    actor = actor.to(device)
+    critic = critic.to(device) if critic is not None else None
+    target = copy.deepcopy(critic) if critic is not None else None
+    if target is not None:
+        target.requires_grad_(False)
+    return actor, critic, target
+
+
+class Policy:
+    """The decentralised part: a shared actor mapping each agent's observation to an action."""
+
+    def __init__(
+        self, actor: torch.nn.Module, device: str = "cpu", generator: torch.Generator | None = None
+    ):
+        self.actor, self.device = actor, torch.device(device)
+        self.generator = generator or torch.Generator().manual_seed(0)
+
+    @torch.no_grad()
+    def probabilities(self, obs: np.ndarray) -> np.ndarray:
+        """pi(a | z) for a batch of observations (B, O) -> (B, A)."""
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        return torch.softmax(self.actor(x), dim=-1).cpu().numpy()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, greedy: bool) -> np.ndarray:
+        """Actions for a batch of observations: argmax of pi (evaluation) or a sample (training).
+
+        The random walk (Comp4) samples in both cases; its argmax would be a constant action.
+        """
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        logits = self.actor(x)
+        if greedy and not isinstance(self.actor, RandomActor):
+            return logits.argmax(dim=-1).cpu().numpy()
+        probs = torch.softmax(logits.double().cpu(), dim=-1)
+        return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
+
+
+def td_errors(critic, target, states, obs, rewards, next_states, next_obs, dones, gamma: float):
+    """``y_t = r_t + gamma V_target(s_{t+1}) (1 - done_t) - V(s_t)`` for (T, K) batches."""
+    t, k = rewards.shape
+    v = critic(states.reshape(t * k, -1), obs.reshape(t * k, *obs.shape[2:])).reshape(t, k)
+    with torch.no_grad():
+        v_next = target(
+            next_states.reshape(t * k, -1), next_obs.reshape(t * k, *obs.shape[2:])
+        ).reshape(t, k)
+    return rewards + gamma * v_next * (1.0 - dones) - v
+
+
+class Trainer:
+    """Trains one scheme on environments from ``env_fn`` and keeps a run directory."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        env_fn: Callable,
+        out: str | Path | None = None,
+        log: Callable = print,
+        progress: bool = True,
+    ):
+        self.cfg, self.env_fn, self.log, self.progress = cfg, env_fn, log, progress
+        self.run = RunDir(out) if out is not None else None
+        self._stop_signal: str | None = None
+
+    # -- the loop --------------------------------------------------------------------------
+    def train(self, resume: bool = False, force: bool = False) -> list[dict]:
+        cfg = self.cfg
+        torch.set_num_threads(max(1, torch.get_num_threads()))
+        with EnvPool(self.env_fn, cfg.envs, cfg.workers) as pool:
+            self.pool = pool
+            actor, critic, target = build_models(cfg, pool.obs_dim, pool.state_dim, pool.n_actions)
+            self.actor, self.critic, self.target = actor, critic, target
+            opt_a = (
+                torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
+                if count_parameters(actor)
+                else None
+            )
+            opt_c = (
+                torch.optim.Adam(
+                    critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay
+                )
+                if critic is not None
+                else None
+            )
+            gen = torch.Generator().manual_seed(cfg.seed)
+            policy = Policy(actor, cfg.device, gen)
+            start, rows = 0, []
+            if self.run is not None:
+                self.run.prepare(resume, force)
+                if resume:
+                    start = self._restore(actor, critic, target, opt_a, opt_c, gen)
+                    rows = self.run.read_metrics()[:start]
+                atomic_write_text(self.run.config, dump_toml(cfg))
+                self.run.start_metrics(start)
+            n_params = count_parameters(actor) + count_parameters(critic)
+            self.log(
+                f"scheme {cfg.scheme}: {count_parameters(actor)} actor + {count_parameters(critic)} critic "
+                f"= {n_params} trainable parameters; {pool.n_agents} agents, obs {pool.obs_dim}, "
+                f"state {pool.state_dim}, {pool.n_actions} actions"
+            )
+            self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
+            handlers = self._install_signal_handlers()
+            bar = _progress(range(start, cfg.episodes), cfg.episodes, start, self.progress)
+            try:
+                for episode in bar:
+                    batch, infos = self._collect(pool, policy, episode)
+                    t0 = time.perf_counter()
+                    losses = self._update(batch, opt_a, opt_c, episode)
+                    self.timing["update"] += time.perf_counter() - t0
+                    if target is not None and (episode + 1) % cfg.target_update == 0:
+                        target.load_state_dict(critic.state_dict())
+                    row = _row(episode, batch, infos, losses)
+                    rows.append(row)
+                    if self.run is not None:
+                        self.run.append_metrics(row)
+                        last = episode + 1 == cfg.episodes
+                        if (episode + 1) % cfg.checkpoint_every == 0 or last or self._stop_signal:
+                            self._save(episode + 1, actor, critic, target, opt_a, opt_c, gen)
+                    if hasattr(bar, "set_postfix"):
+                        bar.set_postfix(reward=f"{row['total_reward']:.1f}")
+                    if self._stop_signal:
+                        where = self.run.path if self.run is not None else "the run directory"
+                        self.log(
+                            f"stopped by {self._stop_signal} after episode {episode + 1}; checkpoint written. "
+                            f"Resume with: qmarl train --out {where} --resume"
+                        )
+                        break
+            finally:
+                self._restore_signal_handlers(handlers)
+            if self.run is not None:
+                self.plot(rows)
+            return rows
+
+    def _collect(self, pool: EnvPool, policy: Policy, episode: int):
+        """One episode from every environment, actions sampled from the shared actor."""
+        cfg = self.cfg
+        seeds = [cfg.seed * 100_003 + episode * cfg.envs + k for k in range(cfg.envs)]
+        t0 = time.perf_counter()
+        obs, states = pool.reset(seeds)
+        self.timing["env"] += time.perf_counter() - t0
+        keys = ("obs", "states", "actions", "rewards", "next_obs", "next_states", "dones")
+        traj: dict[str, list] = {k: [] for k in keys}
+        infos = []
+        done = np.zeros(cfg.envs, bool)
+        while not done.all():
+            t0 = time.perf_counter()
+            flat = obs.reshape(-1, pool.obs_dim)
+            actions = policy.act(flat, greedy=False).reshape(cfg.envs, pool.n_agents)
+            t1 = time.perf_counter()
+            next_obs, next_states, rewards, done, infos = pool.step(actions)
+            self.timing["actor"] += t1 - t0
+            self.timing["env"] += time.perf_counter() - t1
+            for key, val in zip(
+                keys, (obs, states, actions, rewards, next_obs, next_states, done), strict=True
+            ):
+                traj[key].append(val)
+            if not np.all(np.isfinite(next_obs)):
+                raise QmarlError(
+                    f"scheme {cfg.scheme}, episode {episode + 1}: non-finite observation from the environment"
+                )
+            obs, states = next_obs, next_states
+        dev = torch.device(cfg.device)
+        batch = {k: torch.as_tensor(np.stack(v), device=dev) for k, v in traj.items()}
+        for k in ("obs", "states", "next_obs", "next_states", "rewards"):
+            batch[k] = batch[k].float()
+        batch["dones"] = batch["dones"].float()
+        return batch, infos
+
+    def _update(self, b: dict, opt_a, opt_c, episode: int) -> dict:
+        cfg = self.cfg
+        if self.critic is None:
+            return {"actor_loss": 0.0, "critic_loss": 0.0}
+        y = td_errors(
+            self.critic,
+            self.target,
+            b["states"],
+            b["obs"],
+            b["rewards"],
+            b["next_states"],
+            b["next_obs"],
+            b["dones"],
+            cfg.gamma,
+        )
+        critic_loss = (y**2).sum(dim=0).mean()
+        t, k, n, o = b["obs"].shape
+        logits = self.actor(b["obs"].reshape(t * k * n, o))
+        logp = (
+            torch.log_softmax(logits, dim=-1)
+            .gather(1, b["actions"].reshape(-1, 1).long())
+            .reshape(t, k, n)
+        )
+        adv = y.detach()
+        if cfg.normalize_advantage and adv.numel() > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        actor_loss = -(adv[..., None] * logp).sum(dim=(0, 2)).mean()
+        for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
+            self._check_finite(name, value, episode)
+        opt_c.zero_grad()
+        critic_loss.backward()
+        if opt_a is not None:
+            opt_a.zero_grad()
+            actor_loss.backward()
+        for name, module in (("actor", self.actor), ("critic", self.critic)):
+            for pname, p in module.named_parameters():
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
+        opt_c.step()
+        if opt_a is not None:
+            opt_a.step()
+        return {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item()}
+
+    def _check_finite(self, name: str, value: torch.Tensor, episode: int) -> None:
+        if torch.isfinite(value).all():
+            return
+        note = ""
+        if self.run is not None and self.run.checkpoint.exists():
+            note = f"; the last good state is in {self.run.checkpoint}"
+        raise QmarlError(
+            f"scheme {self.cfg.scheme}, episode {episode + 1}: non-finite {name}{note}"
+        )
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def _save(self, episodes_done, actor, critic, target, opt_a, opt_c, gen) -> None:
+        self.run.save_checkpoint(
+            {
+                "scheme": self.cfg.scheme,
+                "config": asdict(self.cfg),
+                "episode": episodes_done,
+                "sizes": [
+                    self.pool.n_agents,
+                    self.pool.obs_dim,
+                    self.pool.state_dim,
+                    self.pool.n_actions,
+                ],
+                "actor": actor.state_dict(),
+                "critic": None if critic is None else critic.state_dict(),
+                "target": None if target is None else target.state_dict(),
+                "opt_actor": None if opt_a is None else opt_a.state_dict(),
+                "opt_critic": None if opt_c is None else opt_c.state_dict(),
+                "generator": gen.get_state(),
+            }
+        )
+
+    def _restore(self, actor, critic, target, opt_a, opt_c, gen) -> int:
+        path = self.run.checkpoint
+        state = self.run.load_checkpoint()
+        check_checkpoint(
+            state,
+            path,
+            self.cfg.scheme,
+            [self.pool.n_agents, self.pool.obs_dim, self.pool.state_dim, self.pool.n_actions],
+        )
+        try:
+            actor.load_state_dict(state["actor"])
+            if critic is not None:
+                critic.load_state_dict(state["critic"])
+                target.load_state_dict(state["target"])
+                opt_c.load_state_dict(state["opt_critic"])
+            if opt_a is not None:
+                opt_a.load_state_dict(state["opt_actor"])
+            gen.set_state(state["generator"])
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(
+                f"{path}: does not fit this run ({str(exc).splitlines()[0][:120]})"
+            ) from None
+        return int(state["episode"])
+
+    # -- signals -------------------------------------------------------------------------------
+    def _install_signal_handlers(self):
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def handler(signum, frame):
+            self._stop_signal = signal.Signals(signum).name
+
+        return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    @staticmethod
+    def _restore_signal_handlers(handlers) -> None:
+        for s, h in (handlers or {}).items():
+            signal.signal(s, h)
+
+    # -- plots ---------------------------------------------------------------------------------
+    def plot(self, rows: list[dict]) -> None:
+        plot_curves(
+            rows, self.run.curves, title=f"{self.cfg.scheme} on {Path(self.cfg.scenario).stem}"
+        )
+
+
+def check_checkpoint(state: dict, path, scheme: str, sizes: list[int]) -> None:
+    """Refuse a checkpoint of another scheme or scenario size, naming what differs."""
+    if state.get("scheme") != scheme:
+        raise CheckpointError(
+            f"{path}: checkpoint of scheme {state.get('scheme')!r}, this run is {scheme!r}"
+        )
+    if list(state.get("sizes", [])) != list(sizes):
+        names = ("agents", "observation size", "state size", "actions")
+        got = list(state.get("sizes", []))
+        diff = [
+            f"{n} {a} vs {b}" for n, a, b in zip(names, got, sizes, strict=False) if a != b
+        ] or ["sizes"]
+        raise CheckpointError(
+            f"{path}: checkpoint is for another scenario size ({', '.join(diff)})"
+        )
+
+
+def _row(episode: int, batch: dict, infos: list[dict], losses: dict) -> dict:
+    eps = [info["factory"]["episode"] for info in infos]
+    row = {"episode": episode + 1, "total_reward": float(batch["rewards"].sum(dim=0).mean())}
+    for key in TABLE4_KEYS:
+        row[key] = float(np.mean([e[key] for e in eps]))
+    row |= losses
+    row["timeouts"] = int(sum(e["timeouts"] for e in eps))
+    row["robot_contacts"] = int(sum(e["robot_contacts"] for e in eps))
+    return row
+
+
+def _progress(it, total: int, start: int, enabled: bool):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, initial=start, unit="ep", dynamic_ncols=True, desc="train")
+
+
+def plot_curves(rows: list[dict], out, title: str = "") -> None:
+    """The paper's Fig. 4 panels for one run: reward and Table IV metrics per episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [
+        "total_reward",
+        "precision",
+        "processing_time",
+        "amr_load",
+        "warehouse_load",
+        "amr_overflow",
+        "warehouse_overflow",
+        "amr_underflow",
+        "warehouse_underflow",
+    ]
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
+    ep = [int(r["episode"]) for r in rows]
+    for ax, key in zip(axes.flat, keys, strict=True):
+        vals = np.array([float(r[key]) for r in rows])
+        ax.plot(ep, vals, lw=0.8, alpha=0.5)
+        if len(vals) >= 5:
+            w = max(1, len(vals) // 20)
+            ax.plot(ep[w - 1 :], np.convolve(vals, np.ones(w) / w, "valid"), lw=1.5)
+        ax.set_title(key.replace("_", " "), fontsize=9)
+        ax.set_xlabel("episode", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = f"{out}.tmp.png"
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    import os
+
+    os.replace(tmp, out)

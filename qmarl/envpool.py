@@ -1,0 +1,135 @@
+"""K PettingZoo environments stepped in lockstep, in this process or in worker processes.
+
+The learner sees environments only through this pool and the PettingZoo ``ParallelEnv`` API
+(plus ``state()`` for the centralised critic). Each environment is seeded explicitly at every
+reset, and the actions come from the learner, so results do not depend on the number of
+workers. Workers are daemon processes, closed with the pool (and killed with the parent).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["EnvPool"]
+
+
+def _obs_matrix(env, obs: dict) -> np.ndarray:
+    return np.stack([obs[a] for a in env.possible_agents]).astype(np.float32)
+
+
+def _reset(env, seed, options):
+    obs, _ = env.reset(seed=seed, options=options)
+    return _obs_matrix(env, obs), np.asarray(env.state(), np.float32)
+
+
+def _step(env, actions):
+    acts = {a: int(actions[k]) for k, a in enumerate(env.possible_agents)}
+    obs, rewards, terms, truncs, infos = env.step(acts)
+    first = env.possible_agents[0]
+    done = bool(terms[first] or truncs[first])
+    return (
+        _obs_matrix(env, obs),
+        np.asarray(env.state(), np.float32),
+        float(rewards[first]),
+        done,
+        infos[first],
+    )
+
+
+def _worker(conn, env_fn, indices):
+    envs = {k: env_fn() for k in indices}
+    try:
+        while True:
+            cmd, payload = conn.recv()
+            if cmd == "reset":
+                conn.send({k: _reset(envs[k], *payload[k]) for k in indices})
+            elif cmd == "step":
+                conn.send({k: _step(envs[k], payload[k]) for k in indices})
+            elif cmd == "close":
+                break
+    finally:
+        for env in envs.values():
+            env.close()
+        conn.close()
+
+
+class EnvPool:
+    """``n_envs`` copies of ``env_fn()``; ``workers`` processes (0: all in this process)."""
+
+    def __init__(self, env_fn: Callable, n_envs: int, workers: int = 0):
+        self.n_envs = n_envs
+        probe = env_fn()
+        self.agents = list(probe.possible_agents)
+        self.n_agents = len(self.agents)
+        self.obs_dim = int(np.prod(probe.observation_space(self.agents[0]).shape))
+        self.n_actions = int(probe.action_space(self.agents[0]).n)
+        self.state_dim = int(np.prod(probe.state_space.shape))
+        self.workers = min(workers, n_envs)
+        self._procs, self._conns = [], []
+        if self.workers == 0:
+            self._envs = [probe] + [env_fn() for _ in range(n_envs - 1)]
+            return
+        probe.close()
+        ctx = mp.get_context("fork")
+        for w in range(self.workers):
+            parent, child = ctx.Pipe()
+            idx = list(range(w, n_envs, self.workers))
+            proc = ctx.Process(target=_worker, args=(child, env_fn, idx), daemon=True)
+            proc.start()
+            self._procs.append(proc)
+            self._conns.append(parent)
+
+    def _broadcast(self, cmd: str, per_env: list) -> list:
+        if self.workers == 0:
+            fn = _reset if cmd == "reset" else _step
+            return [
+                fn(env, *per_env[k]) if cmd == "reset" else fn(env, per_env[k])
+                for k, env in enumerate(self._envs)
+            ]
+        for conn in self._conns:
+            conn.send((cmd, dict(enumerate(per_env))))
+        out: dict = {}
+        for conn in self._conns:
+            out.update(conn.recv())
+        return [out[k] for k in range(self.n_envs)]
+
+    def reset(self, seeds: list[int], options: dict | None = None):
+        """Reset every environment; returns obs (K, N, O) and states (K, S)."""
+        res = self._broadcast("reset", [(s, options) for s in seeds])
+        return np.stack([r[0] for r in res]), np.stack([r[1] for r in res])
+
+    def step(self, actions: np.ndarray):
+        """Step with actions (K, N); returns obs, states, rewards (K,), dones (K,), infos."""
+        res = self._broadcast("step", list(actions))
+        return (
+            np.stack([r[0] for r in res]),
+            np.stack([r[1] for r in res]),
+            np.array([r[2] for r in res], np.float64),
+            np.array([r[3] for r in res]),
+            [r[4] for r in res],
+        )
+
+    def close(self) -> None:
+        if self.workers == 0:
+            for env in self._envs:
+                env.close()
+            return
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+        self._procs, self._conns = [], []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,95 @@
+"""Greedy evaluation of a policy (paper §V: Table IV is the mean of 100 inference episodes)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qmarl.config import TrainConfig
+from qmarl.ctde import TABLE4_KEYS, Policy, build_models, check_checkpoint
+from qmarl.envpool import EnvPool
+from qmarl.errors import CheckpointError
+from qmarl.runlog import RunDir, load_checkpoint
+
+__all__ = ["evaluate_policy", "load_policy", "summarize"]
+
+EVAL_SEED_OFFSET = 7_000_003  # evaluation episodes never reuse training seeds
+
+
+def load_policy(run_dir: str | Path, sizes: list[int] | None = None, device: str = "cpu"):
+    """(config, actor) of a run directory, from its checkpoint."""
+    run = RunDir(run_dir)
+    if not run.path.is_dir():
+        raise CheckpointError(f"{run.path}: no such run directory")
+    state = load_checkpoint(run.checkpoint)
+    cfg = TrainConfig(**state["config"]).validate(str(run.checkpoint))
+    cfg.device = device
+    n_agents, n_obs, n_state, n_actions = state["sizes"]
+    if sizes is not None:
+        check_checkpoint(state, run.checkpoint, cfg.scheme, sizes)
+    actor, _, _ = build_models(cfg, n_obs, n_state, n_actions)
+    try:
+        actor.load_state_dict(state["actor"])
+    except RuntimeError as exc:
+        raise CheckpointError(
+            f"{run.checkpoint}: actor weights do not fit ({str(exc).splitlines()[0][:100]})"
+        ) from None
+    actor.eval()
+    return cfg, actor
+
+
+def evaluate_policy(
+    actor: torch.nn.Module,
+    env_fn: Callable,
+    episodes: int = 100,
+    seed: int = 0,
+    greedy: bool = True,
+    device: str = "cpu",
+    act_fn: Callable | None = None,
+    progress: bool = False,
+) -> list[dict]:
+    """Run ``episodes`` episodes; return each episode's Table IV metrics and total reward.
+
+    ``act_fn(obs (N, O)) -> actions (N,)`` replaces the in-process actor (remote policies).
+    """
+    policy = Policy(actor, device, torch.Generator().manual_seed(seed + 1))
+    out = []
+    with EnvPool(env_fn, 1, 0) as pool:
+        it = range(episodes)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, unit="ep", desc="evaluate", dynamic_ncols=True)
+        for e in it:
+            obs, _ = pool.reset([EVAL_SEED_OFFSET + seed * 1009 + e])
+            done = np.zeros(1, bool)
+            total = 0.0
+            while not done.all():
+                flat = obs.reshape(-1, pool.obs_dim)
+                actions = act_fn(flat) if act_fn is not None else policy.act(flat, greedy=greedy)
+                obs, _, rewards, done, infos = pool.step(
+                    np.asarray(actions).reshape(1, pool.n_agents)
+                )
+                total += float(rewards[0])
+            ep = infos[0]["factory"]["episode"]
+            out.append(
+                {"total_reward": total}
+                | {k: float(ep[k]) for k in TABLE4_KEYS}
+                | {"timeouts": ep["timeouts"]}
+            )
+    return out
+
+
+def summarize(episodes: list[dict]) -> dict:
+    """Mean and standard deviation over episodes of every metric."""
+    keys = episodes[0].keys()
+    return {
+        k: {
+            "mean": float(np.mean([e[k] for e in episodes])),
+            "std": float(np.std([e[k] for e in episodes])),
+        }
+        for k in keys
+    }

@@ -1,0 +1,123 @@
+"""A run directory's files: config.toml, metrics.csv (whole rows only), checkpoint.pt, curves.png."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from pathlib import Path
+
+import torch
+
+from qmarl.errors import CheckpointError, QmarlError
+from qmarl.io import atomic_write_bytes
+
+__all__ = ["METRICS", "RunDir"]
+
+METRICS = [
+    "episode",
+    "total_reward",
+    "amr_load",
+    "warehouse_load",
+    "amr_overflow",
+    "warehouse_overflow",
+    "amr_underflow",
+    "warehouse_underflow",
+    "precision",
+    "processing_time",
+    "actor_loss",
+    "critic_loss",
+    "timeouts",
+    "robot_contacts",
+]
+CHECKPOINT_FORMAT = 1
+
+
+class RunDir:
+    """The files of one training run."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.config = self.path / "config.toml"
+        self.metrics = self.path / "metrics.csv"
+        self.checkpoint = self.path / "checkpoint.pt"
+        self.curves = self.path / "curves.png"
+
+    def has_run(self) -> bool:
+        return self.config.exists() or self.metrics.exists() or self.checkpoint.exists()
+
+    def prepare(self, resume: bool, force: bool) -> None:
+        """Create the folder; refuse to mix two runs unless resuming or forcing."""
+        if self.path.exists() and not self.path.is_dir():
+            raise QmarlError(f"{self.path}: exists and is not a directory")
+        if self.has_run() and not (resume or force):
+            raise QmarlError(
+                f"{self.path}: already holds a run; pass --resume to continue it or --force to replace it"
+            )
+        if resume and not self.checkpoint.exists():
+            raise CheckpointError(f"{self.checkpoint}: no checkpoint to resume from")
+        self.path.mkdir(parents=True, exist_ok=True)
+        if force and not resume:
+            for f in (self.metrics, self.checkpoint, self.curves):
+                f.unlink(missing_ok=True)
+
+    # -- metrics ------------------------------------------------------------------------------
+    def start_metrics(self, keep_rows: int) -> None:
+        """Keep the header and the first ``keep_rows`` rows (those a checkpoint covers)."""
+        rows = self.read_metrics()[:keep_rows] if self.metrics.exists() else []
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=METRICS, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row[k] for k in METRICS})
+        atomic_write_bytes(self.metrics, buf.getvalue().encode())
+
+    def append_metrics(self, row: dict) -> None:
+        """Append one whole row (a single write, flushed and fsynced)."""
+        buf = io.StringIO()
+        csv.DictWriter(buf, fieldnames=METRICS, lineterminator="\n").writerow(
+            {k: _fmt(row[k]) for k in METRICS}
+        )
+        with open(self.metrics, "a", encoding="utf-8") as fh:
+            fh.write(buf.getvalue())
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def read_metrics(self) -> list[dict]:
+        with open(self.metrics, encoding="utf-8") as fh:
+            text = fh.read()
+        lines = text.splitlines(keepends=True)
+        if lines and not lines[-1].endswith("\n"):
+            lines = lines[:-1]  # a row cut by a kill is not a row
+        return list(csv.DictReader(io.StringIO("".join(lines))))
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def save_checkpoint(self, state: dict) -> None:
+        buf = io.BytesIO()
+        torch.save(state | {"format": CHECKPOINT_FORMAT}, buf)
+        atomic_write_bytes(self.checkpoint, buf.getvalue())
+
+    def load_checkpoint(self) -> dict:
+        return load_checkpoint(self.checkpoint)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Read a checkpoint, or raise :class:`CheckpointError` naming the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # truncated, not a torch file, ...
+        raise CheckpointError(
+            f"{path}: unreadable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a qmarl checkpoint (format {CHECKPOINT_FORMAT})")
+    return state
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return repr(v)
+    return v

@@ -1,0 +1,216 @@
+"""The CTDE trainer: it learns, it is deterministic, resumable, and its CLI refuses bad input."""
+
+import functools
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from qmarl.config import TrainConfig
+from qmarl.ctde import Trainer, build_models, td_errors
+from qmarl.evaluate import evaluate_policy
+from qmarl.nets import count_parameters
+from qmarl.schemes import SCHEMES
+from qmarl.toy import TargetGame
+
+PAPER_COUNTS = {"proposed": 110, "comp1": 110, "comp2": 110, "comp3": 40_000, "comp4": 0}
+
+
+def factory_fn(**kw):
+    import factory3d
+
+    return functools.partial(factory3d.make_env, "lcd_factory", **({"episode_rounds": 2} | kw))
+
+
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_parameter_counts_match_table_iii(scheme):
+    actor, critic, _ = build_models(TrainConfig(scheme=scheme), 8, 16, 8)
+    n = count_parameters(actor) + count_parameters(critic)
+    assert abs(n - PAPER_COUNTS[scheme]) <= 0.1 * PAPER_COUNTS[scheme]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme,episodes", [("proposed", 400), ("comp3", 100)])
+def test_learner_reaches_90_percent_of_the_optimum_on_a_known_game(scheme, episodes):
+    # The paper's raw TD advantage with beta_c = 35 starts from a critic bias of up to +-35,
+    # which drowns this game's 0..2 rewards for many episodes; standardised advantages remove
+    # that bias, so a few hundred episodes suffice to check that credit assignment works.
+    env_fn = functools.partial(TargetGame, n_agents=2, horizon=4)
+    for seed in range(3):
+        cfg = TrainConfig(
+            scheme=scheme,
+            episodes=episodes,
+            seed=seed,
+            envs=8,
+            target_update=1,
+            gamma=0.9,
+            normalize_advantage=True,
+        )
+        trainer = Trainer(cfg, env_fn, log=lambda *a: None, progress=False)
+        trainer.train()
+        greedy = evaluate_policy(trainer.actor, env_fn, episodes=1, seed=seed)[0]["total_reward"]
+        assert greedy >= 0.9 * TargetGame(2, horizon=4).optimal_return, (scheme, seed, greedy)
+
+
+@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+def test_each_scheme_trains_two_episodes_on_the_factory(tmp_path, scheme):
+    cfg = TrainConfig(scheme=scheme, episodes=2, seed=1)
+    rows = Trainer(
+        cfg, factory_fn(), out=tmp_path / scheme, log=lambda *a: None, progress=False
+    ).train()
+    assert len(rows) == 2 and all(r["total_reward"] <= 0 for r in rows)
+    for f in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png"):
+        assert (tmp_path / scheme / f).stat().st_size > 0
+
+
+@pytest.mark.parametrize("scheme", ["proposed", "comp1"])
+def test_parameter_shift_and_autograd_give_the_same_first_update(scheme):
+    grads = {}
+    g = torch.Generator().manual_seed(0)
+    t, k, n, o, s = 3, 2, 6, 8, 16
+    batch = {
+        "obs": torch.rand(t, k, n, o, generator=g),
+        "states": torch.rand(t, k, s, generator=g),
+        "next_obs": torch.rand(t, k, n, o, generator=g),
+        "next_states": torch.rand(t, k, s, generator=g),
+        "rewards": -torch.rand(t, k, generator=g),
+        "dones": torch.zeros(t, k),
+        "actions": torch.randint(0, 8, (t, k, n), generator=g),
+    }
+    batch = {key: v.double() if v.is_floating_point() else v for key, v in batch.items()}
+    for mode in ("backprop", "parameter_shift"):
+        cfg = TrainConfig(scheme=scheme, grad=mode)
+        actor, critic, target = (m.double() for m in build_models(cfg, o, s, 8))
+        y = td_errors(
+            critic,
+            target,
+            batch["states"],
+            batch["obs"],
+            batch["rewards"],
+            batch["next_states"],
+            batch["next_obs"],
+            batch["dones"],
+            0.99,
+        )
+        logp = (
+            torch.log_softmax(actor(batch["obs"].reshape(-1, o)), -1)
+            .gather(1, batch["actions"].reshape(-1, 1))
+            .reshape(t, k, n)
+        )
+        ((y**2).sum(0).mean() - (y.detach()[..., None] * logp).sum((0, 2)).mean()).backward()
+        grads[mode] = torch.cat([p.grad.flatten() for m in (actor, critic) for p in m.parameters()])
+    assert torch.allclose(grads["backprop"], grads["parameter_shift"], atol=1e-5, rtol=0)
+
+
+def test_same_seed_same_metrics_and_independent_of_workers(tmp_path):
+    def run(name, workers):
+        cfg = TrainConfig(scheme="proposed", episodes=2, envs=2, workers=workers, seed=4)
+        Trainer(cfg, factory_fn(), out=tmp_path / name, log=lambda *a: None, progress=False).train()
+        return (tmp_path / name / "metrics.csv").read_text()
+
+    a = run("a", 0)
+    assert a == run("b", 0)
+    assert a == run("c", 2)
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path):
+    full = TrainConfig(scheme="comp2", episodes=4, seed=2, checkpoint_every=2)
+    Trainer(full, factory_fn(), out=tmp_path / "full", log=lambda *a: None, progress=False).train()
+    part = TrainConfig(scheme="comp2", episodes=2, seed=2, checkpoint_every=2)
+    Trainer(part, factory_fn(), out=tmp_path / "part", log=lambda *a: None, progress=False).train()
+    part.episodes = 4
+    Trainer(part, factory_fn(), out=tmp_path / "part", log=lambda *a: None, progress=False).train(
+        resume=True
+    )
+    assert (tmp_path / "full" / "metrics.csv").read_text() == (
+        tmp_path / "part" / "metrics.csv"
+    ).read_text()
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "qmarl", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+def test_cli_trains_and_evaluates(tmp_path):
+    out = tmp_path / "run"
+    r = _cli(
+        "train",
+        "--scheme",
+        "comp4",
+        "--episodes",
+        "1",
+        "--episode-rounds",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+    )
+    assert r.returncode == 0, r.stderr
+    assert "0 trainable parameters" in r.stdout
+    r = _cli("evaluate", str(out), "--episodes", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    assert json.loads(r.stdout)["metrics"]["total_reward"]["mean"] < 0
+
+
+def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
+    out = tmp_path / "run"
+    assert (
+        _cli(
+            "train",
+            "--scheme",
+            "comp4",
+            "--episodes",
+            "1",
+            "--episode-rounds",
+            "2",
+            "--out",
+            str(out),
+            "--quiet",
+        ).returncode
+        == 0
+    )
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("[train]\ngamma = 1.5\n")
+    unknown_key = tmp_path / "unknown.toml"
+    unknown_key.write_text("episods = 3\n")
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(out, corrupt)
+    (corrupt / "checkpoint.pt").write_bytes((corrupt / "checkpoint.pt").read_bytes()[:100])
+    cases = [
+        (("train", "--scheme", "comp9", "--out", str(tmp_path / "x")), "unknown scheme 'comp9'"),
+        (
+            ("train", "--config", str(bad_toml), "--out", str(tmp_path / "y")),
+            "key 'gamma': must be in [0, 1]",
+        ),
+        (
+            ("train", "--config", str(unknown_key), "--out", str(tmp_path / "y")),
+            "unknown key 'episods'",
+        ),
+        (
+            ("train", "--scenario", "atlantis", "--out", str(tmp_path / "z")),
+            "unknown scenario 'atlantis'",
+        ),
+        (("train", "--scheme", "comp4", "--out", str(out)), "already holds a run"),
+        (("evaluate", str(tmp_path / "missing")), "no such run directory"),
+        (("evaluate", str(corrupt)), "unreadable checkpoint"),
+        (
+            ("train", "--episodes", "0", "--out", str(tmp_path / "w")),
+            "key 'episodes': must be >= 1",
+        ),
+    ]
+    for args, message in cases:
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr, (
+            args,
+            r.stderr,
+        )
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
