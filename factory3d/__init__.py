@@ -18,6 +18,7 @@ from factory3d.physics import (  # noqa: E402
     reference_time,
 )
 from factory3d.plan_image import draw_plan  # noqa: E402
+from factory3d.render import CAMERAS, FactoryRenderer, camera_names  # noqa: E402
 from factory3d.scenario import BUILTIN, Scenario, builtin_path  # noqa: E402
 
 __version__ = "0.1.0"
@@ -42,6 +43,8 @@ def load_scenario(name_or_path: str, **kw) -> Scenario:
 
 __all__ = [
     "ActionError",
+    "CAMERAS",
+    "FactoryRenderer",
     "Errand",
     "FactoryConfig",
     "FactoryEnv",
@@ -55,6 +58,7 @@ __all__ = [
     "Stop",
     "__version__",
     "builtin_path",
+    "camera_names",
     "draw_plan",
     "gl_backend",
     "list_scenarios",

@@ -14,6 +14,7 @@ c^W_max, the mean precision of the AMRs' loads, and t / T.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -23,11 +24,13 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from factory3d import logistics as L
-from factory3d.errors import ActionError, ScenarioError
+from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
 from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
 from factory3d.scenario import BUILTIN, Scenario
 
 __all__ = ["DELAY_SCALE", "FactoryConfig", "FactoryEnv", "make_env"]
+
+log = logging.getLogger("factory3d")
 
 DELAY_SCALE = 8.0  # -u^d of 8 (e.g. a 5x trip with QC) maps to 1 in the state
 TABLE4 = (
@@ -165,6 +168,10 @@ class FactoryEnv(ParallelEnv):
         self.rng = np.random.default_rng(cfg.seed)
         self._renderer = None
         self.scheme_name = ""  # shown on rendered frames
+        self.current_errand = None  # (destinations, qc) of the round being driven
+        self.debug_images: list[str] = []
+        if cfg.debug_dir:
+            self.physics.event_callback = self._physics_event
         self._init_state()
 
     # -- PettingZoo API ----------------------------------------------------------------------
@@ -192,7 +199,12 @@ class FactoryEnv(ParallelEnv):
             raise ActionError("step() called on a finished episode; call reset() first")
         decoded = self._check_actions(actions)  # raises before anything changes
         dest, level, qc = decoded.T
-        result = self.physics.run_round(self._errands(dest, qc), self._frame_callback)
+        self.current_errand = (dest, qc)
+        try:
+            result = self.physics.run_round(self._errands(dest, qc), self._frame_callback)
+        except PhysicsError as exc:
+            path = self._debug_image("fault", list(range(self.n)))
+            raise PhysicsError(f"{exc}; debug image {path}" if path else str(exc)) from None
         metrics, rewards_value = self._apply_round(dest, level, qc, result)
         self.t += 1
         self._reward_total += rewards_value
@@ -407,7 +419,34 @@ class FactoryEnv(ParallelEnv):
             }
         return out
 
-    # -- rendering hooks (filled in by factory3d.render) ----------------------------------------
+    # -- rendering hooks (factory3d.render) ------------------------------------------------------
+    def _physics_event(self, kind: str, robots: list[int], sim_time: float) -> None:
+        path = self._debug_image(kind, robots)
+        if path:
+            log.warning(
+                "round %d: %s of %s at t = %.1f s; debug image %s",
+                self.t + 1,
+                kind,
+                ", ".join(f"amr{k}" for k in robots),
+                sim_time,
+                path,
+            )
+
+    def _debug_image(self, kind: str, robots: list[int]) -> str | None:
+        """Save a PNG of this moment into ``debug_dir`` (None when no debug_dir or no GL)."""
+        if not self.config.debug_dir:
+            return None
+        name = f"round{self.t + 1:03d}_{kind}_t{self.physics.sim_time:07.1f}.png"
+        try:
+            path = self._get_renderer().debug_image(
+                self, robots, Path(self.config.debug_dir) / name
+            )
+        except FactoryError as exc:  # no GL on this machine: say so, keep simulating
+            log.warning("no debug image (%s)", exc)
+            return None
+        self.debug_images.append(path)
+        return path
+
     def _frame_callback(self, sim_time: float) -> None:
         if self.render_mode == "rgb_array" and self._renderer is not None:
             self._renderer.capture(self, sim_time)

@@ -163,6 +163,9 @@ class PhysicsRunner:
         self.tick = self.nstep * dt
         self.frame_interval = frame_interval
         self.control_log: list[np.ndarray] | None = None  # set to [] to record every tick's ctrl
+        # event_callback(kind, robots, sim_time): "collision" at a round's first robot-robot
+        # contact, "timeout" before the robots are recovered (debug images hook in here)
+        self.event_callback: Callable[[str, list[int], float], None] | None = None
         self.timeout = float(scenario.constants["round_timeout"])
         self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         a = self.fm.qpos_adr
@@ -265,6 +268,10 @@ class PhysicsRunner:
             raise ValueError(f"expected {self.n} errands, got {len(errands)}")
         result = _Fleet(self, errands).run(frame_callback)
         if result.timed_out.any():  # the fleet manager recovers the robots to their bays
+            if self.event_callback is not None:
+                self.event_callback(
+                    "timeout", np.flatnonzero(result.timed_out).tolist(), self.sim_time
+                )
             self.park_all()
         return result
 
@@ -625,12 +632,16 @@ class _Fleet:
             now.add((min(a, b), max(a, b)))
         for a, b in zip(o1[robot_obst].tolist(), o2[robot_obst].tolist(), strict=True):
             now.add((max(a, b), -1))
+        first = not self.rr.any()
         for a, b in now - self.contacts:
             if b == -1:
                 self.ro[a] += 1
             else:
                 self.rr[a] += 1
                 self.rr[b] += 1
+                if first and self.r.event_callback is not None:
+                    self.r.event_callback("collision", [a, b], self.r.sim_time)
+                    first = False
         self.contacts = now
 
     def _result(self, timed_out: bool) -> RoundResult:

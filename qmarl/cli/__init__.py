@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo, evaluate, scenario, train
+from qmarl.cli import circuit, demo, evaluate, render, scenario, train
 
-COMMANDS = [demo, train, evaluate, circuit, scenario]
+COMMANDS = [demo, train, evaluate, render, circuit, scenario]
 
 
 def build_parser() -> argparse.ArgumentParser:

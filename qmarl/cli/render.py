@@ -1,0 +1,120 @@
+"""``qmarl render``: play greedy episodes with physics and write an H.264 video (and PNGs)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from qmarl.errors import QmarlError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="render episodes of a trained run or a scheme to an mp4")
+    p.add_argument("run_dir", nargs="?", help="run directory written by qmarl train")
+    p.add_argument("--scheme", help="render an untrained scheme (comp4: the random walk) instead")
+    p.add_argument("--scenario", help="floor plan (default: the run's, or lcd_factory)")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument(
+        "--rounds", type=int, default=None, help="rounds per episode (default: the scenario's)"
+    )
+    p.add_argument("--camera", default="overview", help="overview | top | follow:N | dock:NAME")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=int, default=20, help="frames per second of the video")
+    p.add_argument(
+        "--sim-fps", type=float, default=10.0, help="frames per simulated second (default 10)"
+    )
+    p.add_argument("--quality", choices=["fast", "high"], default="fast")
+    p.add_argument("--drive", choices=["planar", "wheels"], default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="the .mp4 file to write")
+    p.add_argument("--frames", default=None, help="also write every frame as PNG into this folder")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import imageio.v2 as imageio
+    import numpy as np
+    from PIL import Image
+    from tqdm import tqdm
+
+    import factory3d
+    from qmarl.cli.common import env_factory
+    from qmarl.config import TrainConfig
+    from qmarl.ctde import Policy, build_models
+    from qmarl.evaluate import load_policy
+
+    if bool(args.run_dir) == bool(args.scheme):
+        raise QmarlError("give a run directory or --scheme NAME (exactly one)")
+    if not args.out.endswith(".mp4"):
+        raise QmarlError(f"--out must be an .mp4 file, got {args.out!r}")
+    for key in ("episodes", "fps"):
+        if getattr(args, key) < 1:
+            raise QmarlError(f"--{key} must be >= 1, got {getattr(args, key)}")
+    if args.sim_fps <= 0:
+        raise QmarlError(f"--sim-fps must be > 0, got {args.sim_fps}")
+    if args.run_dir:
+        cfg, actor = load_policy(args.run_dir)
+    else:
+        cfg = TrainConfig(scheme=args.scheme).validate("command line")
+        actor = None
+    if args.scenario:
+        cfg.scenario = args.scenario
+    if args.drive:
+        cfg.drive = args.drive
+    if args.rounds:
+        cfg.episode_rounds = args.rounds
+    env = env_factory(cfg, render_mode="rgb_array", frame_interval=1.0 / args.sim_fps)()
+    obs_dim = env.observation_space(env.possible_agents[0]).shape[0]
+    if actor is None:
+        actor, _, _ = build_models(
+            cfg, obs_dim, env.state_space.shape[0], env.action_space(env.possible_agents[0]).n
+        )
+    env.scheme_name = cfg.scheme
+    renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
+    env._renderer = renderer
+    policy = Policy(actor)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.mp4")
+    frames_dir = Path(args.frames) if args.frames else None
+    if frames_dir:
+        frames_dir.mkdir(parents=True, exist_ok=True)
+    count = [0]
+    writer = imageio.get_writer(
+        tmp, fps=args.fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p"
+    )
+
+    def sink(img):
+        writer.append_data(img)
+        if frames_dir:
+            Image.fromarray(img).save(frames_dir / f"frame{count[0]:06d}.png")
+        count[0] += 1
+
+    renderer.sink = sink
+    try:
+        total = args.episodes * env.horizon
+        with tqdm(total=total, unit="round", desc="render", dynamic_ncols=True) as bar:
+            for e in range(args.episodes):
+                obs, _ = env.reset(seed=args.seed + e)
+                sink(renderer.frame(env))
+                while env.agents:
+                    flat = np.stack([obs[a] for a in env.possible_agents])
+                    actions = policy.act(flat, greedy=True)
+                    obs, *_ = env.step(
+                        {a: int(actions[k]) for k, a in enumerate(env.possible_agents)}
+                    )
+                    bar.update(1)
+        writer.close()
+        os.replace(tmp, out)
+    except BaseException:
+        writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        env.close()
+    print(
+        f"wrote {out}: {count[0]} frames at {args.fps} fps ({count[0] / args.fps:.1f} s of video)"
+    )
+    return 0
