@@ -10,6 +10,7 @@ _configure_gl()  # must precede every `import mujoco`
 from factory3d.env import FactoryConfig, FactoryEnv, make_env  # noqa: E402
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
 from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
+from factory3d.logistics import PrecisionSchedule  # noqa: E402
 from factory3d.physics import (  # noqa: E402
     Errand,
     PhysicsRunner,
@@ -52,6 +53,7 @@ __all__ = [
     "GLBackendError",
     "PhysicsError",
     "PhysicsRunner",
+    "PrecisionSchedule",
     "RoundResult",
     "Scenario",
     "ScenarioError",

@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo, evaluate, render, scenario, train
+from qmarl.cli import circuit, demo, evaluate, render, reproduce, scenario, train
 
-COMMANDS = [demo, train, evaluate, render, circuit, scenario]
+COMMANDS = [demo, train, evaluate, render, reproduce, circuit, scenario]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,6 +36,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import factory3d  # noqa: F401  (chooses the headless GL backend before anything imports mujoco)
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

@@ -33,6 +33,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
+def register_defaults(**values) -> argparse.Namespace:
+    """The render command's arguments with their defaults, overridden by ``values``."""
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    register(sub)
+    ns = parser.parse_args(["render", "--out", values.get("out", "out.mp4")])
+    for k, v in values.items():
+        setattr(ns, k, v)
+    return ns
+
+
 def run(args: argparse.Namespace) -> int:
     import imageio.v2 as imageio
     import numpy as np

@@ -1,0 +1,61 @@
+"""``qmarl reproduce``: the paper's Table IV and Figs. 4-6 on our factory, locally or on Ray."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from qmarl.errors import QmarlError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reproduce", help="regenerate Table IV and Figs. 4-6 into a report")
+    p.add_argument("--out", default="runs/reproduce", help="output folder (re-running resumes it)")
+    p.add_argument("--profile", choices=["quick", "paper"], default="quick")
+    p.add_argument("--seeds", type=int, help="seeds per scheme (profile default)")
+    p.add_argument("--episodes", type=int, help="training episodes per run (profile default)")
+    p.add_argument("--eval-episodes", type=int, help="greedy evaluation episodes per run")
+    p.add_argument("--rounds", type=int, help="rounds per episode (default: the scenario's 30)")
+    p.add_argument("--experiments", default="table4,fig4,fig5,fig6")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--ray-address", default=None, help="join an existing Ray cluster")
+    p.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
+    p.add_argument("--scenario", default="lcd_factory")
+    p.add_argument("--drive", choices=["planar", "wheels"], default="planar")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import factory3d
+    from qmarl.cli.common import env_factory
+    from qmarl.config import TrainConfig
+    from qmarl.reproduce import reproduce
+
+    for key in ("seeds", "episodes", "eval_episodes", "rounds"):
+        v = getattr(args, key)
+        if v is not None and v < 1:
+            raise QmarlError(f"--{key.replace('_', '-')} must be >= 1, got {v}")
+    if args.workers < 1:
+        raise QmarlError(f"--workers must be >= 1, got {args.workers}")
+    factory3d.load_scenario(args.scenario)
+    base = TrainConfig(scenario=args.scenario, drive=args.drive)
+    results = reproduce(
+        args.out,
+        env_fn=env_factory,
+        fig5_options={"precision_schedule": factory3d.PrecisionSchedule.robustness(15)},
+        profile=args.profile,
+        seeds=args.seeds,
+        episodes=args.episodes,
+        experiments=tuple(e.strip() for e in args.experiments.split(",") if e.strip()),
+        backend=args.backend,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        base=base,
+        rounds=args.rounds,
+        eval_episodes=args.eval_episodes,
+        command="qmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        versions={"factory3d": factory3d.__version__},
+    )
+    print(f"wrote {args.out}/report.md and results.json in {results['wall_time_s'] / 60:.1f} min")
+    return 0
