@@ -115,6 +115,7 @@ class Trainer:
         self.cfg, self.env_fn, self.log, self.progress = cfg, env_fn, log, progress
         self.run = RunDir(out) if out is not None else None
         self._stop_signal: str | None = None
+        self.stopped_by: str | None = None  # the signal that ended training early, if any
 
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
@@ -173,6 +174,7 @@ class Trainer:
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(reward=f"{row['total_reward']:.1f}")
                     if self._stop_signal:
+                        self.stopped_by = self._stop_signal
                         where = self.run.path if self.run is not None else "the run directory"
                         self.log(
                             f"stopped by {self._stop_signal} after episode {episode + 1}; checkpoint written. "

@@ -77,4 +77,4 @@ def run(args: argparse.Namespace) -> int:
             f"time env {t['env']:.1f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.1f} s, "
             f"update {t['update']:.1f} s"
         )
-    return 0
+    return 130 if trainer.stopped_by else 0

@@ -1,0 +1,2 @@
+<!-- expect: no floor -->
+<robot name='urdf'><link name='a'/></robot>
