@@ -10,9 +10,9 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo, evaluate, render, reproduce, scenario, train
+from qmarl.cli import circuit, demo, evaluate, render, reproduce, scenario, serve, train
 
-COMMANDS = [demo, train, evaluate, render, reproduce, circuit, scenario]
+COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario]
 
 
 def build_parser() -> argparse.ArgumentParser:

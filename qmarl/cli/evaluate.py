@@ -26,11 +26,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument(
+        "--policy-url", default=None, help="fetch every action from a qmarl serve server"
+    )
+    p.add_argument("--token-file", default=None, help="bearer token for --policy-url")
     p.set_defaults(run=run)
 
 
 def evaluate_run(
-    run_dir: str, episodes: int, seed: int, device: str = "cpu", progress: bool = True
+    run_dir: str,
+    episodes: int,
+    seed: int,
+    device: str = "cpu",
+    progress: bool = True,
+    policy_url: str | None = None,
+    token: str | None = None,
 ) -> dict:
     from qmarl.cli.common import env_factory
     from qmarl.envpool import EnvPool
@@ -41,7 +51,14 @@ def evaluate_run(
     with EnvPool(env_fn, 1, 0) as pool:
         sizes = [pool.n_agents, pool.obs_dim, pool.state_dim, pool.n_actions]
     load_policy(run_dir, sizes=sizes, device=device)  # refuses a checkpoint of another size
-    eps = evaluate_policy(actor, env_fn, episodes, seed, device=device, progress=progress)
+    act_fn = None
+    if policy_url:
+        from qmarl.client import PolicyClient
+
+        act_fn = PolicyClient(policy_url, token).actions
+    eps = evaluate_policy(
+        actor, env_fn, episodes, seed, device=device, progress=progress, act_fn=act_fn
+    )
     return {
         "run": str(run_dir),
         "scheme": cfg.scheme,

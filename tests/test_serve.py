@@ -1,0 +1,182 @@
+"""The policy server: answers equal the in-process policy, bad requests get 4xx, tokens matter."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("uvicorn")
+
+from qmarl.client import PolicyClient, free_port  # noqa: E402
+from qmarl.ctde import Policy  # noqa: E402
+from qmarl.errors import QmarlError  # noqa: E402
+from qmarl.evaluate import load_policy  # noqa: E402
+
+TOKEN = "s3cret-token"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("serve")
+    run = root / "run"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "qmarl",
+            "train",
+            "--scheme",
+            "proposed",
+            "--episodes",
+            "1",
+            "--episode-rounds",
+            "2",
+            "--out",
+            str(run),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    (root / "token").write_text(TOKEN + "\n")
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "qmarl",
+            "serve",
+            str(run),
+            "--port",
+            str(port),
+            "--token-file",
+            str(root / "token"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(200):
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                break
+        except OSError:
+            time.sleep(0.1)
+    yield url, run
+    proc.terminate()
+    proc.wait(10)
+
+
+def _raw(url, path, body: bytes | None, token: str | None = TOKEN, method="POST"):
+    req = urllib.request.Request(url + path, data=body, method=method)
+    req.add_header("Content-Type", "application/json")
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            return resp.status, json.loads(resp.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+def test_act_equals_in_process_argmax_and_batch_equals_singles(server):
+    url, run = server
+    client = PolicyClient(url, TOKEN)
+    _, actor = load_policy(run)
+    obs = np.random.default_rng(0).random((12, 8)).astype(np.float32)
+    expected = Policy(actor).act(obs, greedy=True)
+    singles = [client.act(o, agent=f"amr{k % 6}")["action"] for k, o in enumerate(obs)]
+    batch = client.act_batch(obs)
+    assert singles == expected.tolist() == [r["action"] for r in batch]
+    first = batch[0]
+    assert set(first["decoded"]) == {"warehouse", "quantity_kg", "quality_control"}
+    assert abs(sum(first["probabilities"]) - 1) < 1e-5
+    meta = client.policy()
+    assert (
+        meta["scheme"] == "proposed" and meta["parameters"] == 54 and meta["circuit"]["qubits"] == 8
+    )
+
+
+def test_remote_evaluation_equals_in_process(server):
+    url, run = server
+    out = {}
+    for mode in ("local", "remote"):
+        args = [sys.executable, "-m", "qmarl", "evaluate", str(run), "--episodes", "1", "--json"]
+        if mode == "remote":
+            args += ["--policy-url", url, "--token-file", str(run.parent / "token")]
+        r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[mode] = json.loads(r.stdout)["metrics"]
+    assert out["local"] == out["remote"]
+
+
+def test_bad_requests_get_4xx_with_one_line_and_the_server_survives(server):
+    url, _ = server
+    good = [0.1] * 8
+    cases = [
+        ("/act", json.dumps({"observation": [0.1] * 3}).encode(), TOKEN, 422, "has 3 entries"),
+        ("/act", b'{"observation": [NaN, 0, 0, 0, 0, 0, 0, 0]}', TOKEN, 422, "NaN"),
+        ("/act", json.dumps({"observation": [5.0] * 8}).encode(), TOKEN, 422, "outside [0, 1]"),
+        (
+            "/act",
+            json.dumps({"observation": good, "agent": "amr99"}).encode(),
+            TOKEN,
+            404,
+            "unknown agent id 'amr99'",
+        ),
+        (
+            "/act_batch",
+            json.dumps({"observations": [good] * 1025}).encode(),
+            TOKEN,
+            413,
+            "exceeds the limit",
+        ),
+        ("/act", b"{not json", TOKEN, 400, "malformed JSON"),
+        ("/act", json.dumps({"obs": good}).encode(), TOKEN, 422, "observation"),
+        ("/act", b"x" * (2 << 20), TOKEN, 413, "exceeds"),
+        ("/act", json.dumps({"observation": good}).encode(), None, 401, "bearer token"),
+        ("/act", json.dumps({"observation": good}).encode(), "wrong", 401, "bearer token"),
+    ]
+    for path, body, token, status, message in cases:
+        code, payload = _raw(url, path, body, token)
+        assert code == status and message in payload["detail"] and "\n" not in payload["detail"], (
+            path,
+            code,
+            payload,
+        )
+        assert "Traceback" not in json.dumps(payload)
+    code, health = _raw(url, "/health", None, method="GET")
+    assert code == 200 and health["status"] == "ok"
+
+
+def test_client_reports_server_errors_as_one_line(server):
+    url, _ = server
+    with pytest.raises(QmarlError, match="HTTP 401"):
+        PolicyClient(url, None).act([0.1] * 8)
+    with pytest.raises(QmarlError, match="cannot reach"):
+        PolicyClient(f"http://127.0.0.1:{free_port()}", TOKEN, timeout=2).health()
+
+
+def test_committed_openapi_schema_matches_the_server(server):
+    from pathlib import Path
+
+    url, _ = server
+    committed = json.loads((Path(__file__).parent.parent / "docs" / "openapi.json").read_text())
+    with urllib.request.urlopen(url + "/openapi.json", timeout=10) as resp:
+        live = json.loads(resp.read())
+    assert (
+        sorted(committed["paths"])
+        == sorted(live["paths"])
+        == ["/act", "/act_batch", "/health", "/policy"]
+    )
+    assert committed["components"]["schemas"].keys() == live["components"]["schemas"].keys()
