@@ -25,22 +25,12 @@ from qmarl.config import TrainConfig, dump_toml
 from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
+from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
 from qmarl.nets import RandomActor, count_parameters
 from qmarl.runlog import RunDir
 from qmarl.schemes import get_scheme
 
 __all__ = ["Policy", "Trainer", "build_models", "td_errors"]
-
-TABLE4_KEYS = (
-    "amr_load",
-    "warehouse_load",
-    "amr_overflow",
-    "warehouse_overflow",
-    "amr_underflow",
-    "warehouse_underflow",
-    "precision",
-    "processing_time",
-)
 
 
 def build_models(cfg: TrainConfig, n_obs: int, n_state: int, n_actions: int):
@@ -388,17 +378,7 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [
-        "total_reward",
-        "precision",
-        "processing_time",
-        "amr_load",
-        "warehouse_load",
-        "amr_overflow",
-        "warehouse_overflow",
-        "amr_underflow",
-        "warehouse_underflow",
-    ]
+    keys = FIG4_KEYS
     fig, axes = plt.subplots(3, 3, figsize=(12, 8))
     ep = [int(r["episode"]) for r in rows]
     for ax, key in zip(axes.flat, keys, strict=True):

@@ -9,9 +9,10 @@ import numpy as np
 import torch
 
 from qmarl.config import TrainConfig
-from qmarl.ctde import TABLE4_KEYS, Policy, build_models, check_checkpoint
+from qmarl.ctde import Policy, build_models, check_checkpoint
 from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError
+from qmarl.metrics import TABLE4_KEYS
 from qmarl.runlog import RunDir, load_checkpoint
 
 __all__ = ["evaluate_policy", "load_policy", "summarize"]

@@ -23,21 +23,13 @@ import numpy as np
 from qmarl.config import TrainConfig
 from qmarl.errors import QmarlError
 from qmarl.io import atomic_write_text
+from qmarl.metrics import TABLE4_LABELS
 
 __all__ = ["PAPER_TABLE4", "PROFILES", "Profile", "confidence_interval", "reproduce"]
 
 SCHEME_ORDER = ("proposed", "comp1", "comp2", "comp3", "comp4")
 EXPERIMENTS = ("table4", "fig4", "fig5", "fig6")
-METRIC_LABELS = {
-    "amr_load": "(a) Avg. load status of AMR [kg]",
-    "warehouse_load": "(b) Avg. load status of warehouse [kg]",
-    "amr_overflow": "(c) Avg. overflowed load in AMR [kg]",
-    "warehouse_overflow": "(d) Avg. overflowed load in warehouse [kg]",
-    "amr_underflow": "(e) Avg. underflowed load in AMR [kg]",
-    "warehouse_underflow": "(f) Avg. underflowed load in warehouse [kg]",
-    "precision": "(g) Avg. precision of load [%]",
-    "processing_time": "(h) Avg. processing time [min]",
-}
+METRIC_LABELS = TABLE4_LABELS
 # The paper's Table IV (their environment, not ours): proposed, comp1, comp2, comp3, comp4
 PAPER_TABLE4 = {
     "amr_load": (6.0, 2.9, 9.3, 2.9, 2.6),
@@ -237,6 +229,7 @@ def reproduce(
     base: TrainConfig | None = None,
     rounds: int | None = None,
     eval_episodes: int | None = None,
+    fig5_runs: int | None = None,
     command: str = "",
     versions: dict | None = None,
     log: Callable = print,
@@ -252,6 +245,7 @@ def reproduce(
     episodes = episodes or prof.episodes
     eval_episodes = eval_episodes or prof.eval_episodes
     rounds = rounds if rounds is not None else prof.rounds
+    fig5_runs = fig5_runs or prof.fig5_runs
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -309,11 +303,11 @@ def reproduce(
             ]
             results["table4"] = _table4(evals)
         if "fig5" in experiments:
-            key = {"runs": prof.fig5_runs, "seeds": seeds, "episodes": episodes, "rounds": rounds}
+            key = {"runs": fig5_runs, "seeds": seeds, "episodes": episodes, "rounds": rounds}
             fig5 = _cached(out / "fig5.json", key)
             if fig5 is None:
                 log("robustness experiment (Fig. 5)")
-                call = (str(out / "runs" / "proposed_s0"), prof.fig5_runs, env_fn, fig5_options)
+                call = (str(out / "runs" / "proposed_s0"), fig5_runs, env_fn, fig5_options)
                 fig5 = _fig5_summary(runner.map(robustness_run, [call])[0])
                 _store(out / "fig5.json", key, fig5)
             results["fig5"] = fig5

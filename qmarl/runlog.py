@@ -11,20 +11,14 @@ import torch
 
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_bytes
+from qmarl.metrics import TABLE4_KEYS
 
 __all__ = ["METRICS", "RunDir"]
 
 METRICS = [
     "episode",
     "total_reward",
-    "amr_load",
-    "warehouse_load",
-    "amr_overflow",
-    "warehouse_overflow",
-    "amr_underflow",
-    "warehouse_underflow",
-    "precision",
-    "processing_time",
+    *TABLE4_KEYS,
     "actor_loss",
     "critic_loss",
     "timeouts",

@@ -12,6 +12,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from qmarl.metrics import TABLE4_KEYS
+
 __all__ = ["TargetGame"]
 
 
@@ -74,19 +76,7 @@ class TargetGame(ParallelEnv):
         agents = list(self.agents)
         if done:
             self.agents = []
-        episode = {"timeouts": 0, "robot_contacts": 0} | {
-            k: 0.0
-            for k in (
-                "amr_load",
-                "warehouse_load",
-                "amr_overflow",
-                "warehouse_overflow",
-                "amr_underflow",
-                "warehouse_underflow",
-                "precision",
-                "processing_time",
-            )
-        }
+        episode = {"timeouts": 0, "robot_contacts": 0} | dict.fromkeys(TABLE4_KEYS, 0.0)
         info = {"factory": {"episode": episode}}
         return (
             self._observations(),

@@ -11,20 +11,9 @@ import time
 import numpy as np
 
 import factory3d
+from qmarl.metrics import REPORT_LABELS
 
-LABELS = {
-    "amr_load": "(a) avg. load of AMR [kg]",
-    "warehouse_load": "(b) avg. load of warehouse [kg]",
-    "amr_overflow": "(c) overflowed load in AMR [kg]",
-    "warehouse_overflow": "(d) overflowed load in warehouse [kg]",
-    "amr_underflow": "(e) underflowed load in AMR [kg]",
-    "warehouse_underflow": "(f) underflowed load in warehouse [kg]",
-    "precision": "(g) avg. precision of load [%]",
-    "processing_time": "(h) processing time [min]",
-    "total_reward": "total reward",
-    "timeouts": "physics: rounds timed out",
-    "robot_contacts": "physics: robot-robot contacts",
-}
+LABELS = REPORT_LABELS | {"robot_contacts": "physics: robot-robot contacts"}
 
 
 def main() -> None:

@@ -102,3 +102,14 @@ def test_reference_time_is_the_free_flow_trip(default):
     runner = PhysicsRunner(default, n_amrs=1, drive="planar")
     res = runner.run_round([Errand([Stop(default.warehouses[0], 3.0), Stop(runner.homes[0], 0.0)])])
     assert abs(res.travel_time[0] - runner.tau_ref()) < 0.2 * runner.tau_ref()
+
+
+@pytest.mark.parametrize("n", [1, 24])
+def test_composition_from_one_to_twenty_four_amrs(n):
+    sc = load_scenario("lcd_factory_xl", n_amrs=n)
+    runner = PhysicsRunner(sc, drive="planar")
+    names = {runner.model.body(int(b)).name for b in runner.fm.base_body}
+    assert names == {f"amr{k}/" for k in range(n)}  # one namespace per robot
+    assert np.allclose(runner.poses()[:, :2], [s.pos for s in sc.spawns[:n]])
+    res = runner.run_round([Errand([]) for _ in range(n)])  # nobody moves: an empty round
+    assert res.sim_time == 0 and not res.timed_out.any()

@@ -5,18 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-LABELS = {
-    "total_reward": "total reward",
-    "amr_load": "(a) avg. load of AMR [kg]",
-    "warehouse_load": "(b) avg. load of warehouse [kg]",
-    "amr_overflow": "(c) overflowed load in AMR [kg]",
-    "warehouse_overflow": "(d) overflowed load in warehouse [kg]",
-    "amr_underflow": "(e) underflowed load in AMR [kg]",
-    "warehouse_underflow": "(f) underflowed load in warehouse [kg]",
-    "precision": "(g) avg. precision of load [%]",
-    "processing_time": "(h) processing time [min]",
-    "timeouts": "physics: rounds timed out",
-}
+from qmarl.metrics import REPORT_LABELS as LABELS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

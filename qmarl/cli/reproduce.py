@@ -17,6 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, help="training episodes per run (profile default)")
     p.add_argument("--eval-episodes", type=int, help="greedy evaluation episodes per run")
     p.add_argument("--rounds", type=int, help="rounds per episode (default: the scenario's 30)")
+    p.add_argument(
+        "--fig5-runs", type=int, help="runs of the robustness experiment (profile default)"
+    )
     p.add_argument("--experiments", default="table4,fig4,fig5,fig6")
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--ray-address", default=None, help="join an existing Ray cluster")
@@ -32,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from qmarl.config import TrainConfig
     from qmarl.reproduce import reproduce
 
-    for key in ("seeds", "episodes", "eval_episodes", "rounds"):
+    for key in ("seeds", "episodes", "eval_episodes", "rounds", "fig5_runs"):
         v = getattr(args, key)
         if v is not None and v < 1:
             raise QmarlError(f"--{key.replace('_', '-')} must be >= 1, got {v}")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         base=base,
         rounds=args.rounds,
         eval_episodes=args.eval_episodes,
+        fig5_runs=args.fig5_runs,
         command="qmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
         versions={"factory3d": factory3d.__version__},
     )

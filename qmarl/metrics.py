@@ -1,0 +1,29 @@
+"""The paper's Table IV metrics as the learner reads them from ``infos[...]["factory"]["episode"]``."""
+
+TABLE4_LABELS = {
+    "amr_load": "(a) avg. load of AMR [kg]",
+    "warehouse_load": "(b) avg. load of warehouse [kg]",
+    "amr_overflow": "(c) overflowed load in AMR [kg]",
+    "warehouse_overflow": "(d) overflowed load in warehouse [kg]",
+    "amr_underflow": "(e) underflowed load in AMR [kg]",
+    "warehouse_underflow": "(f) underflowed load in warehouse [kg]",
+    "precision": "(g) avg. precision of load [%]",
+    "processing_time": "(h) processing time [min]",
+}
+TABLE4_KEYS = tuple(TABLE4_LABELS)
+# what `qmarl evaluate` and the demo print
+REPORT_LABELS = (
+    {"total_reward": "total reward"} | TABLE4_LABELS | {"timeouts": "physics: rounds timed out"}
+)
+# Fig. 4's nine training curves
+FIG4_KEYS = (
+    "total_reward",
+    "precision",
+    "processing_time",
+    "amr_load",
+    "warehouse_load",
+    "amr_overflow",
+    "warehouse_overflow",
+    "amr_underflow",
+    "warehouse_underflow",
+)
