@@ -79,6 +79,8 @@ class FactoryConfig:
     """simulated seconds between rendered frames during a round (10 fps of sim time)"""
     debug_dir: str | None = None
     """folder for debug images of time-outs, collisions and physics faults"""
+    max_debug_images: int = 20
+    """debug images saved at most (the rest are only logged)"""
 
     def validate(self) -> None:
         if self.drive not in ("planar", "wheels"):
@@ -436,6 +438,8 @@ class FactoryEnv(ParallelEnv):
         """Save a PNG of this moment into ``debug_dir`` (None when no debug_dir or no GL)."""
         if not self.config.debug_dir:
             return None
+        if len(self.debug_images) >= self.config.max_debug_images:
+            return "(not saved: debug image limit reached)"
         name = f"round{self.t + 1:03d}_{kind}_t{self.physics.sim_time:07.1f}.png"
         try:
             path = self._get_renderer().debug_image(

@@ -144,6 +144,7 @@ class Trainer:
                 f"state {pool.state_dim}, {pool.n_actions} actions"
             )
             self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
+            board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
             bar = _progress(range(start, cfg.episodes), cfg.episodes, start, self.progress)
             try:
@@ -156,6 +157,10 @@ class Trainer:
                         target.load_state_dict(critic.state_dict())
                     row = _row(episode, batch, infos, losses)
                     rows.append(row)
+                    if board is not None:
+                        for key, value in row.items():
+                            if key != "episode":
+                                board.add_scalar(key, float(value), int(row["episode"]))
                     if self.run is not None:
                         self.run.append_metrics(row)
                         last = episode + 1 == cfg.episodes
@@ -173,6 +178,8 @@ class Trainer:
                         break
             finally:
                 self._restore_signal_handlers(handlers)
+                if board is not None:
+                    board.close()
             if self.run is not None:
                 self.plot(rows)
             return rows
@@ -361,6 +368,17 @@ def _row(episode: int, batch: dict, infos: list[dict], losses: dict) -> dict:
     row["timeouts"] = int(sum(e["timeouts"] for e in eps))
     row["robot_contacts"] = int(sum(e["robot_contacts"] for e in eps))
     return row
+
+
+def _tensorboard(run: RunDir | None):
+    """A TensorBoard writer into ``RUN/tensorboard`` when tensorboard is installed."""
+    if run is None:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(log_dir=str(run.path / "tensorboard"))
 
 
 def _progress(it, total: int, start: int, enabled: bool):

@@ -231,3 +231,40 @@ def test_cuda_matches_cpu():
     gpu = vqc.to("cuda")(x.cuda())
     assert gpu.device.type == "cuda"
     assert torch.allclose(cpu, gpu.cpu(), atol=1e-12)
+
+
+def test_circuit_cli_prints_summary_and_writes_qasm(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    qasm = tmp_path / "critic.qasm"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "qmarl",
+            "circuit",
+            "--kind",
+            "critic",
+            "--json",
+            "--qasm",
+            str(qasm),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert (
+        out["qubits"] == 8 and out["trainable_parameters"] == 54 and len(out["expectations"]) == 1
+    )
+    assert qasm.read_text().startswith("OPENQASM 2.0;") and qasm.read_text().count("cz ") == 16
+    bad = subprocess.run(
+        [sys.executable, "-m", "qmarl", "circuit", "--input", "1,2"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "takes 8 inputs, got 2" in bad.stderr

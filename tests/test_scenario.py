@@ -1,5 +1,6 @@
 """Scenario parsing and validation: good plans load, each bad plan names file and element."""
 
+import numpy as np
 import pytest
 from plan_helpers import mutated_plan
 
@@ -133,3 +134,21 @@ def test_the_documented_minimal_plan_is_valid(tmp_path):
     path.write_text(xml)
     sc = Scenario.from_mjcf(path)
     assert (sc.n_amrs, sc.n_warehouses, sc.warehouses[0].capacity) == (2, 1, 1500.0)
+
+
+def test_mesh_obstacles_use_their_trimesh_footprint(tmp_path):
+    # a mesh prism of 2 m x 2 m around the QC bay: its footprint must block the station
+    verts = " ".join(
+        f"{x} {y} {z}" for z in (0, 1) for x, y in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+    )
+    old = '<geom name="lane_marking"'
+    new = '<geom name="crate" type="mesh" mesh="crate" pos="-5 -6.9 0"/><geom name="lane_marking"'
+    path = mutated_plan(tmp_path, old, new)
+    text = path.read_text().replace("<asset>", f'<asset><mesh name="crate" vertex="{verts}"/>', 1)
+    path.write_text(text)
+    with pytest.raises(ScenarioError, match="<site name='qc'>.*touching geom 'crate'"):
+        Scenario.from_mjcf(path)
+    sc = Scenario.from_mjcf(path, validate=False)
+    crate = next(f for f in sc.footprints if f.name == "crate")
+    lo, hi = crate.polygon.min(0), crate.polygon.max(0)
+    assert np.allclose(lo, [-6, -7.9], atol=1e-6) and np.allclose(hi, [-4, -5.9], atol=1e-6)

@@ -41,6 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--force", action="store_true", help="replace a run already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-debug-images",
+        action="store_true",
+        help="no PNGs of time-outs/collisions in OUT/debug",
+    )
     p.set_defaults(run=run)
 
 
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     from qmarl.ctde import Trainer
 
     cfg = resolve_config(args)
-    trainer = Trainer(cfg, env_factory(cfg), out=args.out, progress=not args.quiet)
+    extra = {} if args.no_debug_images else {"debug_dir": str(Path(args.out) / "debug")}
+    trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
     rows = trainer.train(resume=args.resume, force=args.force)
     t = trainer.timing
     total = sum(t.values()) or 1.0
