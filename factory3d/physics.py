@@ -7,11 +7,14 @@
   pursuit controller turns it into (v, omega) for all robots at once, within speed and
   acceleration limits; ``wheels`` converts them to wheel speeds, ``planar`` to base velocities.
 * **Docks** -- warehouse docks, the QC bay and the defect point serve one AMR at a time. An AMR
-  within ``QUEUE_RADIUS`` of such a station joins its FIFO queue and holds ``spacing`` behind the
-  one ahead of it along its own path; the dock is granted to the queue head once the previous
+  within ``QUEUE_RADIUS`` of such a station joins its FIFO queue and holds ``QUEUE_SPACING``
+  behind the one ahead of it along its own path; the dock is granted to the queue head once the previous
   AMR has driven clear.
-* **Yielding** -- an AMR stops when another lies in the corridor ahead of it; of two AMRs that
-  block each other the lower index goes first and the other backs off after a wait.
+* **Yielding** -- an AMR stops when another lies in the corridor ahead of it (sized by both
+  footprints and its speed), and gives way to a lower-index AMR whose predicted track comes too
+  close. Robots that wait for each other in a cycle are found on the wait-for graph; the
+  highest index with room behind it reverses briefly (or one behind the cycle does), and if
+  none can, the lowest index gets the right of way, stopping only when about to touch.
 * **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
   ``timeout_cause`` naming the robots still out and what they were waiting for.
 
@@ -54,7 +57,6 @@ BACKOFF_SPEED = 0.25  # m/s
 HEALTH_EVERY = 5  # control ticks between full health checks
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 APPROACH_HOLD = 1.6  # m before a busy station where the first queued AMR waits
-VELOCITY_GAIN = 0.0  # wheels: proportional correction on the body-velocity error
 DRIVE, DWELL, DONE = 0, 1, 2
 
 
@@ -287,24 +289,14 @@ class PhysicsRunner:
             self.control_log.append(c.copy())
 
     def _wheel_speeds(self, v: np.ndarray, omega: np.ndarray, yaw: np.ndarray) -> None:
+        """Differential drive: left/right wheel speeds from (v, omega)."""
         c, a = self.data.ctrl, self.fm.ctrl_adr
-        # wheel speeds from (v, omega), with a proportional loop on the measured body velocity
-        # that compensates wheel-floor creep (as a real AMR closes its loop on odometry)
-        qv, dv = self.data.qvel, self.fm.qvel_adr
-        v_meas = qv[dv] * np.cos(yaw) + qv[dv + 1] * np.sin(yaw)
-        moving = np.abs(v) > 1e-6
-        v = np.where(moving, v + VELOCITY_GAIN * (v - v_meas), 0.0)
-        omega = np.where(
-            moving | (np.abs(omega) > 1e-6), omega + VELOCITY_GAIN * (omega - qv[dv + 5]), 0.0
-        )
         r, half = self.fm.wheel_radius, self.fm.wheel_base / 2
         c[a] = (v - omega * half) / r
         c[a + 1] = (v + omega * half) / r
 
 
-CORRIDOR_HALF_WIDTH = (
-    0.85  # m: half width of a robot (0.3) plus the circumscribed radius of another (0.54)
-)
+CORRIDOR_HALF_WIDTH = 0.85  # m: a robot's half width (0.3) + another's circumscribed radius
 SAFE_DISTANCE = 1.25  # m between centres that predicted tracks must keep
 HORIZON = 2.5  # s of constant-velocity prediction
 

@@ -203,7 +203,7 @@ class FactoryRenderer:
         pil = Image.fromarray(img)
         draw = ImageDraw.Draw(pil)
         text = (
-            f"round {env.t}/{env.horizon}   t = {env.physics.sim_time:7.1f} s   "
+            f"round {min(env.t + 1, env.horizon)}/{env.horizon}   t = {env.physics.sim_time:7.1f} s   "
             f"reward {env._reward_total:8.2f}   {env.scheme_name or ''}"
         )
         band = max(16, self.height // 20)
