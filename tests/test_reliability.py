@@ -84,7 +84,11 @@ def test_sigterm_stops_after_a_checkpoint_and_says_how_to_resume(tmp_path):
     config = tmp_path / "c.toml"
     config.write_text(CONFIG.replace("episodes = 6", "episodes = 200"))
     proc = _train(tmp_path / "run", config)
-    time.sleep(4.0)
+    metrics = tmp_path / "run" / "metrics.csv"
+    for _ in range(600):  # wait until training runs (the handler is installed), however slow
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130
