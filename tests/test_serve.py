@@ -66,11 +66,13 @@ def server(tmp_path_factory):
         text=True,
     )
     url = f"http://127.0.0.1:{port}"
-    for _ in range(200):
+    for _ in range(1200):  # the server imports torch and builds the factory first: allow 2 min
         try:
             with socket.create_connection(("127.0.0.1", port), timeout=0.2):
                 break
         except OSError:
+            if proc.poll() is not None:
+                raise AssertionError(proc.stderr.read())
             time.sleep(0.1)
     yield url, run
     proc.terminate()
