@@ -54,7 +54,7 @@ def test_the_corpus_is_big_enough():
 
 @pytest.mark.parametrize("path", CORPUS, ids=lambda p: p.name)
 def test_each_bad_input_is_refused_in_one_line(path, capsys, good_run, tmp_path):
-    before = {p.name: p.read_bytes() for p in good_run.iterdir()}
+    before = _files(good_run)
     if path.suffix == ".xml":
         code, err = _run_cli(capsys, "scenario", "check", str(path))
     else:
@@ -65,7 +65,7 @@ def test_each_bad_input_is_refused_in_one_line(path, capsys, good_run, tmp_path)
     assert code == 2 and len(lines) == 1, err
     assert str(path) in lines[0] and _expect(path) in lines[0], lines[0]
     assert "Traceback" not in err
-    assert {p.name: p.read_bytes() for p in good_run.iterdir()} == before
+    assert _files(good_run) == before
 
 
 def _copy(run: Path, tmp: Path, name: str) -> Path:
@@ -136,8 +136,13 @@ def test_bad_checkpoints_are_refused(capsys, good_run, tmp_path):
     ]
     for args, message in cases:
         run_dir = Path(args[1] if args[0] == "evaluate" else args[2])
-        before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+        before = _files(run_dir)
         code, err = _run_cli(capsys, *args)
         lines = err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and message in lines[0], (args, err)
-        assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before, args
+        assert _files(run_dir) == before, args
+
+
+def _files(folder):
+    """Every file below ``folder`` (relative path -> bytes)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}

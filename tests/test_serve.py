@@ -145,7 +145,6 @@ def test_bad_requests_get_4xx_with_one_line_and_the_server_survives(server):
         ),
         ("/act", b"{not json", TOKEN, 400, "malformed JSON"),
         ("/act", json.dumps({"obs": good}).encode(), TOKEN, 422, "observation"),
-        ("/act", b"x" * (2 << 20), TOKEN, 413, "exceeds"),
         ("/act", json.dumps({"observation": good}).encode(), None, 401, "bearer token"),
         ("/act", json.dumps({"observation": good}).encode(), "wrong", 401, "bearer token"),
     ]
@@ -157,6 +156,19 @@ def test_bad_requests_get_4xx_with_one_line_and_the_server_survives(server):
             payload,
         )
         assert "Traceback" not in json.dumps(payload)
+    # an oversized body is refused from its Content-Length, before it is read
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(
+            f"POST /act HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: application/json\r\nContent-Length: {2 << 20}\r\n\r\n".encode()
+        )
+        reply = ""
+        while "exceeds" not in reply:
+            chunk = sock.recv(4096).decode()
+            if not chunk:
+                break
+            reply += chunk
+    assert reply.startswith("HTTP/1.1 413") and "exceeds" in reply
     code, health = _raw(url, "/health", None, method="GET")
     assert code == 200 and health["status"] == "ok"
 

@@ -175,7 +175,7 @@ def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
         ).returncode
         == 0
     )
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    before = _files(out)
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text("[train]\ngamma = 1.5\n")
     unknown_key = tmp_path / "unknown.toml"
@@ -213,4 +213,9 @@ def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
             args,
             r.stderr,
         )
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _files(out) == before
+
+
+def _files(folder):
+    """Every file below ``folder`` (relative path -> bytes)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
