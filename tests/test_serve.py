@@ -72,7 +72,7 @@ def server(tmp_path_factory):
                 break
         except OSError:
             if proc.poll() is not None:
-                raise AssertionError(proc.stderr.read())
+                raise AssertionError(proc.stderr.read()) from None
             time.sleep(0.1)
     yield url, run
     proc.terminate()
