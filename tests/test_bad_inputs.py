@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from cli_helpers import tiny_train
 
 from qmarl.cli import main
 
@@ -28,23 +29,7 @@ def _run_cli(capsys, *args) -> tuple[int, str]:
 @pytest.fixture(scope="module")
 def good_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "good"
-    assert (
-        main(
-            [
-                "train",
-                "--scheme",
-                "comp2",
-                "--episodes",
-                "1",
-                "--episode-rounds",
-                "2",
-                "--out",
-                str(out),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert main(tiny_train("comp2", str(out))) == 0
     return out
 
 
@@ -79,43 +64,14 @@ def test_bad_checkpoints_are_refused(capsys, good_run, tmp_path):
     data = (truncated / "checkpoint.pt").read_bytes()
     (truncated / "checkpoint.pt").write_bytes(data[: len(data) // 3])
     other_scheme = _copy(good_run, tmp_path, "other_scheme")
-    assert (
-        main(
-            [
-                "train",
-                "--scheme",
-                "comp3",
-                "--episodes",
-                "1",
-                "--episode-rounds",
-                "2",
-                "--out",
-                str(tmp_path / "c3"),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert main(tiny_train("comp3", str(tmp_path / "c3"))) == 0
     shutil.copy(tmp_path / "c3" / "checkpoint.pt", other_scheme / "checkpoint.pt")
     other_size = _copy(good_run, tmp_path, "other_size")
     assert (
         main(
-            [
-                "train",
-                "--scheme",
-                "comp2",
-                "--episodes",
-                "1",
-                "--episode-rounds",
-                "2",
-                "--scenario",
-                "lcd_factory_xl",
-                "--n-amrs",
-                "4",
-                "--out",
-                str(tmp_path / "xl"),
-                "--quiet",
-            ]
+            tiny_train(
+                "comp2", str(tmp_path / "xl"), "--scenario", "lcd_factory_xl", "--n-amrs", "4"
+            )
         )
         == 0
     )

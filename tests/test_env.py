@@ -5,6 +5,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from factory3d import ActionError, ScenarioError, make_env
+from factory3d.env import TABLE4
 
 CONFIGS = [
     ("lcd_factory", "planar", None),
@@ -142,18 +143,7 @@ def test_infos_carry_table_iv_metrics_and_episode_totals():
         rewards.append(rew["amr0"])
         assert all(r == rew["amr0"] and r <= 0 for r in rew.values())
     fac = infos["amr0"]["factory"]
-    for key in (
-        "amr_load",
-        "warehouse_load",
-        "amr_overflow",
-        "warehouse_overflow",
-        "amr_underflow",
-        "warehouse_underflow",
-        "precision",
-        "processing_time",
-        "sim_time",
-        "timed_out",
-    ):
+    for key in (*TABLE4, "sim_time", "timed_out"):
         assert key in fac
     ep = fac["episode"]
     assert np.isclose(ep["total_reward"], sum(rewards))

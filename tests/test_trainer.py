@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import torch
+from cli_helpers import tiny_train
 
 from qmarl.config import TrainConfig
 from qmarl.ctde import Trainer, build_models, td_errors
@@ -137,18 +138,7 @@ def _cli(*args, cwd=None):
 
 def test_cli_trains_and_evaluates(tmp_path):
     out = tmp_path / "run"
-    r = _cli(
-        "train",
-        "--scheme",
-        "comp4",
-        "--episodes",
-        "1",
-        "--episode-rounds",
-        "2",
-        "--out",
-        str(out),
-        "--quiet",
-    )
+    r = _cli(*tiny_train("comp4", out))
     assert r.returncode == 0, r.stderr
     assert "0 trainable parameters" in r.stdout
     r = _cli("evaluate", str(out), "--episodes", "1", "--json")
@@ -160,21 +150,7 @@ def test_cli_trains_and_evaluates(tmp_path):
 
 def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
     out = tmp_path / "run"
-    assert (
-        _cli(
-            "train",
-            "--scheme",
-            "comp4",
-            "--episodes",
-            "1",
-            "--episode-rounds",
-            "2",
-            "--out",
-            str(out),
-            "--quiet",
-        ).returncode
-        == 0
-    )
+    assert _cli(*tiny_train("comp4", out)).returncode == 0
     before = _files(out)
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text("[train]\ngamma = 1.5\n")
