@@ -1,7 +1,9 @@
 """A variational quantum circuit module: encoder -> ansatz -> readout, three ways to simulate.
 
-``method``: ``"auto"`` (default) picks ``layered`` below a batch of ``4 * 2**n`` and
-``fused`` from there on (up to 10 qubits), where one large GEMM beats many small ones.
+``method``: ``"auto"`` (default) picks ``layered`` below a batch of ``16 * 2**n`` and
+``fused`` from there on (up to 10 qubits), where one large GEMM beats many small ones (for
+the paper's 8 qubits measured here: layered 2x faster at batch 1024, fused 1.3-1.5x faster
+at 4096-16384 in forward+backward).
 
 * ``"layered"`` (the fast path, default): the encoded state is a product state, built from
   two half-register Kronecker products without any gate simulation, and kept as a matrix
@@ -222,7 +224,7 @@ class VQC(nn.Module):
         """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
         method = method or self.method
         if method == "auto":
-            big = x.shape[0] >= 4 * 2**self.n_qubits
+            big = x.shape[0] >= 16 * 2**self.n_qubits
             method = "fused" if big and self.n_qubits <= FUSED_MAX_QUBITS else "layered"
         fn = {
             "layered": self._probs_layered,
