@@ -50,11 +50,9 @@ class FactoryModel:
     qvel_adr: np.ndarray  # (N,) first dof
     ctrl_adr: np.ndarray  # (N,) first actuator (2 wheels, or vx, vy, wz)
     chassis_geom: np.ndarray  # (N,) chassis geom id
-    cargo_geom: np.ndarray  # (N,) cargo geom id (resized to show the load)
     geom_owner: np.ndarray  # (ngeom,) robot index, -1 static obstacle, -2 floor, -3 other
     wheel_radius: float
     wheel_base: float
-    max_speed: float
 
 
 def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar") -> FactoryModel:
@@ -100,7 +98,7 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
     T = mujoco.mjtGeom
     owner = np.full(model.ngeom, -3, dtype=np.int32)
     static = set(scenario.obstacle_names)
-    base, qadr, vadr, cadr, chassis, cargo = [], [], [], [], [], []
+    base, qadr, vadr, cadr, chassis = [], [], [], [], []
     for k in range(n):
         prefix = f"amr{k}/"
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prefix)
@@ -109,7 +107,6 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
         qadr.append(model.jnt_qposadr[jnt])
         vadr.append(model.jnt_dofadr[jnt])
         chassis.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, prefix + "chassis"))
-        cargo.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, prefix + "cargo"))
         name = prefix + "wheel_left" if drive == "wheels" else f"amr{k}_x"
         cadr.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name))
     robot_of_body = {}
@@ -151,9 +148,7 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
         qvel_adr=np.array(vadr),
         ctrl_adr=np.array(cadr),
         chassis_geom=np.array(chassis),
-        cargo_geom=np.array(cargo),
         geom_owner=owner,
         wheel_radius=numeric("wheel_radius"),
         wheel_base=numeric("wheel_base"),
-        max_speed=numeric("max_speed"),
     )

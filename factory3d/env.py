@@ -251,10 +251,13 @@ class FactoryEnv(ParallelEnv):
         a = int(action)
         if not 0 <= a < self.n_actions:
             raise ActionError(f"action {action!r} out of range [0, {self.n_actions})")
-        q = a % 2
-        p = (a // 2) % self.config.quantity_levels
-        i = a // (2 * self.config.quantity_levels)
+        i, p, q = self._split(a)
         return i, float(self.levels[p]), q
+
+    def _split(self, a: int) -> tuple[int, int, int]:
+        """``(i, p, q)`` of ``a = (i * |P| + p) * 2 + q``."""
+        levels = self.config.quantity_levels
+        return a // (2 * levels), (a // 2) % levels, a % 2
 
     def encode_action(self, warehouse: int, level: int, qc: int) -> int:
         return (warehouse * self.config.quantity_levels + level) * 2 + qc
@@ -279,9 +282,7 @@ class FactoryEnv(ParallelEnv):
                 raise ActionError(f"action of {agent} must be an integer, got {a!r}")
             if not 0 <= a < self.n_actions:
                 raise ActionError(f"action {a} of {agent} out of range [0, {self.n_actions})")
-            q = a % 2
-            p = (a // 2) % self.config.quantity_levels
-            out[k] = (a // (2 * self.config.quantity_levels), p, q)
+            out[k] = self._split(int(a))
         return out
 
     def _errands(self, dest: np.ndarray, qc: np.ndarray) -> list[Errand]:

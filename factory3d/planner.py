@@ -101,11 +101,20 @@ class OccupancyGrid:
     def point(self, j, i) -> np.ndarray:
         return np.array([self.x0 + (i + 0.5) * self.res, self.y0 + (j + 0.5) * self.res])
 
-    def clearance_at(self, pts: np.ndarray) -> np.ndarray:
-        """Clearance (m) at world points (k, 2)."""
+    def cells(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of world points (k, 2), clipped to the grid."""
         i = np.clip(((pts[:, 0] - self.x0) / self.res).astype(int), 0, self.nx - 1)
         j = np.clip(((pts[:, 1] - self.y0) / self.res).astype(int), 0, self.ny - 1)
-        return self.clearance[j, i]
+        return j, i
+
+    def segment(self, a, b) -> np.ndarray:
+        """Points along a-b at half-cell spacing (both ends included)."""
+        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (self.res / 2))) + 1)
+        return np.linspace(a, b, n)
+
+    def clearance_at(self, pts: np.ndarray) -> np.ndarray:
+        """Clearance (m) at world points (k, 2)."""
+        return self.clearance[self.cells(pts)]
 
     def inside(self, p) -> bool:
         return self.x0 <= p[0] <= self.x0 + self.nx * self.res and self.y0 <= p[1] <= (
@@ -120,9 +129,7 @@ class OccupancyGrid:
 
     def segment_clear(self, a, b, min_clearance: float) -> bool:
         """True when every cell on the segment a-b has at least ``min_clearance``."""
-        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (self.res / 2))) + 1)
-        pts = np.linspace(a, b, n)
-        return bool((self.clearance_at(pts) >= min_clearance).all())
+        return bool((self.clearance_at(self.segment(a, b)) >= min_clearance).all())
 
 
 def path_length(points: np.ndarray) -> float:
@@ -245,12 +252,10 @@ class RoutePlanner:
         return np.asarray(out)
 
     def _segment_drivable(self, a, b, min_clearance: float) -> bool:
-        g = self.grid
-        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (g.res / 2))) + 1)
-        pts = np.linspace(a, b, n)
-        i = np.clip(((pts[:, 0] - g.x0) / g.res).astype(int), 0, g.nx - 1)
-        j = np.clip(((pts[:, 1] - g.y0) / g.res).astype(int), 0, g.ny - 1)
-        return bool(self.drivable[j, i].all() and (g.clearance[j, i] >= min_clearance).all())
+        cells = self.grid.cells(self.grid.segment(a, b))
+        return bool(
+            self.drivable[cells].all() and (self.grid.clearance[cells] >= min_clearance).all()
+        )
 
     def _resample(self, pts: np.ndarray) -> np.ndarray:
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -272,10 +277,7 @@ class RoutePlanner:
         offset = np.minimum(self.lane_offset, room) * ramp
         offset = np.convolve(np.pad(offset, 3, mode="edge"), np.ones(7) / 7, mode="valid")
         shifted = pts + offset[:, None] * right
-        g = self.grid
-        i = np.clip(((shifted[:, 0] - g.x0) / g.res).astype(int), 0, g.nx - 1)
-        j = np.clip(((shifted[:, 1] - g.y0) / g.res).astype(int), 0, g.ny - 1)
-        ok = self.drivable[j, i] | (ramp < 1)
+        ok = self.drivable[self.grid.cells(shifted)] | (ramp < 1)
         shifted[~ok] = pts[~ok]
         return shifted
 

@@ -121,12 +121,6 @@ class Scenario:
     def stations(self) -> list[Station]:
         return [self.pickup, *self.warehouses, self.qc, self.defect, *self.spawns]
 
-    def station(self, name: str) -> Station:
-        for s in self.stations:
-            if s.name == name:
-                return s
-        raise ScenarioError(f"{self.path}: no station named {name!r}")
-
     @property
     def planner(self) -> RoutePlanner:
         if self._planner is None:

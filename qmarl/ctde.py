@@ -12,6 +12,7 @@ gradients by autograd or, with ``grad = "parameter_shift"``, by the parameter-sh
 from __future__ import annotations
 
 import copy
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -61,12 +62,6 @@ class Policy:
         self.generator = generator or torch.Generator().manual_seed(0)
 
     @torch.no_grad()
-    def probabilities(self, obs: np.ndarray) -> np.ndarray:
-        """pi(a | z) for a batch of observations (B, O) -> (B, A)."""
-        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        return torch.softmax(self.actor(x), dim=-1).cpu().numpy()
-
-    @torch.no_grad()
     def act(self, obs: np.ndarray, greedy: bool) -> np.ndarray:
         """Actions for a batch of observations: argmax of pi (evaluation) or a sample (training).
 
@@ -110,7 +105,6 @@ class Trainer:
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
         cfg = self.cfg
-        torch.set_num_threads(max(1, torch.get_num_threads()))
         with EnvPool(self.env_fn, cfg.envs, cfg.workers) as pool:
             self.pool = pool
             actor, critic, target = build_models(cfg, pool.obs_dim, pool.state_dim, pool.n_actions)
@@ -279,12 +273,7 @@ class Trainer:
                 "scheme": self.cfg.scheme,
                 "config": asdict(self.cfg),
                 "episode": episodes_done,
-                "sizes": [
-                    self.pool.n_agents,
-                    self.pool.obs_dim,
-                    self.pool.state_dim,
-                    self.pool.n_actions,
-                ],
+                "sizes": self.pool.sizes,
                 "actor": actor.state_dict(),
                 "critic": None if critic is None else critic.state_dict(),
                 "target": None if target is None else target.state_dict(),
@@ -297,12 +286,7 @@ class Trainer:
     def _restore(self, actor, critic, target, opt_a, opt_c, gen) -> int:
         path = self.run.checkpoint
         state = self.run.load_checkpoint()
-        check_checkpoint(
-            state,
-            path,
-            self.cfg.scheme,
-            [self.pool.n_agents, self.pool.obs_dim, self.pool.state_dim, self.pool.n_actions],
-        )
+        check_checkpoint(state, path, self.cfg.scheme, self.pool.sizes)
         try:
             actor.load_state_dict(state["actor"])
             if critic is not None:
@@ -412,6 +396,4 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
     tmp = f"{out}.tmp.png"
     fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    import os
-
     os.replace(tmp, out)

@@ -13,7 +13,18 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["EnvPool"]
+__all__ = ["EnvPool", "env_sizes"]
+
+
+def env_sizes(env) -> list[int]:
+    """``[agents, observation size, state size, actions]`` of a PettingZoo environment."""
+    agent = env.possible_agents[0]
+    return [
+        len(env.possible_agents),
+        int(np.prod(env.observation_space(agent).shape)),
+        int(np.prod(env.state_space.shape)),
+        int(env.action_space(agent).n),
+    ]
 
 
 def _obs_matrix(env, obs: dict) -> np.ndarray:
@@ -63,10 +74,8 @@ class EnvPool:
         self.n_envs = n_envs
         probe = env_fn()
         self.agents = list(probe.possible_agents)
-        self.n_agents = len(self.agents)
-        self.obs_dim = int(np.prod(probe.observation_space(self.agents[0]).shape))
-        self.n_actions = int(probe.action_space(self.agents[0]).n)
-        self.state_dim = int(np.prod(probe.state_space.shape))
+        self.sizes = env_sizes(probe)
+        self.n_agents, self.obs_dim, self.state_dim, self.n_actions = self.sizes
         self.workers = min(workers, n_envs)
         self._procs, self._conns = [], []
         if self.workers == 0:

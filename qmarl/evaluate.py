@@ -20,8 +20,16 @@ __all__ = ["evaluate_policy", "load_policy", "summarize"]
 EVAL_SEED_OFFSET = 7_000_003  # evaluation episodes never reuse training seeds
 
 
-def load_policy(run_dir: str | Path, sizes: list[int] | None = None, device: str = "cpu"):
-    """(config, actor) of a run directory, from its checkpoint."""
+def load_policy(
+    run_dir: str | Path,
+    sizes_of: Callable[[TrainConfig], list[int]] | None = None,
+    device: str = "cpu",
+):
+    """(config, actor) of a run directory, from its checkpoint.
+
+    ``sizes_of(config)`` gives the sizes of the environment the policy will drive; a
+    checkpoint of another size is refused.
+    """
     run = RunDir(run_dir)
     if not run.path.is_dir():
         raise CheckpointError(f"{run.path}: no such run directory")
@@ -29,8 +37,8 @@ def load_policy(run_dir: str | Path, sizes: list[int] | None = None, device: str
     cfg = TrainConfig(**state["config"]).validate(str(run.checkpoint))
     cfg.device = device
     n_agents, n_obs, n_state, n_actions = state["sizes"]
-    if sizes is not None:
-        check_checkpoint(state, run.checkpoint, cfg.scheme, sizes)
+    if sizes_of is not None:
+        check_checkpoint(state, run.checkpoint, cfg.scheme, sizes_of(cfg))
     actor, _, _ = build_models(cfg, n_obs, n_state, n_actions)
     try:
         actor.load_state_dict(state["actor"])

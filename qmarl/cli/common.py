@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 
 from qmarl.config import TrainConfig
-from qmarl.errors import ConfigError
 
 
 def env_factory(cfg: TrainConfig, **extra):
@@ -19,13 +18,3 @@ def env_factory(cfg: TrainConfig, **extra):
     if cfg.episode_rounds:
         kwargs["episode_rounds"] = cfg.episode_rounds
     return functools.partial(factory3d.make_env, cfg.scenario, **kwargs)
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise ConfigError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise ConfigError(f"expected a positive integer, got {v}")
-    return v

@@ -32,14 +32,18 @@ def evaluate_run(
     token: str | None = None,
 ) -> dict:
     from qmarl.cli.common import env_factory
-    from qmarl.envpool import EnvPool
+    from qmarl.envpool import env_sizes
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
 
-    cfg, actor = load_policy(run_dir, device=device)
+    def sizes_of(cfg):
+        env = env_factory(cfg)()
+        try:
+            return env_sizes(env)
+        finally:
+            env.close()
+
+    cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     env_fn = env_factory(cfg)
-    with EnvPool(env_fn, 1, 0) as pool:
-        sizes = [pool.n_agents, pool.obs_dim, pool.state_dim, pool.n_actions]
-    load_policy(run_dir, sizes=sizes, device=device)  # refuses a checkpoint of another size
     act_fn = None
     if policy_url:
         from qmarl.client import PolicyClient

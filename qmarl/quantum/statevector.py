@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from qmarl.quantum.gates import complex_dtype_for
+from qmarl.quantum.gates import complex_dtype_for, controlled
 
 __all__ = [
     "apply_controlled",
@@ -68,8 +68,6 @@ def apply_controlled(
     state: torch.Tensor, gate: torch.Tensor, control: int, target: int, n_qubits: int
 ) -> torch.Tensor:
     """Apply a (2, 2) or (B, 2, 2) gate to ``target`` where ``control`` is |1>."""
-    from qmarl.quantum.gates import controlled
-
     return apply_two(state, controlled(gate), control, target, n_qubits)
 
 
