@@ -52,6 +52,7 @@ class MicroBatcher:
         self.queue: asyncio.Queue | None = None
         self.batches = 0
         self.observations = 0
+        self.requests = 0  # answered /act and /act_batch requests (reported by /health)
         self.random = isinstance(actor, RandomActor)
         self.generator = torch.Generator().manual_seed(0)
 
@@ -73,7 +74,9 @@ class MicroBatcher:
             asyncio.get_running_loop().create_task(self._loop())
         fut = asyncio.get_running_loop().create_future()
         await self.queue.put((obs, fut))
-        return await fut
+        result = await fut
+        self.requests += 1
+        return result
 
     async def _loop(self) -> None:
         while True:
@@ -212,9 +215,11 @@ def create_app(
 
     @app.get("/health")
     async def health() -> dict:
+        """Requests answered, batched forwards run, observations served, mean batch size."""
         mean = batcher.observations / batcher.batches if batcher.batches else 0.0
         return {
             "status": "ok",
+            "requests": batcher.requests,
             "batches": batcher.batches,
             "observations": batcher.observations,
             "mean_batch": mean,

@@ -109,17 +109,38 @@ def test_act_equals_in_process_argmax_and_batch_equals_singles(server):
     )
 
 
-def test_remote_evaluation_equals_in_process(server):
+def _evaluate(run, *extra) -> subprocess.CompletedProcess:
+    args = [sys.executable, "-m", "qmarl", "evaluate", str(run), "--episodes", "1", "--json"]
+    return subprocess.run([*args, *extra], capture_output=True, text=True, timeout=300)
+
+
+def test_remote_evaluation_asks_the_server_and_equals_in_process(server):
     url, run = server
-    out = {}
-    for mode in ("local", "remote"):
-        args = [sys.executable, "-m", "qmarl", "evaluate", str(run), "--episodes", "1", "--json"]
-        if mode == "remote":
-            args += ["--policy-url", url, "--token-file", str(run.parent / "token")]
-        r = subprocess.run(args, capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        out[mode] = json.loads(r.stdout)["metrics"]
-    assert out["local"] == out["remote"]
+    client = PolicyClient(url, TOKEN)
+    local = _evaluate(run)
+    assert local.returncode == 0, local.stderr
+    before = client.health()["requests"]
+    remote = _evaluate(run, "--policy-url", url, "--token-file", str(run.parent / "token"))
+    assert remote.returncode == 0, remote.stderr
+    # one /act_batch per decision round: 1 episode of the run's 2 rounds
+    assert client.health()["requests"] - before == 2
+    assert json.loads(remote.stdout)["policy"] == url
+    assert json.loads(local.stdout)["metrics"] == json.loads(remote.stdout)["metrics"]
+
+
+def test_remote_evaluation_against_a_dead_or_refusing_server_fails_in_one_line(server, tmp_path):
+    url, run = server
+    wrong = tmp_path / "wrong"
+    wrong.write_text("not-the-token\n")
+    cases = [
+        (f"http://127.0.0.1:{free_port()}", run.parent / "token", "cannot reach the policy server"),
+        (url, wrong, "HTTP 401: missing or wrong bearer token"),
+    ]
+    for target, token_file, message in cases:
+        r = _evaluate(run, "--policy-url", target, "--token-file", str(token_file))
+        lines = r.stderr.splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+        assert lines[0].startswith("qmarl evaluate: error: ") and r.stdout == ""
 
 
 def test_bad_requests_get_4xx_with_one_line_and_the_server_survives(server):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from qmarl.errors import QmarlError
 from qmarl.metrics import REPORT_LABELS as LABELS
 
 
@@ -44,16 +45,13 @@ def evaluate_run(
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     env_fn = env_factory(cfg)
-    act_fn = None
-    if policy_url:
-        from qmarl.client import PolicyClient
-
-        act_fn = PolicyClient(policy_url, token).actions
+    act_fn = remote_actions(policy_url, token, env_fn) if policy_url else None
     eps = evaluate_policy(
         actor, env_fn, episodes, seed, device=device, progress=progress, act_fn=act_fn
     )
     return {
         "run": str(run_dir),
+        "policy": policy_url or "in-process",
         "scheme": cfg.scheme,
         "scenario": cfg.scenario,
         "episodes": episodes,
@@ -61,8 +59,36 @@ def evaluate_run(
     }
 
 
+def remote_actions(url: str, token: str | None, env_fn):
+    """The act function of a policy server, checked to answer and to fit the environment.
+
+    A dead server, a refused token or a policy of another observation size is a one-line
+    :class:`QmarlError` before the first episode, not a silent in-process evaluation.
+    """
+    from qmarl.client import PolicyClient
+
+    client = PolicyClient(url, token)
+    meta = client.policy()  # raises QmarlError: cannot reach / HTTP 401
+    env = env_fn()
+    try:
+        agent = env.possible_agents[0]
+        obs_dim, n_actions = env.observation_space(agent).shape[0], env.action_space(agent).n
+    finally:
+        env.close()
+    served = (meta.get("observation_dim"), meta.get("actions"))
+    if served != (obs_dim, n_actions):
+        raise QmarlError(
+            f"{url}: the served policy takes {served[0]} observations and {served[1]} actions, "
+            f"this evaluation needs {obs_dim} and {n_actions}"
+        )
+    return client.actions
+
+
 def print_table(result: dict) -> None:
-    print(f"{result['scheme']} on {result['scenario']}: greedy, {result['episodes']} episodes")
+    where = "" if result["policy"] == "in-process" else f", actions from {result['policy']}"
+    print(
+        f"{result['scheme']} on {result['scenario']}: greedy, {result['episodes']} episodes{where}"
+    )
     print(f"  {'metric':42s} {'mean':>10s} {'std':>10s}")
     for key, label in LABELS.items():
         m = result["metrics"][key]
@@ -70,8 +96,20 @@ def print_table(result: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from qmarl.cli.serve import read_token
+
+    if args.token_file and not args.policy_url:
+        raise QmarlError("--token-file needs --policy-url")
+    if args.episodes < 1:
+        raise QmarlError(f"--episodes must be >= 1, got {args.episodes}")
     result = evaluate_run(
-        args.run_dir, args.episodes, args.seed, args.device, progress=not args.json
+        args.run_dir,
+        args.episodes,
+        args.seed,
+        args.device,
+        progress=not args.json,
+        policy_url=args.policy_url,
+        token=read_token(args.token_file),
     )
     if args.json:
         print(json.dumps(result, indent=2))
