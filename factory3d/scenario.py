@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,6 +191,24 @@ def _densify(pts: np.ndarray, spacing: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------
+@contextmanager
+def _mujoco_warnings():
+    """Collect MuJoCo's warnings instead of letting them reach the user (absl or stdout).
+
+    A bad floor plan is refused in one line; its ``XML contains a 'NaN'`` warnings, one per
+    value, would otherwise print before it. The previous handler is restored afterwards.
+    """
+    import mujoco
+
+    messages: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda msg: messages.append(str(msg)))
+    try:
+        yield messages
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def _parse(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
     import mujoco
 
@@ -199,11 +218,15 @@ def _parse(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
         ET.parse(path)
     except ET.ParseError as exc:
         raise ScenarioError(f"{path}: malformed XML: {exc}") from None
-    try:
-        model = mujoco.MjModel.from_xml_path(str(path))
-    except ValueError as exc:
-        msg = " ".join(str(exc).split())
-        raise ScenarioError(f"{path}: invalid MJCF: {msg}") from None
+    with _mujoco_warnings() as warned:
+        try:
+            model = mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as exc:
+            msg = " ".join(str(exc).split())
+            raise ScenarioError(f"{path}: invalid MJCF: {msg}") from None
+    nan = [w for w in warned if "NaN" in w]
+    if nan:
+        raise ScenarioError(f"{path}: invalid MJCF: {' '.join(nan[0].split())}")
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     where = str(path)
