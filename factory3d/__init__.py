@@ -20,6 +20,12 @@ from factory3d.physics import (  # noqa: E402
 )
 from factory3d.plan_image import draw_plan  # noqa: E402
 from factory3d.render import CAMERAS, FactoryRenderer, camera_names  # noqa: E402
+from factory3d.roundcache import (  # noqa: E402
+    CACHE_ENV,
+    RoundCache,
+    default_cache_path,
+    resolve_cache_path,
+)
 from factory3d.scenario import BUILTIN, Scenario, builtin_path  # noqa: E402
 
 __version__ = "0.1.0"
@@ -44,6 +50,7 @@ def load_scenario(name_or_path: str, **kw) -> Scenario:
 
 __all__ = [
     "ActionError",
+    "CACHE_ENV",
     "CAMERAS",
     "FactoryRenderer",
     "Errand",
@@ -54,6 +61,7 @@ __all__ = [
     "PhysicsError",
     "PhysicsRunner",
     "PrecisionSchedule",
+    "RoundCache",
     "RoundResult",
     "Scenario",
     "ScenarioError",
@@ -61,10 +69,12 @@ __all__ = [
     "__version__",
     "builtin_path",
     "camera_names",
+    "default_cache_path",
     "draw_plan",
     "gl_backend",
     "list_scenarios",
     "load_scenario",
     "make_env",
     "reference_time",
+    "resolve_cache_path",
 ]

@@ -26,6 +26,7 @@ from pettingzoo import ParallelEnv
 from factory3d import logistics as L
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
 from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
+from factory3d.roundcache import RoundCache
 from factory3d.scenario import BUILTIN, Scenario
 
 __all__ = ["DELAY_SCALE", "FactoryConfig", "FactoryEnv", "make_env"]
@@ -81,6 +82,11 @@ class FactoryConfig:
     """folder for debug images of time-outs, collisions and physics faults"""
     max_debug_images: int = 20
     """debug images saved at most (the rest are only logged)"""
+    physics_cache: str | None = None
+    """exact memo of physics rounds (:mod:`factory3d.roundcache`): an SQLite file path;
+    None: ``$QMARL_PHYSICS_CACHE``, else the user cache dir
+    (``$XDG_CACHE_HOME/qmarl-factory/physics-rounds.sqlite``); ``"off"``: simulate every
+    round and never touch the disk"""
 
     def validate(self) -> None:
         if self.drive not in ("planar", "wheels"):
@@ -106,6 +112,10 @@ class FactoryConfig:
         if self.render_mode not in (None, "rgb_array"):
             raise ScenarioError(
                 f"render_mode must be None or 'rgb_array', got {self.render_mode!r}"
+            )
+        if self.physics_cache is not None and not isinstance(self.physics_cache, str | Path):
+            raise ScenarioError(
+                f"physics_cache must be a path, 'off' or None, got {self.physics_cache!r}"
             )
         if not all(0 < p <= 1 for p in self.precisions):
             raise ScenarioError(f"precisions must be in (0, 1], got {self.precisions}")
@@ -155,6 +165,7 @@ class FactoryEnv(ParallelEnv):
         self.physics = PhysicsRunner(
             sc, drive=cfg.drive, frame_interval=cfg.frame_interval if cfg.render_mode else None
         )
+        self.physics.cache = RoundCache.open(cfg.physics_cache, self.physics.digest, self.n)
         self.tau_ref = self.physics.tau_ref()
         obs_dim = self.bits + 1 + self.m + 2
         self._obs_space = spaces.Box(0.0, 1.0, shape=(obs_dim,), dtype=np.float32)
@@ -238,9 +249,36 @@ class FactoryEnv(ParallelEnv):
         return self._get_renderer().frame(self)
 
     def close(self) -> None:
+        if self.physics.cache is not None:
+            self.physics.cache.close()
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    # -- joint errands (what the physics cache is keyed by) --------------------------------------
+    @property
+    def n_joint_errands(self) -> int:
+        """``(2 M)^N``: every AMR's (destination warehouse, QC request), jointly."""
+        return (2 * self.m) ** self.n
+
+    def joint_errand(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(destinations, qc)`` of joint errand ``index``: base-2M digits, AMR 0 first,
+        each digit ``i * 2 + q``."""
+        if not 0 <= index < self.n_joint_errands:
+            raise ActionError(f"joint errand {index} out of range [0, {self.n_joint_errands})")
+        digits = np.array([(index // (2 * self.m) ** k) % (2 * self.m) for k in range(self.n)])
+        return digits // 2, digits % 2
+
+    def run_errand(self, dest, qc) -> tuple[RoundResult, bool]:
+        """Drive one joint errand (through the physics cache, as ``step`` does) without
+        touching the episode; returns the result and whether it came from the cache."""
+        dest, qc = np.asarray(dest, dtype=int), np.asarray(qc, dtype=int)
+        if dest.shape != (self.n,) or qc.shape != (self.n,):
+            raise ActionError(f"need {self.n} destinations and {self.n} QC flags")
+        if not ((0 <= dest) & (dest < self.m)).all() or not np.isin(qc, (0, 1)).all():
+            raise ActionError(f"destinations must be in [0, {self.m}) and QC flags 0 or 1")
+        result = self.physics.run_round(self._errands(dest, qc))
+        return result, self.physics.last_cached
 
     # -- actions ----------------------------------------------------------------------------
     def decode_action(self, action: int) -> tuple[int, float, int]:
@@ -311,6 +349,7 @@ class FactoryEnv(ParallelEnv):
             "timeouts": 0,
             "robot_contacts": 0,
             "obstacle_contacts": 0,
+            "physics_cached_rounds": 0,
         }
         self._round_reward = 0.0
 
@@ -367,6 +406,7 @@ class FactoryEnv(ParallelEnv):
         self._episode["timeouts"] += int(result.timed_out.any())
         self._episode["robot_contacts"] += int(result.robot_contacts.sum() // 2)
         self._episode["obstacle_contacts"] += int(result.obstacle_contacts.sum())
+        self._episode["physics_cached_rounds"] += int(self.physics.last_cached)
         self._round_reward = r
         return metrics, r
 
@@ -389,6 +429,7 @@ class FactoryEnv(ParallelEnv):
             "timeout_cause": result.timeout_cause,
             "robot_contacts": int(result.robot_contacts.sum() // 2),
             "obstacle_contacts": int(result.obstacle_contacts.sum()),
+            "physics_cached": self.physics.last_cached,
         }
         if done:
             n = self.horizon
@@ -396,6 +437,7 @@ class FactoryEnv(ParallelEnv):
             for k in ("amr_load", "warehouse_load", "precision"):
                 ep[k] /= n  # averages over rounds; the rest are totals
             ep["total_reward"] = self._reward_total
+            ep["physics_cache_hit_rate"] = ep["physics_cached_rounds"] / n
             factory["episode"] = ep
         out = {}
         pa = self._per_agent

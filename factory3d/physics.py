@@ -33,6 +33,7 @@ import numpy as np
 
 from factory3d.compose import DRIVES, FactoryModel, compose
 from factory3d.errors import PhysicsError
+from factory3d.roundcache import RoundCache, errand_key, model_digest
 from factory3d.scenario import AMR_HALF, Scenario, Station
 
 __all__ = [
@@ -169,6 +170,10 @@ class PhysicsRunner:
         # contact, "timeout" before the robots are recovered (debug images hook in here)
         self.event_callback: Callable[[str, list[int], float], None] | None = None
         self.timeout = float(scenario.constants["round_timeout"])
+        # exact memo of rounds (factory3d.roundcache); None simulates every round
+        self.cache: RoundCache | None = None
+        self.last_cached = False  # whether the last round came from the cache
+        self._digest: str | None = None
         self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         a = self.fm.qpos_adr
         self._pose_idx = np.column_stack([a, a + 1, a + 2])
@@ -181,6 +186,13 @@ class PhysicsRunner:
     # -- setup ----------------------------------------------------------------------------
     def reset(self) -> None:
         """Every AMR parked in its home bay, at rest; the clock back at zero."""
+        self.dock()
+
+    def dock(self) -> None:
+        """Snap every AMR into its home bay at rest, as a docking station aligns it, with a
+        fresh MuJoCo state (no velocities, controls, solver warm start or contacts carried
+        over) and the round clock at zero. Every round starts here, so a round's result is a
+        pure function of the model, the controller and the joint errand."""
         mujoco.mj_resetData(self.model, self.data)
         self.park_all()
         self.sim_time = 0.0
@@ -268,6 +280,18 @@ class PhysicsRunner:
         """
         if len(errands) != self.n:
             raise ValueError(f"expected {self.n} errands, got {len(errands)}")
+        self.dock()
+        self.last_cached = False
+        rendering = frame_callback is not None and bool(self.frame_interval)
+        key = None
+        if self.cache is not None and not rendering and self.control_log is None:
+            key = self.round_key(errands)
+            hit = self.cache.get(key)
+            # a round whose events call event_callback (debug images) is simulated again
+            if hit is not None and (self.event_callback is None or not _has_events(hit)):
+                self.last_cached = True
+                self.sim_time = hit.sim_time
+                return hit
         result = _Fleet(self, errands).run(frame_callback)
         if result.timed_out.any():  # the fleet manager recovers the robots to their bays
             if self.event_callback is not None:
@@ -275,7 +299,20 @@ class PhysicsRunner:
                     "timeout", np.flatnonzero(result.timed_out).tolist(), self.sim_time
                 )
             self.park_all()
+        if key is not None and (self.event_callback is None or not _has_events(result)):
+            self.cache.put(key, result)
         return result
+
+    @property
+    def digest(self) -> str:
+        """Digest of the model, drive and controller code (:func:`roundcache.model_digest`)."""
+        if self._digest is None:
+            self._digest = model_digest(self.model, self.drive)
+        return self._digest
+
+    def round_key(self, errands: list[Errand]) -> str:
+        """Cache key of a round under this model digest: control rate, time-out, errands."""
+        return f"nstep={self.nstep};timeout={self.timeout!r};" + errand_key(errands)
 
     def _actuate(self, v: np.ndarray, omega: np.ndarray, yaw: np.ndarray) -> None:
         c, a = self.data.ctrl, self.fm.ctrl_adr
@@ -294,6 +331,11 @@ class PhysicsRunner:
         r, half = self.fm.wheel_radius, self.fm.wheel_base / 2
         c[a] = (v - omega * half) / r
         c[a + 1] = (v + omega * half) / r
+
+
+def _has_events(result: RoundResult) -> bool:
+    """Whether the round called ``event_callback`` (a robot-robot contact or a time-out)."""
+    return bool(result.robot_contacts.any() or result.timed_out.any())
 
 
 CORRIDOR_HALF_WIDTH = 0.85  # m: a robot's half width (0.3) + another's circumscribed radius

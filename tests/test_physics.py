@@ -73,6 +73,25 @@ def test_both_drive_models_reach_every_station(name, drive):
     assert set(res.stop_order) == {s.station.name for s in stops}
 
 
+def test_every_round_starts_docked_at_rest_with_a_fresh_clock(default):
+    runner = PhysicsRunner(default, drive="planar")
+    errands = [
+        Errand([Stop(default.warehouses[k % 2], 3.0), Stop(h, 3.0)])
+        for k, h in enumerate(runner.homes)
+    ]
+    first = runner.run_round(errands)
+    # the robots end near, not exactly in, their bays; displace and spin one on top
+    runner.data.qpos[runner.fm.qpos_adr[2]] += 0.3
+    runner.data.qvel[runner.fm.qvel_adr[2] + 2] = 1.0
+    second = runner.run_round(errands)
+    assert second.sim_time == first.sim_time and second.steps == first.steps
+    for k in ("travel_time", "distance", "wait_time"):
+        assert getattr(first, k).tobytes() == getattr(second, k).tobytes()
+    runner.dock()
+    assert runner.sim_time == 0.0 and not runner.data.qvel.any()
+    assert np.allclose(runner.poses(), [[*h.pos, h.yaw] for h in runner.homes])
+
+
 def test_time_out_is_reported_with_its_cause(default):
     runner = PhysicsRunner(default, n_amrs=1, drive="planar")
     runner.timeout = 5.0
@@ -81,9 +100,20 @@ def test_time_out_is_reported_with_its_cause(default):
     assert np.linalg.norm(runner.poses()[0, :2] - runner.homes[0].pos) < 1e-6  # recovered
 
 
+def after_docking(runner, fault):
+    """Inject ``fault(runner)`` right after the round's docking (which resets the state)."""
+    dock = runner.dock
+
+    def faulty():
+        dock()
+        fault(runner)
+
+    runner.dock = faulty
+
+
 def test_nan_state_raises_physics_error_naming_robot_and_time(default):
     runner = PhysicsRunner(default, n_amrs=2, drive="planar")
-    runner.data.qpos[runner.fm.qpos_adr[1]] = math.nan
+    after_docking(runner, lambda r: r.data.qpos.__setitem__(r.fm.qpos_adr[1], math.nan))
     errands = [Errand([Stop(default.warehouses[0], 1.0), Stop(h, 1.0)]) for h in runner.homes]
     with pytest.raises(PhysicsError, match=r"amr1 at t = \d+\.\d+ s"):
         runner.run_round(errands)
@@ -92,8 +122,12 @@ def test_nan_state_raises_physics_error_naming_robot_and_time(default):
 def test_tipped_over_robot_raises(default):
     runner = PhysicsRunner(default, n_amrs=1, drive="wheels")
     a = runner.fm.qpos_adr[0]
-    runner.data.qpos[a + 2] = 0.4
-    runner.data.qpos[a + 3 : a + 7] = [math.cos(0.8), math.sin(0.8), 0, 0]  # rolled 92 degrees
+
+    def roll(r):
+        r.data.qpos[a + 2] = 0.4
+        r.data.qpos[a + 3 : a + 7] = [math.cos(0.8), math.sin(0.8), 0, 0]  # rolled 92 degrees
+
+    after_docking(runner, roll)
     with pytest.raises(PhysicsError, match="amr0 tipped over"):
         runner.run_round([Errand([Stop(default.warehouses[0], 1.0), Stop(runner.homes[0], 1.0)])])
 
