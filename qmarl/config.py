@@ -1,35 +1,44 @@
-"""The training configuration: one dataclass, a docstring per field, loadable from TOML."""
+"""The run configuration: one surface, three tables, loadable from TOML.
+
+* ``[train]`` -- Algorithm 1 and the learning options (:class:`TrainConfig`'s fields);
+* ``[env]`` -- passed unchanged to ``factory3d.make_env`` (scenario, drive, n_amrs,
+  episode_rounds, reward weights w_d / w_b / w_W, quantity levels, precisions, ...); an absent
+  key means the floor plan's default, and the CLI records the values actually used;
+* ``[model.<scheme>]`` -- keyword arguments of that scheme's constructor (``qmarl.schemes``);
+  a key the scheme does not take is an error naming the key.
+
+A file may start with ``extends = "other.toml"`` (relative to itself): its tables are read
+first and this file's keys override them, so ``configs/`` is a base file plus small
+per-scheme files. The paper's literal Table II is ``configs/paper.toml``; every option that
+is not in the paper is off there (its default here is the paper's value too).
+"""
 
 from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from qmarl.errors import ConfigError
 
 __all__ = ["TrainConfig", "dump_toml", "load_config"]
 
+ENV_KEYS_IN_TRAIN = ("scenario", "drive", "n_amrs", "episode_rounds")
+MODEL_KEYS_IN_TRAIN = ("beta_actor", "beta_critic", "n_rotations")
+ADVANTAGES = ("td", "gae")
+
 
 @dataclass
 class TrainConfig:
-    """Algorithm 1's settings; defaults are the paper's Table II."""
+    """Algorithm 1's settings; defaults are the paper's Table II and its Algorithm 1."""
 
     scheme: str = "proposed"
-    """benchmark scheme: proposed, comp1, comp2, comp3 or comp4"""
-    scenario: str = "lcd_factory"
-    """built-in floor plan name or path to an MJCF floor plan"""
-    drive: str = "planar"
-    """physics drive model of the AMRs: planar or wheels"""
-    n_amrs: int = 0
-    """AMRs (0: the floor plan's own number)"""
-    episode_rounds: int = 0
-    """decision rounds per episode (0: the floor plan's, 30)"""
+    """benchmark scheme: proposed, comp1, comp2, comp3, comp4 or rule"""
     episodes: int = 1000
-    """training episodes (each collects one episode from every environment)"""
+    """training updates; each collects one episode from every one of the ``envs`` environments"""
     envs: int = 1
-    """K environments stepped in lockstep per episode"""
+    """K environments stepped in lockstep per update (the paper: 1)"""
     workers: int = 0
     """worker processes stepping the environments (0: in this process)"""
     seed: int = 0
@@ -47,17 +56,56 @@ class TrainConfig:
     weight_decay: float = 1e-5
     """Adam weight decay"""
     target_update: int = 10
-    """episodes between copies of the critic into the target critic"""
-    beta_actor: float = 3.0
-    """beta_a: scale of the actor's observable before the softmax"""
-    beta_critic: float = 35.0
-    """beta_c: scale of the critic's observable"""
-    n_rotations: int = 54
-    """trainable rotations per circuit (the paper's 54 gates)"""
-    checkpoint_every: int = 10
-    """episodes between checkpoints"""
+    """updates between copies of the critic into the target critic (advantage = td)"""
+    checkpoint_every: int = 1
+    """updates between checkpoints (a checkpoint of these models is a few kB)"""
     normalize_advantage: bool = False
-    """standardise the TD errors y_t over the batch in the actor loss (not in the paper)"""
+    """standardise the advantages over the batch in the actor loss (not in the paper)"""
+    advantage: str = "td"
+    """actor weight: td (the paper's one-step TD error on the target critic) or gae
+    (generalised advantage estimation on the online critic, Schulman et al. 2016)"""
+    gae_lambda: float = 0.95
+    """lambda of GAE (advantage = gae); the critic regresses on the lambda-returns"""
+    epochs: int = 1
+    """passes over each collected batch (the paper: 1)"""
+    clip_ratio: float = 0.0
+    """PPO's clipped importance ratio for epochs after the first (0: off, plain policy gradient)"""
+    entropy_coef: float = 0.0
+    """weight of the mean policy entropy bonus in the actor loss (0: off)"""
+    reward_scale: float = 1.0
+    """learning uses ``reward_scale * r`` so the returns fit the critic's output range (the
+    quantum critic's V lies in [-beta_c, beta_c]); reported rewards are never scaled"""
+    max_grad_norm: float = 0.0
+    """clip each network's gradient norm to this value (0: off)"""
+    lr_decay: bool = False
+    """decay both learning rates linearly to 0 over the run"""
+    env: dict = field(default_factory=dict)
+    """``[env]``: keyword arguments of ``factory3d.make_env`` (absent: the floor plan's default)"""
+    model: dict = field(default_factory=dict)
+    """``[model.<scheme>]``: per-scheme constructor options, keyed by scheme name"""
+
+    @classmethod
+    def from_dict(cls, values: dict, where: str) -> TrainConfig:
+        """A config from a checkpoint's or a task's dictionary, refusing unknown keys."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown configuration key '{unknown[0]}' (written by another version?)"
+            )
+        return cls(**values).validate(where)
+
+    # -- derived --------------------------------------------------------------------------
+    @property
+    def scenario(self) -> str:
+        """The floor plan of ``[env]`` (a built-in name or an MJCF path)."""
+        return str(self.env.get("scenario", "lcd_factory"))
+
+    def model_options(self) -> dict:
+        """The chosen scheme's constructor options, defaults filled in."""
+        from qmarl.schemes import get_scheme
+
+        return get_scheme(self.scheme).resolve(self.model.get(self.scheme, {}))
 
     def validate(self, where: str = "config") -> TrainConfig:
         from qmarl.schemes import SCHEMES
@@ -65,9 +113,10 @@ class TrainConfig:
         def bad(key, msg):
             raise ConfigError(f"{where}: key '{key}': {msg}")
 
+        types = {"int": int, "float": float, "str": str, "bool": bool, "dict": dict}
         for f in fields(self):
             v = getattr(self, f.name)
-            want = {"int": int, "float": float, "str": str, "bool": bool}[f.type]
+            want = types[f.type]
             if want is float and isinstance(v, int) and not isinstance(v, bool):
                 setattr(self, f.name, float(v))
                 v = float(v)
@@ -75,10 +124,10 @@ class TrainConfig:
                 bad(f.name, f"must be {'an' if want is int else 'a'} {f.type}, got {v!r}")
         if self.scheme not in SCHEMES:
             bad("scheme", f"unknown scheme {self.scheme!r}; choose one of {', '.join(SCHEMES)}")
-        if self.drive not in ("planar", "wheels"):
-            bad("drive", f"must be planar or wheels, got {self.drive!r}")
         if self.grad not in ("backprop", "parameter_shift"):
             bad("grad", f"must be backprop or parameter_shift, got {self.grad!r}")
+        if self.advantage not in ADVANTAGES:
+            bad("advantage", f"must be one of {', '.join(ADVANTAGES)}, got {self.advantage!r}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             bad("device", f"must be cpu or cuda, got {self.device!r}")
         for key, lo in (
@@ -86,52 +135,122 @@ class TrainConfig:
             ("envs", 1),
             ("target_update", 1),
             ("checkpoint_every", 1),
-            ("n_rotations", 1),
+            ("epochs", 1),
         ):
             if getattr(self, key) < lo:
                 bad(key, f"must be >= {lo}, got {getattr(self, key)}")
-        for key in ("workers", "n_amrs", "episode_rounds", "seed"):
+        for key in ("workers", "seed"):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
-        if not (0.0 <= self.gamma <= 1.0):
-            bad("gamma", f"must be in [0, 1], got {self.gamma}")
+        for key in ("gamma", "gae_lambda"):
+            if not (0.0 <= getattr(self, key) <= 1.0):
+                bad(key, f"must be in [0, 1], got {getattr(self, key)}")
         for key in ("actor_lr", "critic_lr"):
             v = getattr(self, key)
             if not (math.isfinite(v) and 0.0 < v <= 1.0):
                 bad(key, f"must be in (0, 1], got {v}")
-        for key in ("weight_decay", "beta_actor", "beta_critic"):
+        for key in ("weight_decay", "clip_ratio", "entropy_coef", "max_grad_norm"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0.0):
                 bad(key, f"must be a finite number >= 0, got {v}")
+        if not (math.isfinite(self.reward_scale) and self.reward_scale > 0.0):
+            bad("reward_scale", f"must be a finite number > 0, got {self.reward_scale}")
+        for key in MODEL_KEYS_IN_TRAIN:
+            if key in self.env:
+                bad(f"env.{key}", "is a model option; put it under [model.<scheme>]")
+        for name, table in self.model.items():
+            if name not in SCHEMES:
+                bad(f"model.{name}", f"unknown scheme; choose one of {', '.join(SCHEMES)}")
+            if not isinstance(table, dict):
+                bad(f"model.{name}", "must be a table of the scheme's options")
+            try:
+                SCHEMES[name].resolve(table)
+            except ConfigError as exc:
+                raise ConfigError(f"{where}: {exc}") from None
         return self
 
 
-def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
-    """Read a TOML file (flat keys of :class:`TrainConfig`, or under a ``[train]`` table)."""
-    path = Path(path)
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A TOML file's tables with its ``extends`` chain merged in (the file's keys win)."""
     if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
+        where = f" (extended by {seen[-1]})" if seen else ""
+        raise ConfigError(f"{path}: config file not found{where}")
+    if path.resolve() in seen:
+        raise ConfigError(f"{path}: 'extends' forms a cycle")
     try:
         data = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
-    data = data.get("train", data)
-    names = {f.name for f in fields(TrainConfig)}
-    for key in data:
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: key 'extends' must be a file name, got {parent!r}")
+    base = _read_toml(path.parent / parent, (*seen, path.resolve()))
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            merged = dict(base[key])
+            for k, v in value.items():  # one level deeper for [model.<scheme>]
+                merged[k] = (merged[k] | v) if isinstance(v, dict) and k in merged else v
+            base[key] = merged
+        else:
+            base[key] = value
+    return base
+
+
+def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    """Read ``[train]``, ``[env]`` and ``[model.<scheme>]`` of a TOML file (see the module)."""
+    path = Path(path)
+    data = _read_toml(path)
+    if "train" in data:
+        train, others = data["train"], {k: v for k, v in data.items() if k != "train"}
+    else:  # flat keys of [train]
+        train = {k: v for k, v in data.items() if not isinstance(v, dict)}
+        others = {k: v for k, v in data.items() if isinstance(v, dict)}
+    for key in others:
+        if key not in ("env", "model"):
+            raise ConfigError(
+                f"{path}: unknown table or key '{key}' (known tables: train, env, model)"
+            )
+    names = {f.name for f in fields(TrainConfig)} - {"env", "model"}
+    for key in train:
+        if key in ENV_KEYS_IN_TRAIN:
+            raise ConfigError(f"{path}: key '{key}' belongs in the [env] table")
+        if key in MODEL_KEYS_IN_TRAIN:
+            raise ConfigError(f"{path}: key '{key}' belongs in a [model.<scheme>] table")
         if key not in names:
             raise ConfigError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(names))})")
     cfg = base or TrainConfig()
-    values = asdict(cfg) | data
+    values = asdict(cfg) | train
+    values["env"] = dict(cfg.env) | dict(data.get("env", {}))
+    model = {k: dict(v) for k, v in cfg.model.items()}
+    for name, table in dict(data.get("model", {})).items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: key 'model.{name}' must be a [model.{name}] table")
+        model[name] = model.get(name, {}) | table
+    values["model"] = model
     return TrainConfig(**values).validate(str(path))
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
 def dump_toml(cfg: TrainConfig) -> str:
-    """The config as TOML (every field, so a run directory documents itself)."""
-    lines = ["# qmarl train configuration (every field; see qmarl/config.py)", "[train]"]
+    """The config as TOML: every field, the env values and the chosen scheme's model options,
+    so a run directory reproduces itself."""
+    lines = ["# qmarl run configuration (every value used; see qmarl/config.py)", "[train]"]
     for f in fields(cfg):
-        v = getattr(cfg, f.name)
-        text = (
-            f'"{v}"' if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else repr(v)
-        )
-        lines.append(f"{f.name} = {text}")
+        if f.name not in ("env", "model"):
+            lines.append(f"{f.name} = {_toml_value(getattr(cfg, f.name))}")
+    lines += ["", "[env]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.env.items() if v is not None]
+    lines += ["", f"[model.{cfg.scheme}]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.model_options().items()]
     return "\n".join(lines) + "\n"

@@ -34,12 +34,11 @@ def load_policy(
     if not run.path.is_dir():
         raise CheckpointError(f"{run.path}: no such run directory")
     state = load_checkpoint(run.checkpoint)
-    cfg = TrainConfig(**state["config"]).validate(str(run.checkpoint))
+    cfg = TrainConfig.from_dict(state["config"], str(run.checkpoint))
     cfg.device = device
-    n_agents, n_obs, n_state, n_actions = state["sizes"]
     if sizes_of is not None:
         check_checkpoint(state, run.checkpoint, cfg.scheme, sizes_of(cfg))
-    actor, _, _ = build_models(cfg, n_obs, n_state, n_actions)
+    actor, _, _ = build_models(cfg, state["sizes"])
     try:
         actor.load_state_dict(state["actor"])
     except RuntimeError as exc:

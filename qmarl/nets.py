@@ -5,7 +5,10 @@ ansatz, ``pi = softmax(beta_a <O_a>)`` with ``beta_a = 3`` (paper eqs. for pi_th
 centralised critic: 2-variable dense encoding of the state, one qubit per two entries,
 ``V = beta_c <O_c>`` with ``beta_c = 35``. When there are more actions than qubits the actor
 reads <Z_i> and then <Z_i Z_j> products so that every action has its own logit
-(:func:`qmarl.quantum.readout_for`). Classical networks are linear layers with tanh; the
+(:func:`qmarl.quantum.readout_for`); the ``factored`` readout instead gives every value of the
+three action factors (destination, quantity, QC) one qubit, ``logit(i, p, q) = beta_a (<Z_i> +
+<Z_{M+p}> + <Z_{M+|P|+q}>)``, so the policy is a product of three small softmaxes (same
+parameters, a better readout). Classical networks are linear layers with tanh; the
 classical schemes' critics are VDN-style: one small value head per agent observation, summed.
 """
 
@@ -13,9 +16,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
+from qmarl.errors import ConfigError
+from qmarl.layout import FactoryLayout
 from qmarl.quantum import VQC, Readout, readout_for
 
 __all__ = [
@@ -24,6 +30,7 @@ __all__ = [
     "QuantumActor",
     "QuantumCritic",
     "RandomActor",
+    "RuleActor",
     "VDNCritic",
     "count_parameters",
 ]
@@ -44,8 +51,27 @@ def _mlp(sizes: list[int], seed: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+READOUTS = ("paper", "factored")
+
+
+def factor_matrix(layout: FactoryLayout) -> torch.Tensor:
+    """(M + |P| + 2, n_actions) 0/1 matrix: row j is 1 on the actions whose factor value is j."""
+    m, levels, _ = layout.factors
+    a = np.arange(m * levels * 2)
+    i, p, q = layout.split(a)
+    rows = np.zeros((m + levels + 2, len(a)), dtype=np.float32)
+    rows[i, a] = 1.0
+    rows[m + p, a] = 1.0
+    rows[m + levels + q, a] = 1.0
+    return torch.from_numpy(rows)
+
+
 class QuantumActor(nn.Module):
-    """Parameter-shared quantum policy: logits = beta_a * <O_a>(z)."""
+    """Parameter-shared quantum policy: logits = beta_a * <O_a>(z) (paper eq. for pi_theta).
+
+    ``readout``: ``"paper"`` (one <Z> per action) or ``"factored"`` (one <Z> per action-factor
+    value, summed per action; needs ``layout``).
+    """
 
     def __init__(
         self,
@@ -54,23 +80,41 @@ class QuantumActor(nn.Module):
         beta: float = 3.0,
         n_rotations: int = 54,
         seed: int = 0,
+        readout: str = "paper",
+        layout: FactoryLayout | None = None,
         **vqc,
     ):
         super().__init__()
+        if readout not in READOUTS:
+            raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {readout!r}")
         self.beta = beta
+        factors = None
+        if readout == "factored":
+            factors = factor_matrix(layout)
+            if factors.shape[0] > n_obs:
+                raise ConfigError(
+                    f"the factored readout needs {factors.shape[0]} qubits, the actor has {n_obs}"
+                )
+            circuit_readout = Readout("z", qubits=list(range(factors.shape[0])))
+        else:
+            circuit_readout = readout_for(n_obs, n_actions)
+        self.register_buffer("factors", factors)
         self.vqc = VQC(
             n_obs,
             n_obs,
             "angle",
             n_rotations=n_rotations,
-            readout=readout_for(n_obs, n_actions),
+            readout=circuit_readout,
             seed=seed,
             **vqc,
         )
         self.n_actions = n_actions
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.beta * self.vqc(obs)[:, : self.n_actions]
+        z = self.vqc(obs)
+        if self.factors is not None:
+            return self.beta * (z @ self.factors.to(z.dtype))
+        return self.beta * z[:, : self.n_actions]
 
 
 class QuantumCritic(nn.Module):
@@ -140,3 +184,50 @@ class RandomActor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return obs.new_zeros(obs.shape[0], self.n_actions)
+
+
+class RuleActor(nn.Module):
+    """``rule``: a hand-written heuristic on each AMR's own observation (no parameters).
+
+    * destination: the fleet is split over the warehouses in shares ``softmax(-gain * fill)``
+      (an emptier warehouse gets more AMRs); AMR k takes the warehouse whose cumulative share
+      covers ``(k + 1/2) / N``, so a shared rule does not herd;
+    * quantity: the largest level the AMR actually carries (levels evenly spaced from
+      ``p_min`` to ``p_max``, as fractions of the AMR capacity), else the smallest;
+    * quality control: only when the load's precision is below ``qc_below`` (0: never, as QC
+      costs ``w_d tau_qual = 0.3`` plus the detour and gains at most ``1 - 0.619``).
+
+    Its logits are 0 on the chosen action and -1e9 elsewhere, so greedy and sampled agree.
+    """
+
+    def __init__(
+        self, layout: FactoryLayout, gain: float, p_min: float, p_max: float, qc_below: float
+    ):
+        super().__init__()
+        self.layout, self.gain, self.qc_below = layout, gain, qc_below
+        n = layout.n_levels
+        self.levels = np.linspace(p_min, p_max, n) if n > 1 else np.array([p_min])
+
+    def choose(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B,) for observations (B, n_obs)."""
+        lay = self.layout
+        bits = obs[:, : lay.bits] > 0.5
+        k = (bits * (1 << np.arange(lay.bits - 1, -1, -1))).sum(axis=1)
+        share = np.exp(-self.gain * obs[:, lay.warehouses])
+        share /= share.sum(axis=1, keepdims=True)
+        pos = (k + 0.5) / lay.n_agents
+        dest = np.minimum(
+            (np.cumsum(share, axis=1) < pos[:, None]).sum(axis=1), lay.n_warehouses - 1
+        )
+        own = obs[:, lay.own_load]
+        fits = self.levels[None, :] <= own[:, None] + 1e-9
+        level = np.where(fits.any(axis=1), fits.sum(axis=1) - 1, 0)
+        qc = (obs[:, lay.precision] < self.qc_below).astype(int)
+        return lay.action(dest, level, qc)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        a = torch.as_tensor(self.choose(obs.detach().cpu().numpy()), device=obs.device)
+        m, levels, q = self.layout.factors
+        logits = obs.new_full((obs.shape[0], m * levels * q), -1e9)
+        logits[torch.arange(len(a)), a] = 0.0
+        return logits

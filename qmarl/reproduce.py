@@ -98,7 +98,7 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
     from qmarl.runlog import RunDir
 
     torch.set_num_threads(1)
-    cfg = TrainConfig(**cfg_dict).validate(run_dir)
+    cfg = TrainConfig.from_dict(cfg_dict, run_dir)
     run = RunDir(run_dir)
     done_file = run.path / "evaluation.json"
     if done_file.exists():
@@ -135,7 +135,7 @@ def robustness_run(run_dir: str, runs: int, env_fn: Callable, options: dict) -> 
 
     torch.set_num_threads(1)
     cfg, actor = load_policy(run_dir)
-    cfg.episode_rounds = 60
+    cfg.env = cfg.env | {"episode_rounds": 60}
     policy = Policy(actor)
     precision, qc = [], []
     with EnvPool(env_fn(cfg), 1, 0) as pool:
@@ -282,7 +282,7 @@ def reproduce(
                                 "scheme": scheme,
                                 "seed": seed,
                                 "episodes": episodes,
-                                "episode_rounds": rounds,
+                                "env": base.env | ({"episode_rounds": rounds} if rounds else {}),
                             }
                         )
                     )

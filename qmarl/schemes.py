@@ -1,4 +1,4 @@
-"""The five benchmark schemes of the paper's Table III, as a registry.
+"""The benchmark schemes of the paper's Table III and two references, as a registry.
 
 | name | actor | critic | parameters (default scenario) |
 |---|---|---|---|
@@ -7,83 +7,187 @@
 | comp2 | classical | classical, VDN | 76 + 31 = 107 |
 | comp3 | classical | classical, VDN | 20,952 + 19,993 = 40,945 |
 | comp4 | random walk | none | 0 |
+| rule | hand-written heuristic (:class:`qmarl.nets.RuleActor`) | none | 0 |
+
+Each scheme is one builder function; its keyword-only arguments are the scheme's model
+options (the ``[model.<scheme>]`` table of a config), with the paper's values as defaults.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from torch import nn
 
 from qmarl.errors import ConfigError
+from qmarl.layout import FactoryLayout
 from qmarl.nets import (
     ClassicalActor,
     MLPCritic,
     QuantumActor,
     QuantumCritic,
     RandomActor,
+    RuleActor,
     VDNCritic,
 )
 
 __all__ = ["SCHEMES", "Scheme", "get_scheme"]
 
+Sizes = tuple[int, int, int, int]  # agents, observation size, state size, actions
+
 
 @dataclass(frozen=True)
 class Scheme:
-    """How to build one row of Table III for given observation/state/action sizes."""
+    """How to build one row of Table III for given environment sizes."""
 
     name: str
     description: str
     paper_parameters: str
-    actor: Callable[..., nn.Module]
-    critic: Callable[..., nn.Module] | None
+    builder: Callable[..., tuple[nn.Module, nn.Module | None]]
     quantum: bool
+    learns: bool = True
+
+    def options(self) -> dict:
+        """The scheme's model options and their defaults."""
+        sig = inspect.signature(self.builder).parameters.values()
+        return {p.name: p.default for p in sig if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+    def resolve(self, options: dict) -> dict:
+        """``options`` over the defaults; a key the scheme does not take is an error."""
+        known = self.options()
+        for key, value in options.items():
+            if key not in known:
+                raise ConfigError(
+                    f"key 'model.{self.name}.{key}': scheme {self.name} has no option {key!r}"
+                    + (f" (options: {', '.join(known)})" if known else " (it takes none)")
+                )
+            want = type(known[key])
+            if want is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, want) or isinstance(value, bool) != (want is bool):
+                raise ConfigError(
+                    f"key 'model.{self.name}.{key}': must be a {want.__name__}, got {value!r}"
+                )
+        return known | options
 
     def build(
-        self, n_obs: int, n_state: int, n_actions: int, seed: int, **vqc
+        self, sizes: Sizes, seed: int, grad: str = "backprop", options: dict | None = None
     ) -> tuple[nn.Module, nn.Module | None]:
-        actor = self.actor(n_obs, n_actions, seed, vqc)
-        critic = None if self.critic is None else self.critic(n_obs, n_state, seed, vqc)
-        return actor, critic
+        """``(actor, critic)``; the critic is None for the schemes that do not learn."""
+        opts = self.resolve(options or {})
+        extra = {"grad": grad} if self.quantum else {}
+        return self.builder(tuple(sizes), seed, **extra, **opts)
+
+
+def _proposed(
+    sizes: Sizes,
+    seed: int,
+    grad: str = "backprop",
+    *,
+    beta_actor: float = 3.0,
+    beta_critic: float = 35.0,
+    n_rotations: int = 54,
+    readout: str = "paper",
+):
+    n, o, st, a = sizes
+    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+    actor = QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
+    return actor, QuantumCritic(st, beta_critic, n_rotations, seed + 1, grad=grad)
+
+
+def _comp1(
+    sizes: Sizes,
+    seed: int,
+    grad: str = "backprop",
+    *,
+    beta_actor: float = 3.0,
+    n_rotations: int = 54,
+    readout: str = "paper",
+    critic_hidden: int = 3,
+):
+    n, o, st, a = sizes
+    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+    actor = QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
+    return actor, MLPCritic(st, [critic_hidden], seed=seed + 1)
+
+
+def _comp2(sizes: Sizes, seed: int, *, actor_hidden: int = 4, critic_hidden: int = 3):
+    _, o, _, a = sizes
+    return (
+        ClassicalActor(o, a, [actor_hidden], seed=seed),
+        VDNCritic(o, [critic_hidden], seed=seed + 1),
+    )
+
+
+def _comp3(sizes: Sizes, seed: int, *, hidden: int = 136):
+    _, o, _, a = sizes
+    return (
+        ClassicalActor(o, a, [hidden, hidden], seed=seed),
+        VDNCritic(o, [hidden, hidden], seed=seed + 1),
+    )
+
+
+def _comp4(sizes: Sizes, seed: int):
+    _, o, _, a = sizes
+    return RandomActor(o, a), None
+
+
+def _rule(
+    sizes: Sizes,
+    seed: int,
+    *,
+    gain: float = 10.0,
+    p_min: float = 0.12,
+    p_max: float = 0.36,
+    qc_below: float = 0.0,
+):
+    n, o, _, a = sizes
+    return RuleActor(FactoryLayout.from_sizes(n, o, a), gain, p_min, p_max, qc_below), None
 
 
 SCHEMES: dict[str, Scheme] = {
-    "proposed": Scheme(
-        "proposed",
-        "quantum actor + quantum centralised critic (the paper's QMARL)",
-        "~110",
-        lambda o, a, s, v: QuantumActor(o, a, seed=s, **v),
-        lambda o, st, s, v: QuantumCritic(st, seed=s + 1, **v),
-        True,
-    ),
-    "comp1": Scheme(
-        "comp1",
-        "quantum actor + classical critic (hybrid quantum-classical A2C)",
-        "~110",
-        lambda o, a, s, v: QuantumActor(o, a, seed=s, **v),
-        lambda o, st, s, v: MLPCritic(st, [3], seed=s + 1),
-        True,
-    ),
-    "comp2": Scheme(
-        "comp2",
-        "classical actor + classical VDN critic, ~110 parameters",
-        "~110",
-        lambda o, a, s, v: ClassicalActor(o, a, [4], seed=s),
-        lambda o, st, s, v: VDNCritic(o, [3], seed=s + 1),
-        False,
-    ),
-    "comp3": Scheme(
-        "comp3",
-        "classical actor + classical VDN critic, ~40K parameters",
-        "~40K",
-        lambda o, a, s, v: ClassicalActor(o, a, [136, 136], seed=s),
-        lambda o, st, s, v: VDNCritic(o, [136, 136], seed=s + 1),
-        False,
-    ),
-    "comp4": Scheme(
-        "comp4", "random walk", "none", lambda o, a, s, v: RandomActor(o, a), None, False
-    ),
+    s.name: s
+    for s in (
+        Scheme(
+            "proposed",
+            "quantum actor + quantum centralised critic (the paper's QMARL)",
+            "~110",
+            _proposed,
+            True,
+        ),
+        Scheme(
+            "comp1",
+            "quantum actor + classical critic (hybrid quantum-classical A2C)",
+            "~110",
+            _comp1,
+            True,
+        ),
+        Scheme(
+            "comp2",
+            "classical actor + classical VDN critic, ~110 parameters",
+            "~110",
+            _comp2,
+            False,
+        ),
+        Scheme(
+            "comp3",
+            "classical actor + classical VDN critic, ~40K parameters",
+            "~40K",
+            _comp3,
+            False,
+        ),
+        Scheme("comp4", "random walk", "none", _comp4, False, learns=False),
+        Scheme(
+            "rule",
+            "hand-written heuristic on each AMR's own observation (a yardstick)",
+            "none",
+            _rule,
+            False,
+            learns=False,
+        ),
+    )
 }
 
 

@@ -16,7 +16,7 @@ from qmarl.nets import count_parameters
 from qmarl.schemes import SCHEMES
 from qmarl.toy import TargetGame
 
-PAPER_COUNTS = {"proposed": 110, "comp1": 110, "comp2": 110, "comp3": 40_000, "comp4": 0}
+PAPER_COUNTS = {"proposed": 110, "comp1": 110, "comp2": 110, "comp3": 40_000, "comp4": 0, "rule": 0}
 
 
 def factory_fn(**kw):
@@ -27,7 +27,7 @@ def factory_fn(**kw):
 
 @pytest.mark.parametrize("scheme", sorted(SCHEMES))
 def test_parameter_counts_match_table_iii(scheme):
-    actor, critic, _ = build_models(TrainConfig(scheme=scheme), 8, 16, 8)
+    actor, critic, _ = build_models(TrainConfig(scheme=scheme), [6, 8, 16, 8])
     n = count_parameters(actor) + count_parameters(critic)
     assert abs(n - PAPER_COUNTS[scheme]) <= 0.1 * PAPER_COUNTS[scheme]
 
@@ -83,7 +83,7 @@ def test_parameter_shift_and_autograd_give_the_same_first_update(scheme):
     batch = {key: v.double() if v.is_floating_point() else v for key, v in batch.items()}
     for mode in ("backprop", "parameter_shift"):
         cfg = TrainConfig(scheme=scheme, grad=mode)
-        actor, critic, target = (m.double() for m in build_models(cfg, o, s, 8))
+        actor, critic, target = (m.double() for m in build_models(cfg, [n, o, s, 8]))
         y = td_errors(
             critic,
             target,

@@ -6,15 +6,67 @@ import functools
 
 from qmarl.config import TrainConfig
 
+# the [env] values a run records (the rest -- seed, rendering, debug images -- are per call)
+RECORDED_ENV = (
+    "scenario",
+    "drive",
+    "n_amrs",
+    "episode_rounds",
+    "quantity_levels",
+    "p_min",
+    "p_max",
+    "w_d",
+    "w_b",
+    "w_W",
+    "precisions",
+)
+
 
 def env_factory(cfg: TrainConfig, **extra):
-    """A picklable zero-argument constructor of the factory environment for ``cfg``."""
+    """A picklable zero-argument constructor of the factory environment for ``cfg.env``."""
     import factory3d
 
-    factory3d.load_scenario(cfg.scenario)  # fail early, with the scenario's own message
-    kwargs = {"drive": cfg.drive} | extra
-    if cfg.n_amrs:
-        kwargs["n_amrs"] = cfg.n_amrs
-    if cfg.episode_rounds:
-        kwargs["episode_rounds"] = cfg.episode_rounds
-    return functools.partial(factory3d.make_env, cfg.scenario, **kwargs)
+    kwargs = dict(cfg.env)
+    scenario = str(kwargs.pop("scenario", "lcd_factory"))
+    factory3d.load_scenario(scenario)  # fail early, with the scenario's own message
+    return functools.partial(factory3d.make_env, scenario, **(kwargs | extra))
+
+
+def resolve_env(cfg: TrainConfig) -> TrainConfig:
+    """Fill ``cfg.env`` with every value the environment actually uses (floor-plan defaults
+    included), so the run's config.toml reproduces the run; unknown keys fail here."""
+    env = env_factory(cfg)()
+    try:
+        c = env.config
+        values = {k: getattr(c, k) for k in RECORDED_ENV}
+        values |= {"n_amrs": env.n, "episode_rounds": env.horizon}
+        values["precisions"] = [float(p) for p in values["precisions"]]
+    finally:
+        env.close()
+    cfg.env = dict(cfg.env) | values
+    return cfg
+
+
+def add_physics_cache_flag(p) -> None:
+    """``--physics-cache PATH|off`` on a subcommand's parser."""
+    p.add_argument(
+        "--physics-cache",
+        dest="physics_cache",
+        metavar="PATH|off",
+        help="exact memo of physics rounds: an SQLite file, or off "
+        "(default $QMARL_PHYSICS_CACHE, else ~/.cache/qmarl-factory/physics-rounds.sqlite)",
+    )
+
+
+def physics_cache_kwargs(args) -> dict:
+    """The env kwarg for ``--physics-cache``; also exported as ``$QMARL_PHYSICS_CACHE`` so
+    every environment this command and its workers build (probes included) uses it."""
+    import os
+
+    import factory3d
+
+    value = getattr(args, "physics_cache", None)
+    if value is None:
+        return {}
+    os.environ[factory3d.CACHE_ENV] = value
+    return {"physics_cache": value}

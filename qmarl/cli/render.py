@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from qmarl.cli.common import env_factory
     from qmarl.config import TrainConfig
     from qmarl.ctde import Policy, build_models
+    from qmarl.envpool import env_sizes
     from qmarl.evaluate import load_policy
 
     if bool(args.run_dir) == bool(args.scheme):
@@ -70,18 +71,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         cfg = TrainConfig(scheme=args.scheme).validate("command line")
         actor = None
-    if args.scenario:
-        cfg.scenario = args.scenario
-    if args.drive:
-        cfg.drive = args.drive
-    if args.rounds:
-        cfg.episode_rounds = args.rounds
+    for key, value in (
+        ("scenario", args.scenario),
+        ("drive", args.drive),
+        ("episode_rounds", args.rounds),
+    ):
+        if value:
+            cfg.env = cfg.env | {key: value}
     env = env_factory(cfg, render_mode="rgb_array", frame_interval=1.0 / args.sim_fps)()
-    obs_dim = env.observation_space(env.possible_agents[0]).shape[0]
     if actor is None:
-        actor, _, _ = build_models(
-            cfg, obs_dim, env.state_space.shape[0], env.action_space(env.possible_agents[0]).n
-        )
+        actor, _, _ = build_models(cfg, env_sizes(env))
     env.scheme_name = cfg.scheme
     renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
     env._renderer = renderer

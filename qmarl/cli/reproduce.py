@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise QmarlError(f"--workers must be >= 1, got {args.workers}")
     factory3d.load_scenario(args.scenario)
-    base = TrainConfig(scenario=args.scenario, drive=args.drive)
+    base = TrainConfig(env={"scenario": args.scenario, "drive": args.drive})
     results = reproduce(
         args.out,
         env_fn=env_factory,

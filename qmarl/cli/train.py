@@ -3,30 +3,21 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 from pathlib import Path
 
+from qmarl.cli.common import add_physics_cache_flag
 from qmarl.config import TrainConfig, load_config
 
-FLAGS = {
-    "scheme": str,
-    "scenario": str,
-    "episodes": int,
-    "envs": int,
-    "seed": int,
-    "device": str,
-    "grad": str,
-    "workers": int,
-    "drive": str,
-    "n_amrs": int,
-    "episode_rounds": int,
-}
+FLAGS = ("scheme", "episodes", "envs", "seed", "device", "grad", "workers")
+ENV_FLAGS = ("scenario", "drive", "n_amrs", "episode_rounds")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a scheme (Algorithm 1) on a factory scenario")
-    p.add_argument("--scheme", help="proposed | comp1 | comp2 | comp3 | comp4")
-    p.add_argument("--config", help="TOML file of TrainConfig fields (see configs/)")
+    p.add_argument("--scheme", help="proposed | comp1 | comp2 | comp3 | comp4 | rule")
+    p.add_argument(
+        "--config", help="TOML file with [train], [env], [model.<scheme>] tables (see configs/)"
+    )
     p.add_argument("--scenario", help="built-in floor plan name or MJCF path (default lcd_factory)")
     p.add_argument("--episodes", type=int, help="training episodes (default 1000)")
     p.add_argument("--envs", type=int, help="environments stepped in lockstep (default 1)")
@@ -41,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--force", action="store_true", help="replace a run already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_physics_cache_flag(p)
     p.add_argument(
         "--no-debug-images",
         action="store_true",
@@ -57,21 +49,23 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
         cfg = load_config(args.config)
     else:
         cfg = TrainConfig()
-    names = {f.name for f in fields(TrainConfig)}
-    values = {
-        k: getattr(args, k) for k in FLAGS if getattr(args, k, None) is not None and k in names
-    }
-    for k, v in values.items():
-        setattr(cfg, k, v)
+    for k in FLAGS:
+        if getattr(args, k, None) is not None:
+            setattr(cfg, k, getattr(args, k))
+    for k in ENV_FLAGS:
+        if getattr(args, k, None) is not None:
+            cfg.env = dict(cfg.env) | {k: getattr(args, k)}
     return cfg.validate("command line")
 
 
 def run(args: argparse.Namespace) -> int:
-    from qmarl.cli.common import env_factory
+    from qmarl.cli.common import env_factory, physics_cache_kwargs, resolve_env
     from qmarl.ctde import Trainer
 
-    cfg = resolve_config(args)
+    cache = physics_cache_kwargs(args)
+    cfg = resolve_env(resolve_config(args))
     extra = {} if args.no_debug_images else {"debug_dir": str(Path(args.out) / "debug")}
+    extra |= cache
     trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
     rows = trainer.train(resume=args.resume, force=args.force)
     t = trainer.timing
@@ -81,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"done: {len(rows)} episodes in {args.out}; last total reward {float(last['total_reward']):.2f}; "
             f"time env {t['env']:.1f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.1f} s, "
-            f"update {t['update']:.1f} s"
+            f"update {t['update']:.1f} s; physics cache hit rate "
+            f"{100 * sum(float(r.get('physics_cache_hit_rate') or 0) for r in rows) / len(rows):.0f} %"
         )
     return 130 if trainer.stopped_by else 0
