@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from qmarl.cli.common import add_physics_cache_flag, physics_cache_kwargs
 from qmarl.errors import QmarlError
 from qmarl.metrics import REPORT_LABELS as LABELS
 
@@ -20,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--policy-url", default=None, help="fetch every action from a qmarl serve server"
     )
     p.add_argument("--token-file", default=None, help="bearer token for --policy-url")
+    add_physics_cache_flag(p)
     p.set_defaults(run=run)
 
 
@@ -31,20 +33,21 @@ def evaluate_run(
     progress: bool = True,
     policy_url: str | None = None,
     token: str | None = None,
+    **env_kwargs,
 ) -> dict:
     from qmarl.cli.common import env_factory
     from qmarl.envpool import env_sizes
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
 
     def sizes_of(cfg):
-        env = env_factory(cfg)()
+        env = env_factory(cfg, **env_kwargs)()
         try:
             return env_sizes(env)
         finally:
             env.close()
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
-    env_fn = env_factory(cfg)
+    env_fn = env_factory(cfg, **env_kwargs)
     act_fn = remote_actions(policy_url, token, env_fn) if policy_url else None
     eps = evaluate_policy(
         actor, env_fn, episodes, seed, device=device, progress=progress, act_fn=act_fn
@@ -110,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.json,
         policy_url=args.policy_url,
         token=read_token(args.token_file),
+        **physics_cache_kwargs(args),
     )
     if args.json:
         print(json.dumps(result, indent=2))
