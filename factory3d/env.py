@@ -269,6 +269,10 @@ class FactoryEnv(ParallelEnv):
         digits = np.array([(index // (2 * self.m) ** k) % (2 * self.m) for k in range(self.n)])
         return digits // 2, digits % 2
 
+    def round_key(self, dest, qc) -> str:
+        """The physics cache's key of joint errand ``(dest, qc)`` (see ``PhysicsRunner``)."""
+        return self.physics.round_key(self._errands(np.asarray(dest), np.asarray(qc)))
+
     def run_errand(self, dest, qc) -> tuple[RoundResult, bool]:
         """Drive one joint errand (through the physics cache, as ``step`` does) without
         touching the episode; returns the result and whether it came from the cache."""

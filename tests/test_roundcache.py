@@ -300,3 +300,38 @@ def test_rendering_and_debug_events_bypass_the_cache(tmp_path):
     runner.event_callback = None
     assert_same(truth, runner.run_round(errands))  # the simulated result replaced the fake
     assert runner.last_cached
+
+
+def test_warm_cli_fills_the_cache_and_training_then_only_hits(tmp_path, monkeypatch, capsys):
+    from qmarl.cli import main
+
+    monkeypatch.setenv(factory3d.CACHE_ENV, "off")  # restored after the CLI exports its flag
+    path = str(tmp_path / "c.sqlite")
+    small = ["--n-amrs", "2", "--physics-cache", path]
+    assert main(["physics", "warm", *small, "--workers", "2", "--quiet"]) == 0
+    assert "simulating 16 with 2 worker(s)" in capsys.readouterr().out
+    assert main(["physics", "warm", *small, "--quiet"]) == 0  # nothing left to simulate
+    assert "16 already in" in capsys.readouterr().out and len(_cache_rows(path)) == 16
+    out = tmp_path / "run"
+    argv = ["train", "--scheme", "comp4", "--episodes", "2", "--episode-rounds", "3"]
+    assert main([*argv, *small, "--out", str(out), "--quiet", "--no-debug-images"]) == 0
+    assert "physics cache hit rate 100 %" in capsys.readouterr().out
+    rows = (out / "metrics.csv").read_text().splitlines()
+    col = rows[0].split(",").index("physics_cache_hit_rate")
+    assert [float(r.split(",")[col]) for r in rows[1:]] == [1.0, 1.0]
+    # the XL plan's space is refused with what to do instead; a --limit sample is not
+    assert main(["physics", "warm", "--scenario", "lcd_factory_xl", "--physics-cache", path]) == 2
+    err = capsys.readouterr().err
+    assert "6^12 = 2,176,782,336 joint errands" in err and "--limit" in err
+    assert "on demand" in err and len(err.strip().splitlines()) == 1
+    xl = ["physics", "warm", "--scenario", "lcd_factory_xl", "--limit", "2", "--quiet"]
+    assert main([*xl, "--physics-cache", path]) == 0
+    assert len(_cache_rows(path)) == 18
+
+
+def _cache_rows(path):
+    db = sqlite3.connect(path)
+    try:
+        return db.execute("SELECT errand FROM rounds").fetchall()
+    finally:
+        db.close()

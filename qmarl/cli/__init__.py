@@ -10,9 +10,19 @@ import argparse
 import sys
 
 from qmarl import __version__
-from qmarl.cli import circuit, demo, evaluate, render, reproduce, scenario, serve, train
+from qmarl.cli import (
+    circuit,
+    demo,
+    evaluate,
+    physics,
+    render,
+    reproduce,
+    scenario,
+    serve,
+    train,
+)
 
-COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario]
+COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario, physics]
 
 
 def build_parser() -> argparse.ArgumentParser:

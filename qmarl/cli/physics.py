@@ -1,0 +1,160 @@
+"""``qmarl physics warm|info``: fill the physics-round cache ahead of training, or inspect it."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from qmarl.cli.common import add_physics_cache_flag, physics_cache_kwargs
+from qmarl.errors import QmarlError
+
+MAX_WARM = 100_000  # joint errands warmed without --limit (the default plan has 4,096)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("physics", help="the physics-round cache: warm it, or show what it holds")
+    ss = p.add_subparsers(dest="physics_command", metavar="ACTION", required=True)
+    w = ss.add_parser("warm", help="simulate every joint errand of a floor plan into the cache")
+    i = ss.add_parser("info", help="where the cache is and how many rounds it holds")
+    for q in (w, i):
+        q.add_argument("--scenario", default="lcd_factory", help="floor plan name or MJCF path")
+        q.add_argument("--drive", default="planar", help="planar or wheels")
+        q.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the plan's)")
+        add_physics_cache_flag(q)
+    w.add_argument("--workers", type=int, default=1, help="processes simulating (default 1)")
+    w.add_argument("--limit", type=int, help="warm at most N joint errands (a seeded sample)")
+    w.add_argument("--seed", type=int, default=0, help="seed of the --limit sample")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(run=warm)
+    i.set_defaults(run=info)
+
+
+def _env_kwargs(args) -> dict:
+    kw = {"drive": args.drive} | physics_cache_kwargs(args)
+    if args.n_amrs:
+        kw["n_amrs"] = args.n_amrs
+    return kw
+
+
+def _open(args):
+    import factory3d
+
+    env = factory3d.make_env(args.scenario, **_env_kwargs(args))
+    if env.physics.cache is None:
+        env.close()
+        raise QmarlError("the physics cache is off (--physics-cache off or $QMARL_PHYSICS_CACHE)")
+    return env
+
+
+def info(args: argparse.Namespace) -> int:
+    env = _open(args)
+    cache = env.physics.cache
+    print(f"physics cache: {cache.path or '(memory only: the file could not be used)'}")
+    print(
+        f"  {args.scenario}, {args.drive} drive, {env.n} AMRs: {len(cache):,} of "
+        f"{env.n_joint_errands:,} joint errands stored (model digest {cache.digest[:12]})"
+    )
+    print("  clear it by deleting the file (it is rebuilt on demand)")
+    env.close()
+    return 0
+
+
+def _sample(space: int, limit: int | None, seed: int) -> list[int]:
+    import numpy as np
+
+    if limit is None or limit >= space:
+        return list(range(space))
+    rng = np.random.default_rng(seed)
+    if space <= 10 * MAX_WARM:
+        return sorted(int(k) for k in rng.choice(space, size=limit, replace=False))
+    picked: set[int] = set()  # a huge space: draw until distinct
+    while len(picked) < limit:
+        picked.add(int(rng.integers(0, space)) if space < 2**63 else int(rng.random() * space))
+    return sorted(picked)
+
+
+_worker_env = None
+
+
+def _init_worker(scenario: str, kwargs: dict) -> None:
+    global _worker_env
+    import factory3d
+
+    _worker_env = factory3d.make_env(scenario, **kwargs)
+
+
+def _simulate(index: int) -> tuple[bool, bool]:
+    """Drive joint errand ``index`` into the cache: (came from the cache, timed out)."""
+    result, cached = _worker_env.run_errand(*_worker_env.joint_errand(index))
+    return cached, bool(result.timed_out.any())
+
+
+def warm(args: argparse.Namespace) -> int:
+    if args.workers < 1:
+        raise QmarlError(f"--workers must be >= 1, got {args.workers}")
+    if args.limit is not None and args.limit < 1:
+        raise QmarlError(f"--limit must be >= 1, got {args.limit}")
+    env = _open(args)
+    space, base = env.n_joint_errands, 2 * env.m
+    if space > MAX_WARM and args.limit is None:
+        env.close()
+        raise QmarlError(
+            f"{args.scenario} with {env.n} AMRs has {base}^{env.n} = {space:,} joint errands, "
+            f"too many to simulate ahead (at ~0.2 s each); warm a seeded sample with --limit N, "
+            "or skip warming: training fills the cache on demand"
+        )
+    stored = env.physics.cache.keys()
+    todo = [
+        k
+        for k in _sample(space, args.limit, args.seed)
+        if env.round_key(*env.joint_errand(k)) not in stored
+    ]
+    picked = min(space, args.limit or space)
+    path = env.physics.cache.path
+    print(
+        f"{args.scenario}, {args.drive} drive, {env.n} AMRs: {picked:,} joint errands, "
+        f"{picked - len(todo):,} already in {path}; simulating {len(todo):,} "
+        f"with {args.workers} worker(s)",
+        flush=True,
+    )
+    kwargs = _env_kwargs(args)
+    t0 = time.perf_counter()
+    timeouts = 0
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="round", dynamic_ncols=True, desc="warm")
+    try:
+        if args.workers == 1:
+            global _worker_env
+            _worker_env = env
+            results = map(_simulate, todo)
+            timeouts = _drain(results, bar)
+        else:
+            import multiprocessing as mp
+
+            env.close()
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(args.workers, _init_worker, (args.scenario, kwargs)) as pool:
+                timeouts = _drain(pool.imap_unordered(_simulate, todo, chunksize=4), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close()
+    wall = time.perf_counter() - t0
+    rate = len(todo) / wall if wall > 0 else 0.0
+    print(
+        f"warmed {len(todo):,} rounds in {wall:.1f} s ({rate:.2f} rounds/s); "
+        f"{timeouts} timed out (stored as measured); cache {path}"
+    )
+    return 0
+
+
+def _drain(results, bar) -> int:
+    timeouts = 0
+    for _, timed_out in results:
+        timeouts += timed_out
+        if bar is not None:
+            bar.update(1)
+    return timeouts
