@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -23,7 +24,6 @@ METRICS = [
     "critic_loss",
     "timeouts",
     "robot_contacts",
-    "physics_cache_hit_rate",
 ]
 CHECKPOINT_FORMAT = 1
 
@@ -41,8 +41,13 @@ class RunDir:
     def has_run(self) -> bool:
         return self.config.exists() or self.metrics.exists() or self.checkpoint.exists()
 
-    def prepare(self, resume: bool, force: bool) -> None:
-        """Create the folder; refuse to mix two runs unless resuming or forcing."""
+    def prepare(self, resume: bool, force: bool, log: Callable[[str], None] = print) -> bool:
+        """Create the folder; refuse to mix two runs unless resuming or forcing.
+
+        Returns whether training continues from the checkpoint. ``resume`` on a run killed
+        before its first checkpoint (metrics rows, no checkpoint) starts it again from
+        episode 0, saying so: the run's seeds make the restart give the same rows.
+        """
         if self.path.exists() and not self.path.is_dir():
             raise QmarlError(f"{self.path}: exists and is not a directory")
         if self.has_run() and not (resume or force):
@@ -50,11 +55,13 @@ class RunDir:
                 f"{self.path}: already holds a run; pass --resume to continue it or --force to replace it"
             )
         if resume and not self.checkpoint.exists():
-            raise CheckpointError(f"{self.checkpoint}: no checkpoint to resume from")
+            log(f"{self.path}: no checkpoint to resume from yet; starting from episode 0")
+            resume, force = False, True
         self.path.mkdir(parents=True, exist_ok=True)
         if force and not resume:
             for f in (self.metrics, self.checkpoint, self.curves):
                 f.unlink(missing_ok=True)
+        return resume
 
     # -- metrics ------------------------------------------------------------------------------
     def start_metrics(self, keep_rows: int) -> None:
@@ -64,7 +71,7 @@ class RunDir:
         writer = csv.DictWriter(buf, fieldnames=METRICS, lineterminator="\n")
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: row.get(k, "") for k in METRICS})
+            writer.writerow({k: row[k] for k in METRICS})
         atomic_write_bytes(self.metrics, buf.getvalue().encode())
 
     def append_metrics(self, row: dict) -> None:

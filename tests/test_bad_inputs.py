@@ -143,7 +143,6 @@ def test_bad_checkpoints_are_refused(capfd, good_run, tmp_path):
         ),
         (("train", "--out", str(other_size), "--resume", "--quiet"), "another scenario size"),
         (("evaluate", str(missing)), "checkpoint not found"),
-        (("train", "--out", str(missing), "--resume", "--quiet"), "no checkpoint to resume from"),
     ]
     for args, message in cases:
         run_dir = Path(args[1] if args[0] == "evaluate" else args[2])

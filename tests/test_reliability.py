@@ -52,31 +52,50 @@ def _whole_rows(path: Path) -> list[list[str]]:
     return rows
 
 
+def _rows(path: Path) -> int:
+    """Whole data rows of a metrics.csv (0 while it does not exist)."""
+    if not path.exists():
+        return 0
+    return max(0, path.read_text().count("\n") - 1)
+
+
 @pytest.mark.slow
-def test_sigkill_at_several_points_then_resume_equals_uninterrupted(tmp_path):
+def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
+    """Default checkpointing, a kill at a random moment (before the first row, between rows,
+    before the first checkpoint of a rarely-checkpointing run), always followed by --resume."""
     config = tmp_path / "c.toml"
-    config.write_text(CONFIG)
+    config.write_text(CONFIG.replace("checkpoint_every = 2\n", "").replace("= 6", "= 4"))
+    rare = tmp_path / "rare.toml"  # checkpoints after 100 episodes: only metrics when killed
+    rare.write_text(config.read_text() + "checkpoint_every = 100\n")
     ref = _train(tmp_path / "ref", config)
     assert ref.wait(300) == 0, ref.stderr.read()
     expected = (tmp_path / "ref" / "metrics.csv").read_text()
-    survived = 0
-    for k, delay in enumerate([1.5, 2.5, 3.2, 4.0]):
+    assert _rows(tmp_path / "ref" / "metrics.csv") == 4
+    rng = random.Random(15)
+    kills = [(config, 0), (config, 1), (config, rng.randint(2, 3)), (rare, rng.randint(1, 3))]
+    for k, (cfg, rows) in enumerate(kills):
         out = tmp_path / f"killed{k}"
-        proc = _train(out, config)
-        time.sleep(delay)
+        proc = _train(out, cfg)
+        while _rows(out / "metrics.csv") < rows and proc.poll() is None:
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.3))
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
-        if (out / "metrics.csv").exists():
+        got = _rows(out / "metrics.csv")
+        if got:
             _whole_rows(out / "metrics.csv")
-        resume = (out / "checkpoint.pt").exists()
-        if resume:
-            load_checkpoint(out / "checkpoint.pt")  # never a corrupt checkpoint
-        proc = _train(out, config, "--resume" if resume else "--force")
-        assert proc.wait(300) == 0, proc.stderr.read()
-        assert (out / "metrics.csv").read_text() == expected
+        checkpoint = out / "checkpoint.pt"
+        had_checkpoint = checkpoint.exists()
+        if had_checkpoint:
+            done = load_checkpoint(checkpoint)["episode"]  # never a corrupt checkpoint
+            assert cfg is rare or done >= got - 1, "more than one episode of work lost"
+        resumed = _train(out, cfg, "--resume")
+        stdout, stderr = resumed.communicate(timeout=300)
+        assert resumed.returncode == 0, stderr
+        if not had_checkpoint:
+            assert "starting from episode 0" in stdout, (k, got, stdout)
+        assert (out / "metrics.csv").read_text() == expected, (k, got)
         assert not list(out.glob(".*.tmp"))  # no temp files left behind
-        survived += 1
-    assert survived == 4
 
 
 @pytest.mark.slow
