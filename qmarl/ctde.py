@@ -31,18 +31,14 @@ from qmarl.nets import RandomActor, count_parameters
 from qmarl.runlog import RunDir
 from qmarl.schemes import get_scheme
 
-__all__ = ["Policy", "Trainer", "build_models", "td_errors"]
+__all__ = ["Policy", "Trainer", "build_models", "gae", "td_errors"]
 
 
-def build_models(cfg: TrainConfig, n_obs: int, n_state: int, n_actions: int):
-    """Actor, critic and target critic of ``cfg.scheme`` (critic None for the random walk)."""
+def build_models(cfg: TrainConfig, sizes):
+    """Actor, critic and target critic of ``cfg.scheme`` for environment ``sizes`` (agents,
+    observation size, state size, actions); the critic is None for schemes that do not learn."""
     scheme = get_scheme(cfg.scheme)
-    vqc = {"n_rotations": cfg.n_rotations, "grad": cfg.grad} if scheme.quantum else {}
-    actor, critic = scheme.build(n_obs, n_state, n_actions, cfg.seed, **vqc)
-    if scheme.quantum:
-        actor.beta = cfg.beta_actor
-        if hasattr(critic, "beta"):
-            critic.beta = cfg.beta_critic
+    actor, critic = scheme.build(sizes, cfg.seed, cfg.grad, cfg.model.get(cfg.scheme, {}))
     device = torch.device(cfg.device)
     actor = actor.to(device)
     critic = critic.to(device) if critic is not None else None
@@ -86,6 +82,30 @@ def td_errors(critic, target, states, obs, rewards, next_states, next_obs, dones
     return rewards + gamma * v_next * (1.0 - dones) - v
 
 
+@torch.no_grad()
+def gae(critic, b: dict, rewards: torch.Tensor, gamma: float, lam: float):
+    """Generalised advantage estimation on the online critic, for (T, K) batches.
+
+    ``delta_t = r_t + gamma V(s_{t+1}) (1 - done_t) - V(s_t)``,
+    ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``; returns ``(A, A + V)``, the second
+    being the lambda-returns the critic regresses on.
+    """
+    t, k = rewards.shape
+    obs = b["obs"].shape[2:]
+    v = critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, *obs)).reshape(t, k)
+    v_next = critic(
+        b["next_states"].reshape(t * k, -1), b["next_obs"].reshape(t * k, *obs)
+    ).reshape(t, k)
+    not_done = 1.0 - b["dones"]
+    delta = rewards + gamma * v_next * not_done - v
+    adv = torch.zeros_like(delta)
+    running = torch.zeros(k, dtype=delta.dtype, device=delta.device)
+    for i in range(t - 1, -1, -1):
+        running = delta[i] + gamma * lam * not_done[i] * running
+        adv[i] = running
+    return adv, adv + v
+
+
 class Trainer:
     """Trains one scheme on environments from ``env_fn`` and keeps a run directory."""
 
@@ -107,7 +127,7 @@ class Trainer:
         cfg = self.cfg
         with EnvPool(self.env_fn, cfg.envs, cfg.workers) as pool:
             self.pool = pool
-            actor, critic, target = build_models(cfg, pool.obs_dim, pool.state_dim, pool.n_actions)
+            actor, critic, target = build_models(cfg, pool.sizes)
             self.actor, self.critic, self.target = actor, critic, target
             opt_a = (
                 torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
@@ -213,47 +233,85 @@ class Trainer:
         return batch, infos
 
     def _update(self, b: dict, opt_a, opt_c, episode: int) -> dict:
+        """``cfg.epochs`` gradient steps of actor and critic on one collected batch.
+
+        With the defaults this is Algorithm 1 literally: the TD error ``y_t`` on the target
+        critic weights every agent's log-probability (MAPG), the critic minimises ``sum_t y_t^2``.
+        The options (``advantage = "gae"``, ``reward_scale``, ``entropy_coef``, ``clip_ratio``,
+        ``normalize_advantage``, ``max_grad_norm``, ``lr_decay``) are documented in
+        :class:`qmarl.config.TrainConfig` and measured in docs/learning.md.
+        """
         cfg = self.cfg
         if self.critic is None:
-            return {"actor_loss": 0.0, "critic_loss": 0.0}
-        y = td_errors(
-            self.critic,
-            self.target,
-            b["states"],
-            b["obs"],
-            b["rewards"],
-            b["next_states"],
-            b["next_obs"],
-            b["dones"],
-            cfg.gamma,
-        )
-        critic_loss = (y**2).sum(dim=0).mean()
+            return {"actor_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}
+        if cfg.lr_decay:
+            frac = 1.0 - episode / cfg.episodes
+            for opt, lr in ((opt_a, cfg.actor_lr), (opt_c, cfg.critic_lr)):
+                for group in opt.param_groups if opt is not None else ():
+                    group["lr"] = lr * frac
+        rewards = b["rewards"] * cfg.reward_scale if cfg.reward_scale != 1.0 else b["rewards"]
         t, k, n, o = b["obs"].shape
-        logits = self.actor(b["obs"].reshape(t * k * n, o))
-        logp = (
-            torch.log_softmax(logits, dim=-1)
-            .gather(1, b["actions"].reshape(-1, 1).long())
-            .reshape(t, k, n)
-        )
-        adv = y.detach()
-        if cfg.normalize_advantage and adv.numel() > 1:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        actor_loss = -(adv[..., None] * logp).sum(dim=(0, 2)).mean()
-        for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
-            self._check_finite(name, value, episode)
-        opt_c.zero_grad()
-        critic_loss.backward()
-        if opt_a is not None:
-            opt_a.zero_grad()
-            actor_loss.backward()
-        for name, module in (("actor", self.actor), ("critic", self.critic)):
-            for pname, p in module.named_parameters():
-                if p.grad is not None and not torch.isfinite(p.grad).all():
-                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
-        opt_c.step()
-        if opt_a is not None:
-            opt_a.step()
-        return {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item()}
+        actions = b["actions"].reshape(-1, 1).long()
+        returns = adv = old_logp = None
+        if cfg.advantage == "gae":
+            adv, returns = gae(self.critic, b, rewards, cfg.gamma, cfg.gae_lambda)
+        for _ in range(cfg.epochs):
+            if cfg.advantage == "td":
+                y = td_errors(
+                    self.critic,
+                    self.target,
+                    b["states"],
+                    b["obs"],
+                    rewards,
+                    b["next_states"],
+                    b["next_obs"],
+                    b["dones"],
+                    cfg.gamma,
+                )
+                critic_loss = (y**2).sum(dim=0).mean()
+                weight = y.detach()
+            else:
+                v = self.critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o))
+                critic_loss = ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean()
+                weight = adv
+            if cfg.normalize_advantage and weight.numel() > 1:
+                weight = (weight - weight.mean()) / (weight.std() + 1e-8)
+            log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
+            logp = log_pi.gather(1, actions).reshape(t, k, n)
+            w = weight[..., None]
+            if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
+                if old_logp is None:
+                    old_logp = logp.detach()
+                ratio = torch.exp(logp - old_logp)
+                clipped = ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio)
+                surrogate = torch.minimum(ratio * w, clipped * w)
+            else:
+                surrogate = w * logp
+            actor_loss = -surrogate.sum(dim=(0, 2)).mean()
+            entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
+            if cfg.entropy_coef > 0:
+                actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
+            for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
+                self._check_finite(name, value, episode)
+            opt_c.zero_grad()
+            critic_loss.backward()
+            if opt_a is not None:
+                opt_a.zero_grad()
+                actor_loss.backward()
+            for name, module in (("actor", self.actor), ("critic", self.critic)):
+                for pname, p in module.named_parameters():
+                    if p.grad is not None and not torch.isfinite(p.grad).all():
+                        self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
+                if cfg.max_grad_norm > 0:
+                    torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.max_grad_norm)
+            opt_c.step()
+            if opt_a is not None:
+                opt_a.step()
+        return {
+            "actor_loss": actor_loss.item(),
+            "critic_loss": critic_loss.item(),
+            "entropy": entropy.item(),
+        }
 
     def _check_finite(self, name: str, value: torch.Tensor, episode: int) -> None:
         if torch.isfinite(value).all():
@@ -350,6 +408,9 @@ def _row(episode: int, batch: dict, infos: list[dict], losses: dict) -> dict:
     row |= losses
     row["timeouts"] = int(sum(e["timeouts"] for e in eps))
     row["robot_contacts"] = int(sum(e["robot_contacts"] for e in eps))
+    row["physics_cache_hit_rate"] = float(
+        np.mean([e.get("physics_cache_hit_rate", 0.0) for e in eps])
+    )
     return row
 
 

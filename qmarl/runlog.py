@@ -24,6 +24,7 @@ METRICS = [
     "critic_loss",
     "timeouts",
     "robot_contacts",
+    "physics_cache_hit_rate",
 ]
 CHECKPOINT_FORMAT = 1
 
@@ -71,7 +72,7 @@ class RunDir:
         writer = csv.DictWriter(buf, fieldnames=METRICS, lineterminator="\n")
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: row[k] for k in METRICS})
+            writer.writerow({k: row.get(k, "") for k in METRICS})
         atomic_write_bytes(self.metrics, buf.getvalue().encode())
 
     def append_metrics(self, row: dict) -> None:
