@@ -20,7 +20,8 @@ from factory3d.scenario import ASSETS, Scenario
 from qmarl.runlog import load_checkpoint
 
 CONFIG = (
-    '[train]\nscheme = "comp2"\nepisodes = 6\nepisode_rounds = 2\ncheckpoint_every = 2\nseed = 3\n'
+    '[train]\nscheme = "comp2"\nepisodes = 6\ncheckpoint_every = 2\nseed = 3\n'
+    "[env]\nepisode_rounds = 2\n"
 )
 
 
@@ -66,7 +67,9 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
     config = tmp_path / "c.toml"
     config.write_text(CONFIG.replace("checkpoint_every = 2\n", "").replace("= 6", "= 4"))
     rare = tmp_path / "rare.toml"  # checkpoints after 100 episodes: only metrics when killed
-    rare.write_text(config.read_text() + "checkpoint_every = 100\n")
+    rare.write_text(
+        CONFIG.replace("checkpoint_every = 2", "checkpoint_every = 100").replace("= 6", "= 4")
+    )
     ref = _train(tmp_path / "ref", config)
     assert ref.wait(300) == 0, ref.stderr.read()
     expected = (tmp_path / "ref" / "metrics.csv").read_text()
@@ -86,6 +89,7 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
             _whole_rows(out / "metrics.csv")
         checkpoint = out / "checkpoint.pt"
         had_checkpoint = checkpoint.exists()
+        assert had_checkpoint or cfg is rare or got <= 1, "no checkpoint after whole episodes"
         if had_checkpoint:
             done = load_checkpoint(checkpoint)["episode"]  # never a corrupt checkpoint
             assert cfg is rare or done >= got - 1, "more than one episode of work lost"
