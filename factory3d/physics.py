@@ -59,6 +59,7 @@ HEALTH_EVERY = 5  # control ticks between full health checks
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 APPROACH_HOLD = 1.6  # m before a busy station where the first queued AMR waits
 DRIVE, DWELL, DONE = 0, 1, 2
+_any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
 @dataclass
@@ -356,12 +357,13 @@ def _yield(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     """
     rel = z[None, :] - z[:, None]  # rel[i, j] = z_j - z_i
     near = offdiag & (np.abs(rel) < 6.0) & moving[:, None]
-    if not near.any():
+    if not _any(near, axis=None):
         return None, None, None
-    loc = rel * np.conj(h)[:, None]  # j in i's frame: forward (real), left (imag)
+    hc = np.conj(h)[:, None]
+    loc = rel * hc  # j in i's frame: forward (real), left (imag)
     fx, fy = loc.real, np.abs(loc.imag)
     # j's footprint seen from i: half extents along and across i's heading
-    turn = h[None, :] * np.conj(h)[:, None]
+    turn = h[None, :] * hc
     c, sn = np.abs(turn.real), np.abs(turn.imag)
     along = AMR_HALF[0] * c + AMR_HALF[1] * sn
     across = AMR_HALF[0] * sn + AMR_HALF[1] * c
@@ -373,7 +375,7 @@ def _yield(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     ahead = np.where(
         docked[None, :], touching, near & (fx > 0.2) & (fx < reach) & (fy < half_width)
     )
-    blocked = ahead.any(axis=1)
+    blocked = _any(ahead, axis=1)
     mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
     speed_j = np.where(moving & ~blocked & (v_now > 0.05), v_now, 0.0)
     dv = (h * speed_j)[None, :] - mine[:, None]
@@ -383,7 +385,7 @@ def _yield(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     conflict = near & (np.abs(rel + dv * t) < SAFE_DISTANCE) & (speed_j > 0)[None, :]
     in_its_way = (fx.T > 0.0) & (fx.T < 2.5) & (fy.T < half_width.T)
     waits_for = ahead | (conflict & lower & ~in_its_way)
-    return waits_for.any(axis=1), waits_for, touching.any(axis=1)
+    return _any(waits_for, axis=1), waits_for, _any(touching, axis=1)
 
 
 def _waits_closure(waits_for: np.ndarray) -> np.ndarray:
@@ -470,6 +472,7 @@ class _Fleet:
         dv_max = ACCEL * r.tick
         next_frame = r.sim_time
         pose = r.poses()
+        z = pose[:, 0] + 1j * pose[:, 1]
         timed_out = False
         tick = 0
         while True:
@@ -477,12 +480,11 @@ class _Fleet:
                 frame_callback(r.sim_time)
                 next_frame += r.frame_interval
             moving = self.phase == DRIVE
-            if not moving.any() and not (self.phase == DWELL).any():
+            if not _any(moving) and not _any(self.phase == DWELL):
                 break
             if r.sim_time - self.start_time > r.timeout:
                 timed_out = True
                 break
-            z = pose[:, 0] + 1j * pose[:, 1]
             h = np.exp(1j * pose[:, 2])
             # progress along the path: nearest point in a window ahead of the last one
             win = np.minimum(self.prog[:, None] + window, self.last[:, None])
@@ -509,12 +511,12 @@ class _Fleet:
                 )
                 if stop is not None:
                     self.blocked_for = np.where(stop & moving, self.blocked_for + r.tick, 0.0)
-                    if (self.blocked_for > 1.0).any():
+                    if _any(self.blocked_for > 1.0):
                         self._break_deadlocks(waits_for, z, h)
                     passing = self.right_of_way > r.sim_time
                     stop = np.where(passing, touching, stop)
                     back = self.backing > r.sim_time
-                    if back.any():
+                    if _any(back):
                         back &= self._room_behind(z, h)
                         self.backing = np.where(
                             back, self.backing, np.minimum(self.backing, r.sim_time)
@@ -527,7 +529,7 @@ class _Fleet:
             # pure pursuit towards the look-ahead point
             local = (look - z) * np.conj(h)
             lx, ly = local.real, local.imag
-            turn = np.abs(np.angle(local)) > 1.2  # target far off the nose: turn in place
+            turn = np.abs(np.arctan2(ly, lx)) > 1.2  # target far off the nose: turn in place
             v_des = np.where(moving & ~(turn & (v_des > 0)), v_des, 0.0)
             v = np.minimum(np.maximum(v_des, self.v_cmd - dv_max), self.v_cmd + dv_max)
             curv = 2 * ly / np.maximum(lx * lx + ly * ly, 1e-6)
@@ -545,8 +547,9 @@ class _Fleet:
             if d.ncon:
                 self._count_contacts()
             pose = r.poses()
-            self.dist += np.abs(pose[:, 0] + 1j * pose[:, 1] - z)
-            self._arrive(moving, remaining, pose)
+            z_was, z = z, pose[:, 0] + 1j * pose[:, 1]
+            self.dist += np.abs(z - z_was)
+            self._arrive(moving, remaining, pose, z)
         r._actuate(np.zeros(n), np.zeros(n), pose[:, 2])
         return self._result(timed_out)
 
@@ -595,11 +598,10 @@ class _Fleet:
     def _queue(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
         """Join FIFO queues near shared stations and grant docks; return each robot's hold
         distance before its path's end (-1: go on), or None when nobody has to hold."""
-        waiting = np.flatnonzero(
-            moving & (self.target >= 0) & ~self.granted & (remaining <= QUEUE_RADIUS)
-        )
-        if not len(waiting):
+        waiting = moving & self.needs_dock & (remaining <= QUEUE_RADIUS)
+        if not _any(waiting):
             return None
+        waiting = np.flatnonzero(waiting)
         hold = np.full(self.n, -1.0)
         for k in waiting:
             st = self.target[k]
@@ -618,14 +620,14 @@ class _Fleet:
             hold[k] = station.radius + APPROACH_HOLD + QUEUE_SPACING * max(ahead - 1, 0)
         return hold
 
-    def _arrive(self, moving: np.ndarray, remaining: np.ndarray, pose: np.ndarray) -> None:
+    def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
         """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
         r = self.r
         rows = np.arange(self.n)
         close = moving & self.granted & (remaining < 0.25)
-        if close.any():
+        if _any(close):
             end = self.P[rows, self.last]
-            near = np.abs(pose[:, 0] + 1j * pose[:, 1] - end) < 0.25
+            near = np.abs(z - end) < 0.25
             at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
             for k in np.flatnonzero(at_end):
                 stop = self.errands[k].stops[self.stop_idx[k]]
@@ -637,7 +639,7 @@ class _Fleet:
                     self.queues[st].remove(k)
                 self.v_cmd[k] = 0.0
         done = (self.phase == DWELL) & (self.dwell_until <= r.sim_time)
-        for k in np.flatnonzero(done) if done.any() else ():
+        for k in np.flatnonzero(done) if _any(done) else ():
             self.here[k] = self._station(k)
             self.stop_idx[k] += 1
             if self.stop_idx[k] >= len(self.errands[k].stops):
