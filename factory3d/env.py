@@ -81,7 +81,8 @@ class FactoryConfig:
     debug_dir: str | None = None
     """folder for debug images of time-outs, collisions and physics faults"""
     max_debug_images: int = 20
-    """debug images saved at most (the rest are only logged)"""
+    """debug images saved at most; then collisions and time-outs are reported in infos only
+    (and rounds with them may come from the physics cache, which debug images bypass)"""
     physics_cache: str | None = None
     """exact memo of physics rounds (:mod:`factory3d.roundcache`): an SQLite file path;
     None: ``$QMARL_PHYSICS_CACHE``, else the user cache dir
@@ -480,6 +481,16 @@ class FactoryEnv(ParallelEnv):
                 sim_time,
                 path,
             )
+        # no more images (limit reached, or no GL): stop hooking in, so that rounds with
+        # collisions or time-outs can come from the physics cache too
+        if path is None or len(self.debug_images) >= self.config.max_debug_images:
+            if path is not None:
+                log.warning(
+                    "%d debug images saved, the limit: later collisions and time-outs are "
+                    "reported in infos only",
+                    len(self.debug_images),
+                )
+            self.physics.event_callback = None
 
     def _debug_image(self, kind: str, robots: list[int]) -> str | None:
         """Save a PNG of this moment into ``debug_dir`` (None when no debug_dir or no GL)."""
@@ -508,3 +519,28 @@ class FactoryEnv(ParallelEnv):
 
             self._renderer = FactoryRenderer(self)
         return self._renderer
+
+    # -- viewers ------------------------------------------------------------------------------
+    def round_snapshot(self) -> dict:
+        """What a viewer shows now, as copies: the round (1-based) of the horizon, seconds
+        simulated in this round, the reward so far, AMR loads, precisions and errands (None
+        before the first round), warehouse loads and capacities."""
+        dest, qc = self.current_errand if self.current_errand is not None else (None, None)
+        return {
+            "round": min(self.t + 1, self.horizon),
+            "horizon": self.horizon,
+            "round_time": float(self.physics.sim_time),
+            "reward_total": float(self._reward_total),
+            "scheme": self.scheme_name,
+            "amr_load": self.c_amr.copy(),
+            "amr_capacity": self.c_amr_max,
+            "amr_precision": self.p_amr.copy(),
+            "destination": None if dest is None else np.array(dest, int),
+            "qc": None if qc is None else np.array(qc, int),
+            "warehouse_load": self.c_wh.copy(),
+            "warehouse_capacity": self.c_wh_max.copy(),
+        }
+
+    def set_renderer(self, renderer) -> None:
+        """Draw ``render()`` and the frames of rounds in progress with ``renderer``."""
+        self._renderer = renderer

@@ -335,3 +335,21 @@ def _cache_rows(path):
         return db.execute("SELECT errand FROM rounds").fetchall()
     finally:
         db.close()
+
+
+def test_debug_images_stop_bypassing_the_cache_at_their_limit(tmp_path):
+    env = factory3d.make_env(
+        "lcd_factory",
+        n_amrs=2,
+        debug_dir=str(tmp_path / "debug"),
+        max_debug_images=1,
+        physics_cache=str(tmp_path / "c.sqlite"),
+    )
+    env.reset(seed=0)
+    env.physics.timeout = 3.0  # every round times out: an event with a debug image
+    for _ in range(3):
+        _, _, _, _, infos = env.step({a: 0 for a in env.agents})
+        assert infos["amr0"]["factory"]["timed_out"]
+    assert len(env.debug_images) <= 1 and env.physics.event_callback is None
+    # the first time-out was simulated (and not stored), the second stored, the third a hit
+    assert infos["amr0"]["factory"]["physics_cached"] is True
