@@ -94,7 +94,7 @@ def _random_vqc(n, rng, dtype):
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
-@pytest.mark.parametrize("batch", [1, 7, 256])
+@pytest.mark.parametrize("batch", [1, 7, 32, 256])
 def test_fast_paths_equal_gate_by_gate_reference(dtype, tol, batch):
     import numpy as np
 
@@ -104,9 +104,130 @@ def test_fast_paths_equal_gate_by_gate_reference(dtype, tol, batch):
         x = torch.rand(batch, vqc.n_inputs, dtype=dtype, generator=torch.Generator().manual_seed(n))
         theta = torch.stack([vqc.theta.detach(), vqc.theta.detach() * -0.7])
         ref = vqc.expectations(x, theta, "reference")
-        for method in ("layered", "fused", "auto"):
+        for method in ("adjoint", "layered", "fused", "auto"):
             fast = vqc.expectations(x, theta, method)
             assert (fast - ref).abs().max().item() < tol, (n, method)
+
+
+def _values_and_grads(vqc, x, theta, weights, method):
+    """Outputs and the gradients of ``sum(weights * outputs)`` for theta (S, P) and x."""
+    theta = theta.clone().requires_grad_(True)
+    x = x.clone().requires_grad_(True)
+    out = vqc.expectations(x, theta, method)
+    g_theta, g_x = torch.autograd.grad((out * weights).sum(), [theta, x])
+    return out.detach(), g_theta, g_x
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
+@pytest.mark.parametrize("batch", [1, 7, 32, 256])
+def test_adjoint_values_and_gradients_equal_reference(dtype, tol, batch):
+    """The hand-written adjoint backward against autograd through the gate-by-gate reference.
+
+    Random circuits of 1-10 qubits with every encoder and readout (theta a batch of 2 parameter
+    sets, the input differentiated too); the loss is a weighted mean so gradients are O(1).
+    Where the reference's autograd is slow (batch * 2**n > 2**13) the autograd of the
+    ``layered`` path stands in for it: a second, independent implementation whose values match
+    the reference in the test above.
+    """
+    import copy
+
+    import numpy as np
+
+    rng = np.random.default_rng(100 + batch)
+    for n in range(1, 11):
+        vqc = _random_vqc(n, rng, dtype)
+        g = torch.Generator().manual_seed(n)
+        x = torch.rand(batch, vqc.n_inputs, dtype=dtype, generator=g)
+        theta = torch.stack([vqc.theta.detach(), vqc.theta.detach() * -0.7])
+        weights = torch.randn(2, batch, vqc.n_outputs, dtype=dtype, generator=g)
+        weights /= batch * vqc.n_outputs
+        ref_method = "reference" if batch * 2**n <= 2**13 else "layered"
+        ref = _values_and_grads(vqc, x, theta, weights, ref_method)
+        fast = _values_and_grads(vqc, x, theta, weights, "adjoint")
+        names = ("value", "d/dtheta", "d/dx")
+        for name, a, b in zip(names, fast, ref, strict=True):
+            assert (a - b).abs().max().item() < tol, (n, name, ref_method)
+        if dtype == torch.float32:  # and against the float64 truth
+            v64 = copy.deepcopy(vqc).double()
+            truth = _values_and_grads(v64, x.double(), theta.double(), weights.double(), "layered")
+            for name, a, b in zip(names[1:], fast[1:], truth[1:], strict=True):
+                assert (a.double() - b).abs().max().item() < tol, (n, name, "float64")
+
+
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+@pytest.mark.parametrize("batch", [1, 7, 32, 256])
+def test_paper_circuits_adjoint_equals_reference(kind, batch):
+    """Both paper circuits through ``forward`` (what the networks call) against the float64
+    gate-by-gate reference: to 1e-12 in float64 and 1e-6 in float32, values and gradients."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(batch, 16 if kind == "critic" else 8, dtype=torch.float64, generator=g)
+    ref = None
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
+        vqc = paper_circuit(kind, seed=4, dtype=dtype)
+        w = torch.ones(batch, vqc.n_outputs, dtype=dtype) / (batch * vqc.n_outputs)
+        if ref is None:
+            vqc.method = "reference"
+            out = vqc(x)
+            ref = (out.detach(), torch.autograd.grad((out * w).sum(), vqc.theta)[0])
+            vqc.method = "auto"
+        assert vqc.resolve(batch) == "adjoint"
+        out = vqc(x.to(dtype))
+        fast = (out.detach(), torch.autograd.grad((out * w).sum(), vqc.theta)[0])
+        for a, b in zip(fast, ref, strict=True):
+            assert (a.double() - b).abs().max().item() < tol, dtype
+
+
+def test_plan_cache_follows_every_parameter_change():
+    """The cached theta-dependent part is reused while theta is unchanged and never stale."""
+    vqc = paper_circuit("actor", seed=2, dtype=torch.float64)
+    x = torch.rand(5, 8, dtype=torch.float64)
+    engine = vqc.engine
+
+    def check():  # the cached path against a fresh gate-by-gate evaluation
+        ref = vqc.expectations(x, vqc.theta.detach()[None], "reference")[0]
+        assert (vqc(x) - ref).abs().max().item() < 1e-12
+
+    check()
+    built = engine.plans_built
+    with torch.no_grad():
+        for _ in range(3):
+            vqc(x)
+    assert engine.plans_built == built  # unchanged parameters: no rebuild
+    optimisers = [
+        torch.optim.Adam([vqc.theta], lr=0.05),
+        torch.optim.Adam([vqc.theta], lr=0.05, foreach=False),
+        torch.optim.SGD([vqc.theta], lr=0.1, momentum=0.9),
+        torch.optim.AdamW([vqc.theta], lr=0.05, fused=True),
+    ]
+    for opt in optimisers:
+        for _ in range(2):
+            opt.zero_grad()
+            vqc(x).sum().backward()
+            opt.step()
+            check()
+    before = engine.plans_built
+    state = {k: v * 0.5 for k, v in vqc.state_dict().items()}
+    vqc.load_state_dict(state)
+    check()
+    vqc.theta.data[3] += 0.25  # a write the autograd version counter does not see
+    check()
+    assert engine.plans_built == before + 2
+
+
+def test_adjoint_gradient_equals_parameter_shift():
+    """The two analytic gradients of the paper's critic: adjoint sweep and parameter shift."""
+    vqc = paper_circuit("critic", seed=5, dtype=torch.float64)
+    x = torch.rand(9, 16, dtype=torch.float64)
+    (g_adj,) = torch.autograd.grad(vqc(x).square().sum(), vqc.theta)
+    vqc.grad = "parameter_shift"
+    (g_ps,) = torch.autograd.grad(vqc(x).square().sum(), vqc.theta)
+    assert (g_adj - g_ps).abs().max().item() < 1e-12
+
+
+def test_auto_uses_the_adjoint_path_up_to_its_qubit_limit():
+    assert VQC(8, 8).resolve(1) == "adjoint" and VQC(8, 8).resolve(4096) == "adjoint"
+    assert VQC(13, 13, n_rotations=3).resolve(1) == "layered"
+    assert VQC(8, 8, method="fused").resolve(1) == "fused"
 
 
 def test_sixteen_qubits_match_reference():

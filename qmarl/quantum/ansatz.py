@@ -68,3 +68,18 @@ class Ansatz:
         if pad:
             theta = torch.cat([theta, theta.new_zeros(*theta.shape[:-1], pad)], dim=-1)
         return theta.reshape(*theta.shape[:-1], self.n_blocks, 3, self.n_qubits)
+
+    def gates(self, theta: torch.Tensor) -> torch.Tensor:
+        """Per-block, per-qubit gate RZ(c) RY(b) RX(a) in closed form: (..., n_blocks, n, 2, 2)."""
+        half = self.block_angles(theta) / 2
+        cos, sin = torch.cos(half), torch.sin(half)
+        cx, cy, cz = cos.unbind(-2)
+        sx, sy, sz = sin.unbind(-2)
+        cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
+        a = cz * cycx + sz * sysx
+        b = cz * sysx - sz * cycx
+        c = cz * sycx + sz * cysx
+        d = sz * sycx - cz * cysx
+        re = torch.stack([a, -c, c, a], dim=-1)
+        im = torch.stack([b, d, d, -b], dim=-1)
+        return torch.complex(re, im).reshape(*a.shape, 2, 2)

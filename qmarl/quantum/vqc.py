@@ -28,6 +28,7 @@ import math
 import torch
 from torch import nn
 
+from qmarl.quantum.adjoint import AdjointExpectation, LayeredAdjoint
 from qmarl.quantum.ansatz import Ansatz
 from qmarl.quantum.circuit import Circuit
 from qmarl.quantum.encoding import Encoding
@@ -36,8 +37,9 @@ from qmarl.quantum.statevector import basis_bits, product_state
 
 __all__ = ["VQC"]
 
-METHODS = ("auto", "layered", "fused", "reference")
+METHODS = ("auto", "adjoint", "layered", "fused", "reference")
 FUSED_MAX_QUBITS = 10  # a fused unitary of 2**10 x 2**10 complex64 is 8 MiB
+ADJOINT_MAX_QUBITS = 12  # its plan holds 2**(n/2) right factors of 2**(n/2) x 2**(n/2) per block
 GRADS = ("backprop", "parameter_shift")
 
 
@@ -95,6 +97,7 @@ class VQC(nn.Module):
         self.theta = nn.Parameter(init.to(dtype))
         self.register_buffer("observable", self.readout.matrix(n_qubits, dtype), persistent=False)
         self.register_buffer("cz", self.ansatz.cz_sign(dtype=dtype), persistent=False)
+        self.engine = LayeredAdjoint(self.ansatz)
         self.seed = seed
         self.shot_generator: torch.Generator | None = None  # made on the data's device
         h = n_qubits // 2
@@ -147,36 +150,24 @@ class VQC(nn.Module):
         return self.circuit().to_qasm(x, self.theta.detach())
 
     # -- simulation ------------------------------------------------------------------------
-    def _layer_gates(self, theta: torch.Tensor) -> torch.Tensor:
-        """Per-block, per-qubit gate RZ(c) RY(b) RX(a) in closed form: (..., n_blocks, n, 2, 2)."""
-        half = self.ansatz.block_angles(theta) / 2
-        cos, sin = torch.cos(half), torch.sin(half)
-        cx, cy, cz = cos.unbind(-2)
-        sx, sy, sz = sin.unbind(-2)
-        cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
-        a = cz * cycx + sz * sysx
-        b = cz * sysx - sz * cycx
-        c = cz * sycx + sz * cysx
-        d = sz * sycx - cz * cysx
-        re = torch.stack([a, -c, c, a], dim=-1)
-        im = torch.stack([b, d, d, -b], dim=-1)
-        return torch.complex(re, im).reshape(*a.shape, 2, 2)
+    def _halves(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoded product state as its two half-register factors (B, 2**h), (B, 2**(n-h))."""
+        h = self.n_qubits // 2
+        qs = self.encoder.qubit_states(x)
+        if h == 0:  # one qubit: a 1 x 2 matrix
+            return qs.new_ones(x.shape[0], 1), qs[:, 0]
+        return product_state(qs[:, :h], self._bits_left), product_state(qs[:, h:], self._bits_right)
 
     def _probs_layered(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """Basis probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
         h = self.n_qubits // 2
-        qs = self.encoder.qubit_states(x)
         b = x.shape[0]
-        if h == 0:  # one qubit: a 1 x 2 matrix
-            state = qs[:, 0, None, :]
-        else:
-            left = product_state(qs[:, :h], self._bits_left)
-            right = product_state(qs[:, h:], self._bits_right)
-            state = left[:, :, None] * right[:, None, :]
+        left, right = self._halves(x)
+        state = left[:, :, None] * right[:, None, :]
         s_par = theta.shape[0]
         d1, d2 = state.shape[-2], state.shape[-1]
         state = state.unsqueeze(0).expand(s_par, b, d1, d2)
-        gates = self._layer_gates(theta)  # (S, L, n, 2, 2)
+        gates = self.ansatz.gates(theta)  # (S, L, n, 2, 2)
         k2t = _kron_rows(gates[..., h:, :, :]).transpose(-1, -2)  # (S, L, D2, D2)
         k1t = _kron_rows(gates[..., :h, :, :]).transpose(-1, -2) if h else None
         cz = self.cz.reshape(d1, d2).to(state.real.dtype)
@@ -201,7 +192,7 @@ class VQC(nn.Module):
         return probs.reshape(theta.shape[0], b, -1)
 
     def _probs_fused(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        gates = self._layer_gates(theta)  # (S, L, n, 2, 2)
+        gates = self.ansatz.gates(theta)  # (S, L, n, 2, 2)
         full = _kron_rows(gates)  # (S, L, D, D)
         cz = self.cz.to(full.dtype)
         u = None
@@ -220,12 +211,22 @@ class VQC(nn.Module):
             out.append(psi.real**2 + psi.imag**2)
         return torch.stack(out)
 
-    def probs(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
-        """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
+    def resolve(self, batch: int, method: str | None = None) -> str:
+        """The simulation method used for a batch of ``batch`` inputs."""
         method = method or self.method
         if method == "auto":
-            big = x.shape[0] >= 16 * 2**self.n_qubits
-            method = "fused" if big and self.n_qubits <= FUSED_MAX_QUBITS else "layered"
+            return "adjoint" if self.n_qubits <= ADJOINT_MAX_QUBITS else "layered"
+        return method
+
+    def probs(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
+        """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
+        method = self.resolve(x.shape[0], method)
+        if method == "adjoint":
+            if torch.is_grad_enabled() and (theta.requires_grad or x.requires_grad):
+                method = "layered"  # the adjoint node outputs expectations, not probabilities
+            else:
+                eye = torch.eye(2**self.n_qubits, dtype=self.observable.dtype, device=x.device)
+                return self._adjoint(x, theta, eye)
         fn = {
             "layered": self._probs_layered,
             "fused": self._probs_fused,
@@ -235,7 +236,16 @@ class VQC(nn.Module):
 
     def expectations(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
         """Exact outputs (S, B, n_out) for a parameter batch ``theta`` (S, P)."""
-        return expectations(self.probs(x, theta, method), self.observable)
+        if self.resolve(x.shape[0], method) != "adjoint":
+            return expectations(self.probs(x, theta, method), self.observable)
+        return self._adjoint(x, theta, self.observable)
+
+    def _adjoint(self, x: torch.Tensor, theta: torch.Tensor, observable: torch.Tensor):
+        plan = self.engine.plan(theta)
+        qubits = self.encoder.qubit_states(x)
+        if torch.is_grad_enabled() and (theta.requires_grad or qubits.requires_grad):
+            return AdjointExpectation.apply(qubits, theta, self.engine, plan, observable)
+        return self.engine.expectations(self.engine.outputs(qubits, plan)[-1], observable)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 2 or x.shape[1] != self.n_inputs:
