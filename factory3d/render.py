@@ -1,12 +1,17 @@
-"""Offscreen rendering of the factory: camera presets, decision overlays, video frames.
+"""Offscreen rendering of the factory: camera presets, a side panel, video frames.
 
 One :class:`FactoryRenderer` per environment owns a MuJoCo offscreen context on the GL backend
 chosen by :mod:`factory3d.gl` (EGL, else OSMesa). The fast default turns off shadows,
 reflections and multisampling, which cost ~10x on a software renderer; ``quality="high"``
-turns them on. Each frame shows, beyond the scene: every AMR's id, load and errand (a label
-and a load bar coloured by the load's precision, a magenta marker for a QC request), every
-warehouse's fill level (a bar and a label at its dock), and a heads-up line with the round,
-simulated time, reward so far and the scheme (drawn with Pillow).
+turns them on. A frame is the 3-D view beside a side panel (frames >= 320 px wide): the round,
+the simulated clock, the reward so far and the scheme; one fill bar per warehouse; one row per
+AMR with its colour, id, load, destination and QC request. The view itself carries no text
+that could pile up when robots gather at a dock: each AMR stands on a disc of its own colour
+(larger than the robot, so it reads at 640x480), carries a load bar coloured by the load's
+precision and a magenta marker while it is sent to QC, and has a small numbered tag placed
+where it overlaps no other tag (or none, when there is no room; the panel has every number).
+Every text box drawn is recorded in :attr:`FactoryRenderer.label_boxes` (tests check that they
+lie inside the frame and do not overlap). Text is drawn with Pillow.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from factory3d.compose import amr_colors
 from factory3d.errors import ScenarioError
 from factory3d.gl import require_gl
 
@@ -26,6 +32,9 @@ __all__ = ["CAMERAS", "FactoryRenderer", "camera_names"]
 
 CAMERAS = ("overview", "top", "follow:<n>", "dock:<station>")
 QC_COLOR = np.array([0.85, 0.2, 0.85, 1.0], np.float32)
+PANEL_MIN_WIDTH = 320  # frames narrower than this get no panel and no text
+PANEL_BG, PANEL_FG, PANEL_DIM = (24, 26, 31), (235, 235, 235), (150, 155, 165)
+QC_RGB, WH_RGB = (225, 70, 225), (40, 140, 240)
 
 
 def camera_names(env) -> list[str]:
@@ -39,7 +48,7 @@ def camera_names(env) -> list[str]:
 
 
 class FactoryRenderer:
-    """Renders an environment's current state to RGB arrays."""
+    """Renders an environment's current state to RGB arrays (3-D view plus side panel)."""
 
     def __init__(
         self,
@@ -48,6 +57,7 @@ class FactoryRenderer:
         height: int = 480,
         camera: str = "overview",
         quality: str = "fast",
+        panel: bool | None = None,
     ):
         require_gl()
         if quality not in ("fast", "high"):
@@ -55,39 +65,61 @@ class FactoryRenderer:
         if width < 16 or height < 16 or width > 4096 or height > 4096:
             raise ScenarioError(f"frame size must be within 16..4096 pixels, got {width}x{height}")
         self.env, self.width, self.height, self.quality = env, width, height, quality
+        if panel is None:
+            panel = width >= PANEL_MIN_WIDTH
+        self.panel_width = max(150, round(0.3 * width)) if panel else 0
+        self.view_width = width - self.panel_width
         model = env.physics.model
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.view_width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         model.vis.quality.offsamples = 4 if quality == "high" else 0
         physics = env.physics
         if not hasattr(physics, "castshadow0"):
             physics.castshadow0 = model.light_castshadow.copy()  # the floor plan's own lights
         model.light_castshadow[:] = physics.castshadow0 if quality == "high" else 0
-        self.renderer = mujoco.Renderer(model, height, width)
+        self.renderer = mujoco.Renderer(model, height, self.view_width)
         self.option = mujoco.MjvOption()
         self.option.sitegroup[:] = 1
         self.camera = self._camera(camera)
         self.camera_name = camera
+        self.colors = amr_colors(env.n)
         self.last: np.ndarray | None = None
         self.sink: Callable[[np.ndarray], None] | None = None
-        self._font = ImageFont.load_default(size=max(11, height // 32))
+        self.clock_base = 0.0  # simulated seconds of the episode's finished rounds
+        self.label_boxes: list[tuple[int, int, int, int, str]] = []  # (x0, y0, x1, y1, text)
+
+    def finish_round(self, round_time: float) -> None:
+        """Add a finished round's simulated seconds to the clock shown (the driver calls it
+        after each ``step``; ``reset`` of the episode is noticed by itself)."""
+        self.clock_base += float(round_time)
 
     # -- cameras -------------------------------------------------------------------------------
     def _camera(self, name: str) -> mujoco.MjvCamera:
         sc, env = self.env.scenario, self.env
         x0, y0, x1, y1 = sc.bounds
-        cx, cy, ext = (x0 + x1) / 2, (y0 + y1) / 2, max(x1 - x0, y1 - y0)
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        if name == "overview":
+        aspect = self.view_width / self.height
+        long_x = x1 - x0 >= y1 - y0
+        long, short = max(x1 - x0, y1 - y0), min(x1 - x0, y1 - y0)
+        portrait = aspect < 1.2  # the view beside the panel: the hall's long side runs up it
+        if name == "overview" and portrait:
+            # seen from the middle of a short wall, tilted; near robots are drawn largest
+            shift = long / 30
+            cam.lookat[:] = [cx - shift, cy, 0.0] if long_x else [cx, cy - shift, 0.0]
+            cam.azimuth = 0.0 if long_x else 90.0
+            cam.distance, cam.elevation = 1.07 * max(long, short / (0.72 * aspect)), -62.0
+        elif name == "overview":
             cam.lookat[:] = [cx, cy - 0.05 * (y1 - y0), 0.0]
-            cam.distance, cam.azimuth, cam.elevation = 0.95 * ext, 90.0, -52.0
+            cam.distance, cam.azimuth, cam.elevation = 0.95 * long, 90.0, -52.0
         elif name == "top":
             fovy = math.radians(env.physics.model.vis.global_.fovy)
-            aspect = self.width / self.height
-            need = max((y1 - y0) / 2, (x1 - x0) / 2 / aspect) * 1.04
+            along, across = (long, short) if portrait else (y1 - y0, x1 - x0)
+            need = max(along / 2, across / 2 / aspect) * 1.04
             cam.lookat[:] = [cx, cy, 0.0]
-            cam.distance, cam.azimuth, cam.elevation = need / math.tan(fovy / 2), 90.0, -90.0
+            cam.azimuth = (0.0 if long_x else 90.0) if portrait else 90.0
+            cam.distance, cam.elevation = need / math.tan(fovy / 2), -90.0
         elif name.startswith("follow:"):
             k = _index(name, env.n)
             cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
@@ -112,15 +144,28 @@ class FactoryRenderer:
     def frame(self, env=None, camera: mujoco.MjvCamera | None = None) -> np.ndarray:
         """An RGB frame (height, width, 3) of the environment as it is now."""
         env = env or self.env
+        snap = env.round_snapshot()
+        if snap["round"] == 1:
+            self.clock_base = 0.0  # a new episode
         r = self.renderer
         r.update_scene(env.physics.data, camera=camera or self.camera, scene_option=self.option)
         scn = r.scene
         if self.quality == "fast":
             scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        self._overlay(scn, env)
-        img = r.render()
-        img = self._hud(img, env)
+        poses = env.physics.poses()
+        self._overlay(scn, env, snap, poses)
+        view = r.render()
+        self.label_boxes = []
+        if self.panel_width:
+            pil = Image.new("RGB", (self.width, self.height), PANEL_BG)
+            pil.paste(Image.fromarray(view), (0, 0))
+            draw = ImageDraw.Draw(pil)
+            self._tags(draw, scn, poses)
+            self._panel(draw, env, snap)
+            img = np.asarray(pil)
+        else:
+            img = view
         self.last = img
         return img
 
@@ -133,8 +178,8 @@ class FactoryRenderer:
     def close(self) -> None:
         self.renderer.close()
 
-    # -- overlays ------------------------------------------------------------------------------
-    def _add(self, scn, kind, size, pos, rgba, label: str = "") -> None:
+    # -- 3-D overlays ----------------------------------------------------------------------------
+    def _add(self, scn, kind, size, pos, rgba) -> None:
         if scn.ngeom >= scn.maxgeom:
             return
         g = scn.geoms[scn.ngeom]
@@ -146,33 +191,28 @@ class FactoryRenderer:
             np.eye(3).flatten(),
             np.asarray(rgba, np.float32),
         )
-        g.label = label
         scn.ngeom += 1
 
-    def _overlay(self, scn, env) -> None:
+    def _overlay(self, scn, env, snap: dict, poses: np.ndarray) -> None:
         T = mujoco.mjtGeom
-        poses = env.physics.poses()
-        cap = env.c_amr_max
-        errand = getattr(env, "current_errand", None)
+        qc = snap["qc"]
         for k in range(env.n):
             x, y = poses[k, 0], poses[k, 1]
-            frac = float(np.clip(env.c_amr[k] / cap, 0, 1))
-            prec = float(env.p_amr[k])
-            color = [1.0 - (prec - 0.6) / 0.4, 0.35 + 0.6 * (prec - 0.6) / 0.4, 0.2, 0.95]
-            color = np.clip(color, 0, 1)
-            h = 0.05 + 0.6 * frac
-            self._add(scn, T.mjGEOM_BOX, [0.06, 0.06, h / 2], [x, y, 0.45 + h / 2], color)
-            label = f"{k} {env.c_amr[k]:.0f}kg"
-            if errand is not None:
-                dest, qc = errand
-                label += f" >{env.scenario.warehouses[int(dest[k])].name}" + (
-                    " QC" if qc[k] else ""
-                )
-                if qc[k]:
-                    self._add(scn, T.mjGEOM_SPHERE, [0.12, 0, 0], [x, y, 1.25], QC_COLOR)
-            self._add(scn, T.mjGEOM_SPHERE, [0.001, 0, 0], [x, y, 1.5], [1, 1, 1, 0], label)
+            disc = np.array([*self.colors[k][:3], 0.55])
+            self._add(scn, T.mjGEOM_CYLINDER, [0.75, 0.75, 0.004], [x, y, 0.006], disc)
+            frac = float(np.clip(snap["amr_load"][k] / snap["amr_capacity"], 0, 1))
+            h = 0.05 + 0.9 * frac
+            self._add(
+                scn,
+                T.mjGEOM_BOX,
+                [0.09, 0.09, h / 2],
+                [x, y, 0.45 + h / 2],
+                _precision_rgba(snap["amr_precision"][k]),
+            )
+            if qc is not None and qc[k]:
+                self._add(scn, T.mjGEOM_SPHERE, [0.2, 0, 0], [x, y, 1.55], QC_COLOR)
         for m, w in enumerate(env.scenario.warehouses):
-            frac = float(np.clip(env.c_wh[m] / w.capacity, 0, 1))
+            frac = float(np.clip(snap["warehouse_load"][m] / w.capacity, 0, 1))
             side = np.array([-math.sin(w.yaw), math.cos(w.yaw)])
             base = w.pos + 1.1 * side
             h = 0.05 + 2.4 * frac
@@ -190,26 +230,109 @@ class FactoryRenderer:
                 [base[0], base[1], h / 2],
                 [0.15, 0.55, 0.95, 0.95],
             )
-            self._add(
-                scn,
-                T.mjGEOM_SPHERE,
-                [0.001, 0, 0],
-                [base[0], base[1], 2.8],
-                [1, 1, 1, 0],
-                f"{w.name} {env.c_wh[m]:.0f}/{w.capacity:.0f}kg",
-            )
 
-    def _hud(self, img: np.ndarray, env) -> np.ndarray:
-        pil = Image.fromarray(img)
-        draw = ImageDraw.Draw(pil)
-        text = (
-            f"round {min(env.t + 1, env.horizon)}/{env.horizon}   t = {env.physics.sim_time:7.1f} s   "
-            f"reward {env._reward_total:8.2f}   {env.scheme_name or ''}"
+    # -- text ------------------------------------------------------------------------------------
+    def _text(self, draw, xy, text: str, font, fill=PANEL_FG) -> None:
+        if not text:
+            return
+        box = tuple(int(v) for v in draw.textbbox(xy, text, font=font))
+        draw.text(xy, text, fill=fill, font=font)
+        self.label_boxes.append((*box, text))
+
+    def _tags(self, draw, scn, poses: np.ndarray) -> None:
+        """A numbered tag beside each robot, only where it overlaps no other tag."""
+        font = _font(max(10, self.height // 40))
+        pix = _project(
+            scn,
+            np.column_stack([poses[:, :2], np.full(len(poses), 1.0)]),
+            self.view_width,
+            self.height,
         )
-        band = max(16, self.height // 20)
-        draw.rectangle([0, 0, self.width, band], fill=(20, 20, 24))
-        draw.text((6, 2), text, fill=(240, 240, 240), font=self._font)
-        return np.asarray(pil)
+        placed: list[tuple[int, int, int, int]] = []
+        for k in np.argsort(pix[:, 1]):
+            if not np.isfinite(pix[k]).all():
+                continue
+            text = str(k)
+            l, t, r, b = draw.textbbox((0, 0), text, font=font)
+            w, h = r - l + 6, b - t + 4
+            for dx, dy in ((-w / 2, -h - 10), (10, -h / 2), (-w - 10, -h / 2), (-w / 2, 10)):
+                x0, y0 = int(pix[k, 0] + dx), int(pix[k, 1] + dy)
+                box = (x0, y0, x0 + w, y0 + h)
+                inside = (
+                    box[0] >= 0
+                    and box[1] >= 0
+                    and box[2] < self.view_width
+                    and box[3] < self.height
+                )
+                if inside and not any(_overlap(box, o) for o in placed):
+                    placed.append(box)
+                    color = tuple(int(255 * c) for c in self.colors[k][:3])
+                    draw.rectangle(box, fill=(20, 20, 24), outline=color)
+                    draw.text((x0 + 3 - l, y0 + 2 - t), text, fill=color, font=font)
+                    self.label_boxes.append((*box, text))
+                    break
+
+    def _panel(self, draw, env, snap: dict) -> None:
+        """Round, clock, reward; warehouse fill bars; one row per AMR."""
+        x0, pw, H = self.view_width, self.panel_width, self.height
+        n = env.n
+        pad = max(4, pw // 40)
+        big = max(11, min(18, H // 30))
+        font = _font(big)
+        y = pad
+        clock = self.clock_base + snap["round_time"]
+        header = [
+            (f"round {snap['round']}/{snap['horizon']}", PANEL_FG),
+            (f"clock {_clock(clock)}  (+{snap['round_time']:.0f} s)", PANEL_FG),
+            (f"reward {snap['reward_total']:.2f}", PANEL_FG),
+            (snap["scheme"] or "", PANEL_DIM),
+        ]
+        for text, fill in header:
+            self._text(draw, (x0 + pad, y), text, font, fill)
+            y += big + 4
+        y += pad
+        bar_w = pw - 2 * pad
+        for k, w in enumerate(env.scenario.warehouses):
+            load, cap = snap["warehouse_load"][k], snap["warehouse_capacity"][k]
+            self._text(draw, (x0 + pad, y), f"{w.name} {load:.0f}/{cap:.0f} kg", font)
+            y += big + 3
+            frac = float(np.clip(load / cap, 0, 1))
+            draw.rectangle([x0 + pad, y, x0 + pad + bar_w, y + big // 2], outline=PANEL_DIM)
+            draw.rectangle([x0 + pad, y, x0 + pad + int(bar_w * frac), y + big // 2], fill=WH_RGB)
+            y += big // 2 + 6
+        y += pad
+        self._text(draw, (x0 + pad, y), "AMR  load   to   QC", font, PANEL_DIM)
+        y += big + 4
+        avail = H - y - pad
+        cols = 1 if avail // max(n, 1) >= 13 else 2
+        per_col = math.ceil(n / cols)
+        row = max(9, min(big + 5, avail // max(per_col, 1)))
+        col_w = (pw - pad) // cols
+        names = [w.name for w in env.scenario.warehouses]
+        widest = f"{n - 1:>2} {'999 kg' if cols == 1 else '999'} {max(names, key=len)}"
+        widest += " QC" if cols == 1 else ""
+        size = max(8, row - 4)
+        while size > 8 and draw.textlength(widest, font=_font(size)) + row + 4 > col_w:
+            size -= 1
+        small = _font(size)
+        dest, qc = snap["destination"], snap["qc"]
+        for k in range(n):
+            c, j = divmod(k, per_col)
+            cx, cy = x0 + pad + c * col_w, y + j * row
+            if cy + row > H:
+                break
+            color = tuple(int(255 * v) for v in self.colors[k][:3])
+            sw = row - 5
+            sent_to_qc = qc is not None and bool(qc[k])
+            outline = QC_RGB if sent_to_qc and cols > 1 else None  # no room for "QC"
+            draw.rectangle([cx, cy + 2, cx + sw, cy + 2 + sw], fill=color, outline=outline, width=2)
+            kg = f"{snap['amr_load'][k]:5.0f} kg" if cols == 1 else f"{snap['amr_load'][k]:3.0f}"
+            text = f"{k:>2} {kg}"
+            if dest is not None:
+                text += f" {names[int(dest[k])]}"
+            self._text(draw, (cx + sw + 4, cy), text, small)
+            if sent_to_qc and cols == 1:
+                self._text(draw, (self.label_boxes[-1][2] + 4, cy), "QC", small, QC_RGB)
 
     def debug_image(self, env, robots: list[int], path: str | os.PathLike) -> str:
         """Save an overview frame beside a close-up of the first robot concerned (PNG)."""
@@ -222,6 +345,50 @@ class FactoryRenderer:
         Image.fromarray(strip).save(tmp)
         os.replace(tmp, path)
         return os.fspath(path)
+
+
+def _precision_rgba(prec: float) -> np.ndarray:
+    """Load colour by precision: red at 0.6 and below, green at 1."""
+    f = (float(prec) - 0.6) / 0.4
+    return np.clip([1.0 - f, 0.35 + 0.6 * f, 0.2, 0.95], 0, 1)
+
+
+def _clock(seconds: float) -> str:
+    m, s = divmod(int(seconds), 60)
+    return f"{m // 60}:{m % 60:02d}:{s:02d}"
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+_FONTS: dict[int, ImageFont.ImageFont] = {}
+
+
+def _font(size: int):
+    if size not in _FONTS:
+        _FONTS[size] = ImageFont.load_default(size=size)
+    return _FONTS[size]
+
+
+def _project(scn, points: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Pixel coordinates (x right, y down) of world points in the scene's camera."""
+    cams = [scn.camera[0], scn.camera[1]]
+    pos = np.mean([c.pos for c in cams], axis=0)
+    fwd = np.mean([c.forward for c in cams], axis=0)
+    up = np.mean([c.up for c in cams], axis=0)
+    right = np.cross(fwd, up)
+    c = cams[0]
+    rel = points - pos
+    z = rel @ fwd
+    xn, yn = (rel @ right) * c.frustum_near / z, (rel @ up) * c.frustum_near / z
+    half_h = (c.frustum_top - c.frustum_bottom) / 2
+    half_w = half_h * width / height
+    px = (xn - c.frustum_center + half_w) / (2 * half_w) * width
+    py = (c.frustum_top - yn) / (2 * half_h) * height
+    out = np.column_stack([px, py])
+    out[z <= 0] = np.nan
+    return out
 
 
 def _index(name: str, n: int) -> int:

@@ -1,6 +1,7 @@
 """Offscreen rendering: frames with the fleet in them, a decodable video, plan pictures."""
 
 import os
+import re
 import subprocess
 import sys
 
@@ -41,21 +42,71 @@ def test_frames_render_on_each_gl_backend(backend, tmp_path):
     assert frame.std() > 20  # not blank
 
 
-def test_frame_shows_every_amr_colour_and_the_overlays():
+def test_frame_shows_every_amr_colour_and_the_side_panel():
     env = factory3d.make_env("lcd_factory", render_mode="rgb_array", seed=0)
     env.reset(seed=0)
     renderer = factory3d.FactoryRenderer(env, 320, 240, "top")
     frame = renderer.frame(env)
+    view = frame[:, : renderer.view_width]
     from matplotlib.colors import rgb_to_hsv
 
-    hsv = rgb_to_hsv(frame / 255.0)
+    hsv = rgb_to_hsv(view / 255.0)
     for rgba in amr_colors(env.n):
         h, s_, _ = rgb_to_hsv(np.asarray(rgba[:3]))
         dh = np.minimum(np.abs(hsv[..., 0] - h), 1 - np.abs(hsv[..., 0] - h))
         close = ((dh < 0.03) & (hsv[..., 1] > 0.5) & (hsv[..., 2] > 0.25)).sum()
-        assert close >= 3, f"AMR colour hue {h:.2f} not visible"
-    assert frame[:8].mean() < 60  # the heads-up band is drawn
+        assert close >= 3, f"AMR colour hue {h:.2f} not visible in the 3-D view"
+    panel = frame[:, renderer.view_width :]
+    assert 0 < renderer.panel_width == panel.shape[1] and np.median(panel) < 60  # dark panel
+    texts = [b[4] for b in renderer.label_boxes]
+    assert "round 1/30" in texts and any(t.startswith("W1 ") for t in texts)
     assert env.render().shape == (480, 640, 3)
+
+
+def _frames_of_a_crowded_round(scenario: str, n_amrs: int, size=(640, 480)):
+    """Frames (and their label boxes) of a round that sends the whole fleet to one dock."""
+    env = factory3d.make_env(
+        scenario, render_mode="rgb_array", frame_interval=4.0, n_amrs=n_amrs, seed=0
+    )
+    env.reset(seed=0)
+    renderer = factory3d.FactoryRenderer(env, *size)
+    env.set_renderer(renderer)
+    seen = []
+    renderer.sink = lambda img: seen.append((img, list(renderer.label_boxes)))
+    renderer.capture(env, 0.0)
+    qc_to_w1 = env.encode_action(0, 1, 1)
+    env.step({a: qc_to_w1 for a in env.agents})
+    return renderer, seen
+
+
+@pytest.mark.parametrize("scenario,n_amrs", [("lcd_factory", 6), ("lcd_factory_xl", 24)])
+def test_labels_lie_inside_the_frame_and_never_overlap(scenario, n_amrs):
+    renderer, seen = _frames_of_a_crowded_round(scenario, n_amrs)
+    assert len(seen) > 5
+    for img, boxes in seen:
+        assert img.shape == (renderer.height, renderer.width, 3)
+        panel_rows = [b for b in boxes if b[0] >= renderer.view_width]
+        tags = [b for b in boxes if b[0] < renderer.view_width]
+        assert len(panel_rows) >= n_amrs  # one row per AMR, plus header and warehouses
+        assert len(tags) >= 1
+        for x0, y0, x1, y1, text in boxes:
+            assert 0 <= x0 < x1 <= renderer.width and 0 <= y0 < y1 <= renderer.height, text
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1 :]:
+                apart = a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1]
+                assert apart, f"labels {a[4]!r} and {b[4]!r} overlap: {a[:4]} {b[:4]}"
+        for _, _, x1, _, text in tags:  # tags stay in the 3-D view, off the panel
+            assert x1 <= renderer.view_width, text
+
+
+def test_panel_shows_round_clock_reward_and_every_amr():
+    renderer, seen = _frames_of_a_crowded_round("lcd_factory", 6)
+    texts = [b[4] for b in seen[-1][1]]
+    assert "round 1/30" in texts and any(t.startswith("reward ") for t in texts)
+    assert any(t.startswith("clock 0:0") for t in texts)
+    rows = [t for t in texts if t.split()[0].isdigit() and "kg" in t and "/" not in t]
+    assert len(rows) == 6 and all(t.endswith("W1") for t in rows)
+    assert texts.count("QC") == 6
 
 
 def test_env_render_is_none_without_rgb_array():
@@ -116,8 +167,6 @@ def test_render_cli_writes_a_decodable_mp4(tmp_path):
             "comp4",
             "--rounds",
             "2",
-            "--sim-fps",
-            "1",
             "--width",
             "160",
             "--height",
@@ -139,6 +188,19 @@ def test_render_cli_writes_a_decodable_mp4(tmp_path):
     pngs = len(list((tmp_path / "png").glob("*.png")))
     assert decoded == pngs > 2
     assert f"{pngs} frames" in r.stdout
+    # the default time-lapse: 30 simulated seconds per second of video at 20 fps, a frame
+    # every 1.5 simulated s (plus the first frame of the episode and of each round)
+    simulated = float(re.search(r"of (\d+) s simulated, 30x", r.stdout).group(1))
+    assert abs(pngs - (simulated / 1.5 + 3)) <= 3, (pngs, simulated)
+
+
+def test_render_cli_default_is_a_time_lapse():
+    from qmarl.cli.render import DEFAULT_SPEED, register_defaults
+
+    args = register_defaults()
+    assert args.speed is None and args.sim_fps is None and args.fps == 20
+    # a 30-round episode simulates about 2,300 s (docs/benchmarks.md): at most 2 min of video
+    assert 2300 / DEFAULT_SPEED <= 120 and 3000 / DEFAULT_SPEED <= 120
 
 
 @pytest.mark.parametrize("name", ["lcd_factory", "lcd_factory_xl"])

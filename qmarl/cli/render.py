@@ -1,12 +1,20 @@
-"""``qmarl render``: play greedy episodes with physics and write an H.264 video (and PNGs)."""
+"""``qmarl render``: play greedy episodes with physics and write an H.264 video (and PNGs).
+
+The default is a time-lapse: ``--speed 30`` simulated seconds per second of video, so a whole
+30-round episode (about 2,300 s of factory time) is about 77 s of video; ``--speed 1`` (or
+``--sim-fps``) plays it slower, down to real time.
+"""
 
 from __future__ import annotations
 
 import argparse
 import os
+import time
 from pathlib import Path
 
 from qmarl.errors import QmarlError
+
+DEFAULT_SPEED = 30.0  # an episode (~2,300 simulated s) becomes ~77 s of video
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=int, default=20, help="frames per second of the video")
     p.add_argument(
-        "--sim-fps", type=float, default=10.0, help="frames per simulated second (default 10)"
+        "--speed",
+        type=float,
+        default=None,
+        help=f"simulated seconds per second of video (default {DEFAULT_SPEED:g}: a time-lapse, "
+        "one 30-round episode in about 1.5 min of video); 1 is real time",
+    )
+    p.add_argument(
+        "--sim-fps",
+        type=float,
+        default=None,
+        help="frames per simulated second instead of --speed (speed = fps / sim-fps)",
     )
     p.add_argument("--quality", choices=["fast", "high"], default="fast")
     p.add_argument("--drive", choices=["planar", "wheels"], default=None)
@@ -64,8 +82,13 @@ def run(args: argparse.Namespace) -> int:
     for key in ("episodes", "fps"):
         if getattr(args, key) < 1:
             raise QmarlError(f"--{key} must be >= 1, got {getattr(args, key)}")
-    if args.sim_fps <= 0:
-        raise QmarlError(f"--sim-fps must be > 0, got {args.sim_fps}")
+    if args.speed is not None and args.sim_fps is not None:
+        raise QmarlError("give --speed or --sim-fps, not both")
+    for key in ("speed", "sim_fps"):
+        value = getattr(args, key)
+        if value is not None and not value > 0:
+            raise QmarlError(f"--{key.replace('_', '-')} must be > 0, got {value}")
+    speed = args.fps / args.sim_fps if args.sim_fps else (args.speed or DEFAULT_SPEED)
     if args.run_dir:
         cfg, actor = load_policy(args.run_dir)
     else:
@@ -78,12 +101,12 @@ def run(args: argparse.Namespace) -> int:
     ):
         if value:
             cfg.env = cfg.env | {key: value}
-    env = env_factory(cfg, render_mode="rgb_array", frame_interval=1.0 / args.sim_fps)()
+    env = env_factory(cfg, render_mode="rgb_array", frame_interval=speed / args.fps)()
     if actor is None:
         actor, _, _ = build_models(cfg, env_sizes(env))
     env.scheme_name = cfg.scheme
     renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
-    env._renderer = renderer
+    env.set_renderer(renderer)
     policy = Policy(actor)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -91,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     frames_dir = Path(args.frames) if args.frames else None
     if frames_dir:
         frames_dir.mkdir(parents=True, exist_ok=True)
-    count = [0]
+    count, simulated = [0], [0.0]
     writer = imageio.get_writer(
         tmp, fps=args.fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p"
     )
@@ -103,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         count[0] += 1
 
     renderer.sink = sink
+    t0 = time.perf_counter()
     try:
         total = args.episodes * env.horizon
         with tqdm(total=total, unit="round", desc="render", dynamic_ncols=True) as bar:
@@ -112,9 +136,12 @@ def run(args: argparse.Namespace) -> int:
                 while env.agents:
                     flat = np.stack([obs[a] for a in env.possible_agents])
                     actions = policy.act(flat, greedy=True)
-                    obs, *_ = env.step(
+                    obs, _, _, _, infos = env.step(
                         {a: int(actions[k]) for k, a in enumerate(env.possible_agents)}
                     )
+                    round_time = infos[env.possible_agents[0]]["factory"]["sim_time"]
+                    renderer.finish_round(round_time)
+                    simulated[0] += round_time
                     bar.update(1)
         writer.close()
         os.replace(tmp, out)
@@ -125,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         env.close()
     print(
-        f"wrote {out}: {count[0]} frames at {args.fps} fps ({count[0] / args.fps:.1f} s of video)"
+        f"wrote {out}: {count[0]} frames at {args.fps} fps ({count[0] / args.fps:.1f} s of video "
+        f"of {simulated[0]:.0f} s simulated, {speed:g}x) in {time.perf_counter() - t0:.1f} s"
     )
     return 0
