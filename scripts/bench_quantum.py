@@ -1,43 +1,73 @@
 """Benchmark the paper's actor and critic circuits: samples/second, forward and forward+backward.
 
-Paths: our gate-by-gate ``reference``, the ``layered`` and ``fused`` fast paths and ``auto``
-(what a VQC uses by default), plus -- when installed, never a dependency -- PennyLane
-``default.qubit`` (torch interface, backprop, parameter broadcasting) and TensorCircuit-NG
-(JAX backend, jit, timed after warm-up). All in one run, on the same threads; medians.
+Paths: our gate-by-gate ``reference``, ``layered`` and ``fused`` (autograd through the
+simulator), ``auto`` (what a VQC uses by default: the ``adjoint`` path, a single autograd node
+with a hand-written adjoint backward and a cached parameter plan), plus -- when installed, never
+a dependency -- PennyLane ``default.qubit`` (torch interface, backprop, parameter broadcasting)
+and TensorCircuit-NG (JAX backend, jit, timed after warm-up).
 
-    python scripts/bench_quantum.py [--threads 2] [--batches 1,32,256,4096] [--repeats 7]
+Every forward+backward of ours is preceded by an in-place parameter update (what a training
+step does), so the plan cache misses on every call; forwards run with unchanged parameters (what
+a policy server does between updates). Timing windows of all paths are interleaved round-robin
+for each batch, so a noisy machine slows every path alike; the table quotes medians.
+
+    python scripts/bench_quantum.py [--threads 2] [--batches 1,8,32,256,1024,4096] [--repeats 7]
+    python scripts/bench_quantum.py --peers-python /path/to/venv/bin/python   # peers live there
+    python scripts/bench_quantum.py --profile   # torch operator counts and per-operator cost
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
 from qmarl.quantum import paper_circuit
 
+OURS = ("reference", "layered", "fused", "auto")
+PEERS = ("pennylane", "tensorcircuit")
 
-def median_time(fn, repeats: int, min_time: float = 0.05) -> float:
-    """Median seconds per call over ``repeats`` timing windows of at least ``min_time``."""
-    fn()
-    samples = []
-    for _ in range(repeats):
-        calls, start = 0, time.perf_counter()
-        while True:
-            fn()
-            calls += 1
-            elapsed = time.perf_counter() - start
-            if elapsed >= min_time:
-                break
-        samples.append(elapsed / calls)
-    return statistics.median(samples)
+
+def window(fn, min_time: float) -> float:
+    """Seconds per call over one timing window of at least ``min_time``."""
+    calls, start = 0, time.perf_counter()
+    while True:
+        fn()
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_time:
+            return elapsed / calls
+
+
+def interleaved(fns: dict, repeats: int, min_time: float, budget: float) -> dict[str, float]:
+    """Median seconds per call of each function, windows taken round-robin.
+
+    A function whose windows already used ``budget`` seconds stops after 3 samples.
+    """
+    for fn in fns.values():
+        fn()  # warm-up (compilation, caches)
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    spent = dict.fromkeys(fns, 0.0)
+    for r in range(repeats):
+        for name, fn in fns.items():
+            if r >= 3 and spent[name] > budget:
+                continue
+            t0 = time.perf_counter()
+            samples[name].append(window(fn, min_time))
+            spent[name] += time.perf_counter() - t0
+    return {k: statistics.median(v) for k, v in samples.items()}
 
 
 def ours(kind: str, method: str):
     vqc = paper_circuit(kind)
     vqc.method = method
+    step = [1e-3]
 
     def make(batch: int):
         x = torch.rand(batch, vqc.n_inputs)
@@ -47,6 +77,9 @@ def ours(kind: str, method: str):
                 vqc(x)
 
         def fwd_bwd():
+            with torch.no_grad():  # an optimiser step: new parameter values every call
+                vqc.theta.add_(step[0])
+                step[0] = -step[0]
             vqc.theta.grad = None
             vqc(x).sum().backward()
 
@@ -129,57 +162,146 @@ def tensorcircuit(kind: str):
     return make
 
 
+def profile(kinds: list[str], batches: list[int]) -> None:
+    """Torch operator calls per call of ``auto`` and ``layered`` and the cost of one operator."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Count(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.calls = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.calls += 1
+            return func(*args, **(kwargs or {}))
+
+    a = torch.zeros(4)
+    per_op = min(window(lambda: torch.add(a, 1.0), 0.05) for _ in range(7))
+    print(f"\none small torch operator (torch.add on 4 floats): {1e6 * per_op:.2f} us")
+    print("| circuit | path | batch | aten calls fwd (no grad) | aten calls fwd+bwd (new theta) |")
+    print("|---|---|---|---|---|")
+    for kind in kinds:
+        for method in ("layered", "auto"):
+            for b in batches:
+                fwd, fwd_bwd = ours(kind, method)(b)
+                fwd(), fwd_bwd()
+                counts = []
+                for fn in (fwd, fwd_bwd):
+                    c = Count()
+                    with c:
+                        fn()
+                    counts.append(c.calls)
+                print(f"| {kind} | {method} | {b} | {counts[0]} | {counts[1]} |")
+
+
+def reexec_with_peers(python: str) -> None:
+    """Run this script under ``python`` (a venv with the peers), this repository importable."""
+    argv, skip = [], False
+    for a in sys.argv[1:]:
+        if skip or a.startswith("--peers-python"):
+            skip = a == "--peers-python"
+            continue
+        argv.append(a)
+    root = str(Path(__file__).resolve().parent.parent)
+    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    env = dict(os.environ, PYTHONPATH=path, QMARL_BENCH_REEXEC="1")
+    os.execve(python, [python, __file__, *argv], env)
+
+
+def latency_b1(kind: str, repeats: int) -> tuple[float, float]:
+    """Forward latency (s) of ``auto`` at batch 1: parameters unchanged, and just updated."""
+    vqc = paper_circuit(kind)
+    x = torch.rand(1, vqc.n_inputs)
+    step = [1e-3]
+
+    def cached():
+        with torch.no_grad():
+            vqc(x)
+
+    def updated():
+        with torch.no_grad():
+            vqc.theta.add_(step[0])
+            step[0] = -step[0]
+            vqc(x)
+
+    t = interleaved({"cached": cached, "updated": updated}, repeats, 0.05, 10.0)
+    return t["cached"], t["updated"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--batches", default="1,32,256,4096")
+    ap.add_argument("--batches", default="1,8,32,256,1024,4096")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--min-time", type=float, default=0.05, help="seconds per timing window")
+    ap.add_argument("--budget", type=float, default=20.0, help="seconds per path and cell")
     ap.add_argument("--kinds", default="actor,critic")
+    ap.add_argument("--paths", default=",".join(OURS + PEERS))
+    ap.add_argument("--peers-python", help="interpreter of a venv that has the peers installed")
+    ap.add_argument("--profile", action="store_true", help="operator counts instead of timings")
     args = ap.parse_args()
+    kinds, batches = args.kinds.split(","), [int(b) for b in args.batches.split(",")]
+    missing = [
+        p
+        for p, mod in zip(PEERS, ("pennylane", "tensorcircuit"), strict=True)
+        if importlib.util.find_spec(mod) is None
+    ]
+    if args.peers_python and missing and not os.environ.get("QMARL_BENCH_REEXEC"):
+        reexec_with_peers(args.peers_python)
     torch.set_num_threads(args.threads)
-    batches = [int(b) for b in args.batches.split(",")]
-    paths = {
-        "reference": lambda k: ours(k, "reference"),
-        "layered": lambda k: ours(k, "layered"),
-        "fused": lambda k: ours(k, "fused"),
-        "auto": lambda k: ours(k, "auto"),
-        "pennylane": pennylane,
-        "tensorcircuit": tensorcircuit,
-    }
-    for kind in args.kinds.split(","):
-        results: dict[str, dict[int, tuple[float, float]]] = {}
-        for name, factory in paths.items():
-            try:
-                make = factory(kind)
-            except ImportError:
-                continue
-            results[name] = {}
-            for b in batches:
-                fwd, fwd_bwd = make(b)
-                results[name][b] = (
-                    b / median_time(fwd, args.repeats),
-                    b / median_time(fwd_bwd, args.repeats),
-                )
-        print(
-            f"\n## {kind} (8 qubits, 54 rotations), samples/s, median of {args.repeats}, "
-            f"{args.threads} threads"
-        )
-        head = "| path | " + " | ".join(f"fwd b={b} | fwd+bwd b={b}" for b in batches) + " |"
-        print(head)
+    if args.profile:
+        profile(kinds, batches)
+        return
+    factories = {m: (lambda k, m=m: ours(k, m)) for m in OURS}
+    factories.update(pennylane=pennylane, tensorcircuit=tensorcircuit)
+    paths = args.paths.split(",")
+    for name in paths:
+        if name in missing:
+            print(f"{name}: not installed (pass --peers-python, see the docstring)")
+    paths = [p for p in paths if p not in missing]
+    load = "/".join(f"{v:.1f}" for v in os.getloadavg())
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats} windows, "
+        f"load average {load} on {os.cpu_count()} CPUs at the start"
+    )
+    for kind in kinds:
+        makers = {name: factories[name](kind) for name in paths}
+        fwd, fb = {p: {} for p in paths}, {p: {} for p in paths}
+        for b in batches:
+            fns = {p: makers[p](b) for p in paths}
+            tf = interleaved(
+                {p: f[0] for p, f in fns.items()}, args.repeats, args.min_time, args.budget
+            )
+            tb = interleaved(
+                {p: f[1] for p, f in fns.items()}, args.repeats, args.min_time, args.budget
+            )
+            for p in paths:
+                fwd[p][b], fb[p][b] = b / tf[p], b / tb[p]
+            print(f"  {kind} batch {b} done", file=sys.stderr, flush=True)
+        print(f"\n## {kind} (8 qubits, 54 rotations), samples/s")
+        print("| path | " + " | ".join(f"fwd b={b} | fwd+bwd b={b}" for b in batches) + " |")
         print("|" + "---|" * (1 + 2 * len(batches)))
-        for name, row in results.items():
-            cells = " | ".join(f"{row[b][0]:,.0f} | {row[b][1]:,.0f}" for b in batches)
-            print(f"| {name} | {cells} |")
-        print("\nratios of `auto` to each other path (fwd+bwd):")
-        for name, row in results.items():
-            if name != "auto":
-                r = [results["auto"][b][1] / row[b][1] for b in batches]
-                print(
-                    f"  auto / {name}: "
-                    + ", ".join(f"b={b}: {v:.1f}x" for b, v in zip(batches, r, strict=True))
+        for p in paths:
+            cells = " | ".join(f"{fwd[p][b]:,.0f} | {fb[p][b]:,.0f}" for b in batches)
+            print(f"| {p} | {cells} |")
+        if "auto" not in paths:
+            continue
+        print("\nratios of `auto` to each other path (fwd+bwd; fwd):")
+        for p in paths:
+            if p != "auto":
+                cells = ", ".join(
+                    f"b={b}: {fb['auto'][b] / fb[p][b]:.1f}x; {fwd['auto'][b] / fwd[p][b]:.1f}x"
+                    for b in batches
                 )
-        b1 = results["auto"][batches[0]][0]
-        print(f"  auto forward latency at batch {batches[0]}: {1e3 * batches[0] / b1:.3f} ms")
+                print(f"  auto / {p}: {cells}")
+        own = [p for p in paths if p in ("layered", "fused", "auto")]
+        best = ", ".join(f"b={b}: {max(own, key=lambda p: fb[p][b])}" for b in batches)
+        print(f"  fastest of our paths (fwd+bwd): {best}")
+        cached, updated = latency_b1(kind, args.repeats)
+        print(
+            f"  auto forward latency at batch 1: {1e3 * cached:.3f} ms (parameters unchanged), "
+            f"{1e3 * updated:.3f} ms (just updated: the plan is rebuilt)"
+        )
 
 
 if __name__ == "__main__":
