@@ -214,6 +214,21 @@ def test_plan_cache_follows_every_parameter_change():
     assert engine.plans_built == before + 2
 
 
+def test_plan_made_under_inference_mode_serves_training():
+    """A server's inference-mode forward fills the cache; training then differentiates it."""
+    vqc = paper_circuit("critic", seed=6, dtype=torch.float64)
+    x = torch.rand(3, 16, dtype=torch.float64)
+    with torch.inference_mode():
+        first = vqc(x)
+    x.requires_grad_(True)
+    out = vqc(x)
+    g_theta, g_x = torch.autograd.grad(out.sum(), [vqc.theta, x])
+    vqc.method = "layered"
+    r_theta, r_x = torch.autograd.grad(vqc(x).sum(), [vqc.theta, x])
+    assert torch.allclose(first, out.detach(), atol=1e-13)
+    assert (g_theta - r_theta).abs().max() < 1e-12 and (g_x - r_x).abs().max() < 1e-12
+
+
 def test_adjoint_gradient_equals_parameter_shift():
     """The two analytic gradients of the paper's critic: adjoint sweep and parameter shift."""
     vqc = paper_circuit("critic", seed=5, dtype=torch.float64)

@@ -145,27 +145,31 @@ class LayeredAdjoint:
         key = (str(device), dtype)
         c = self._constants.get(key)
         if c is None:
-            cdt = complex_dtype_for(dtype)
-            k1, k2 = self.h, self.n - self.h
-            tau1 = _tau_map(k1).transpose(0, 1) if k1 else None  # applied to G1^T
-            cz = self.ansatz.cz_sign(device, dtype).view(self.d1, self.d2)
-            ring = torch.stack(
-                [
-                    cz if layer and self.complete[layer - 1] else torch.ones_like(cz)
-                    for layer in range(len(self.complete))
-                ]
-            ).to(cdt)
-            c = {
-                "ring": ring,
-                "kron1": tuple(t.to(device) for t in _kron_index(k1)) if k1 else None,
-                "kron2": tuple(t.to(device) for t in _kron_index(k2)),
-                "tau1": tau1.reshape(-1, 3 * k1).to(device, cdt) if k1 else None,
-                "tau2": _tau_map_real(k2).to(device, dtype),
-                "bits1": basis_bits(k1, device).T.contiguous() if k1 else None,
-                "bits2": basis_bits(k2, device).T.contiguous(),
-            }
+            with torch.inference_mode(False):  # usable later with autograd
+                c = self._make_constants(device, dtype)
             self._constants[key] = c
         return c
+
+    def _make_constants(self, device, dtype: torch.dtype) -> dict:
+        cdt = complex_dtype_for(dtype)
+        k1, k2 = self.h, self.n - self.h
+        tau1 = _tau_map(k1).transpose(0, 1) if k1 else None  # applied to G1^T
+        cz = self.ansatz.cz_sign(device, dtype).view(self.d1, self.d2)
+        ring = torch.stack(
+            [
+                cz if layer and self.complete[layer - 1] else torch.ones_like(cz)
+                for layer in range(len(self.complete))
+            ]
+        ).to(cdt)
+        return {
+            "ring": ring,
+            "kron1": tuple(t.to(device) for t in _kron_index(k1)) if k1 else None,
+            "kron2": tuple(t.to(device) for t in _kron_index(k2)),
+            "tau1": tau1.reshape(-1, 3 * k1).to(device, cdt) if k1 else None,
+            "tau2": _tau_map_real(k2).to(device, dtype),
+            "bits1": basis_bits(k1, device).T.contiguous() if k1 else None,
+            "bits2": basis_bits(k2, device).T.contiguous(),
+        }
 
     def plan(self, theta: torch.Tensor) -> Plan:
         """The cached plan for ``theta`` (S, P), rebuilt only when its values changed."""
@@ -177,7 +181,7 @@ class LayeredAdjoint:
             or p.theta.device != theta.device
             or not torch.equal(p.theta, theta)
         ):
-            with torch.no_grad():
+            with torch.inference_mode(False), torch.no_grad():  # usable later with autograd
                 p = Plan(self, theta)
             self._plan = p
             self.plans_built += 1

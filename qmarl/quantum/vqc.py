@@ -1,16 +1,25 @@
-"""A variational quantum circuit module: encoder -> ansatz -> readout, three ways to simulate.
+"""A variational quantum circuit module: encoder -> ansatz -> readout, four ways to simulate.
 
-``method``: ``"auto"`` (default) picks ``layered`` below a batch of ``16 * 2**n`` and
-``fused`` from there on (up to 10 qubits), where one large GEMM beats many small ones (for
-the paper's 8 qubits measured here: layered 2x faster at batch 1024, fused 1.3-1.5x faster
-at 4096-16384 in forward+backward).
+``method``: ``"auto"`` (default) picks ``adjoint`` up to 12 qubits at every batch size and
+``layered`` above (where the adjoint plan's per-row right factors, 2**(3n/2) entries per
+block, grow large). Measured for the paper's 8 qubits (``scripts/bench_quantum.py``,
+docs/benchmarks.md): ``adjoint`` is the fastest of the three fast paths in forward+backward
+at every batch from 1 to 4096, so the measured crossover is "none": no batch size where
+``layered`` or ``fused`` wins.
 
-* ``"layered"`` (the fast path, default): the encoded state is a product state, built from
+* ``"adjoint"`` (:mod:`qmarl.quantum.adjoint`): the layered forward below as one autograd node
+  with a hand-written adjoint backward; a block costs two GEMMs forward and at most four
+  backward whatever its gate count, the first block none (it rotates the product state's
+  qubits), and everything that depends only on the parameters (Kronecker factors, gradient
+  maps) is cached between calls while the parameters' values are unchanged. About 55 torch
+  operators per forward and 210 per forward+backward with a parameter update, against 180
+  and 450 for ``layered``.
+* ``"layered"``: the encoded state is a product state, built from
   two half-register Kronecker products without any gate simulation, and kept as a matrix
   ``S`` of shape (B, 2**h, 2**(n-h)). A block's rotation layer is ``K1 (x) K2`` (Kronecker of
   the per-qubit 2x2 gates of each half), applied as ``K1 @ S @ K2^T`` -- two small GEMMs over
   the whole batch -- and its CZ ring is a fixed +-1 mask. All blocks' 2x2 gates are built in
-  one vectorised step. Per block that is O(B 2^n (2^h + 2^(n-h))) work in ~4 kernels.
+  one vectorised step; autograd differentiates it (the autograd reference for ``adjoint``).
 * ``"fused"``: the input-independent ansatz fused into one 2**n x 2**n unitary per forward,
   applied as one GEMM. Batch-independent cost to build; kept for comparison (benchmarks).
 * ``"reference"``: gate by gate through :class:`~qmarl.quantum.circuit.Circuit`.
