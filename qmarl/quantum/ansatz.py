@@ -70,16 +70,37 @@ class Ansatz:
         return theta.reshape(*theta.shape[:-1], self.n_blocks, 3, self.n_qubits)
 
     def gates(self, theta: torch.Tensor) -> torch.Tensor:
-        """Per-block, per-qubit gate RZ(c) RY(b) RX(a) in closed form: (..., n_blocks, n, 2, 2)."""
-        half = self.block_angles(theta) / 2
-        cos, sin = torch.cos(half), torch.sin(half)
-        cx, cy, cz = cos.unbind(-2)
-        sx, sy, sz = sin.unbind(-2)
-        cycx, sysx, sycx, cysx = cy * cx, sy * sx, sy * cx, cy * sx
-        a = cz * cycx + sz * sysx
-        b = cz * sysx - sz * cycx
-        c = cz * sycx + sz * cysx
-        d = sz * sycx - cz * cysx
-        re = torch.stack([a, -c, c, a], dim=-1)
-        im = torch.stack([b, d, d, -b], dim=-1)
-        return torch.complex(re, im).reshape(*a.shape, 2, 2)
+        """Per-block, per-qubit gate RZ(c) RY(b) RX(a) in closed form: (..., n_blocks, n, 2, 2).
+
+        Every entry is a signed sum of two of the eight products ``(cos|sin)(c/2) (cos|sin)(b/2)
+        (cos|sin)(a/2)``, so all gates are one outer product and one small real matmul.
+        """
+        half = self.block_angles(theta) / 2  # (..., L, 3, n)
+        cs = torch.stack([torch.cos(half), torch.sin(half)], -1)  # (..., L, 3, n, 2)
+        x, y, z = cs.unbind(-3)
+        zyx = z[..., :, None, None] * (y[..., :, None] * x[..., None, :])[..., None, :, :]
+        parts = zyx.flatten(-3) @ _gate_map_on(cs.device, cs.dtype)  # (..., L, n, 8)
+        return torch.view_as_complex(parts.unflatten(-1, (4, 2))).unflatten(-1, (2, 2))
+
+
+def _gate_map() -> torch.Tensor:
+    """(8, 8): products P[4 z + 2 y + x] (0 = cos, 1 = sin) -> (re, im) of R00, R01, R10, R11."""
+    a, b, c, d = [(0, 1), (7, 1)], [(3, 1), (4, -1)], [(2, 1), (5, 1)], [(6, 1), (1, -1)]
+    cols = [a, b, [(i, -w) for i, w in c], d, c, d, a, [(i, -w) for i, w in b]]
+    m = torch.zeros(8, 8, dtype=torch.float64)
+    for col, terms in enumerate(cols):
+        for i, w in terms:
+            m[i, col] = w
+    return m
+
+
+_GATE_MAP = _gate_map()
+_GATE_MAPS: dict = {}  # per (device, dtype)
+
+
+def _gate_map_on(device, dtype) -> torch.Tensor:
+    key = (str(device), dtype)
+    if key not in _GATE_MAPS:
+        with torch.inference_mode(False):
+            _GATE_MAPS[key] = _GATE_MAP.to(device, dtype)
+    return _GATE_MAPS[key]
