@@ -5,7 +5,9 @@ Forward. The register is split into a left half (h = n // 2 qubits, d1 = 2**h) a
 index; column: sample b and the right basis index). Block ``l`` of the ansatz is
 ``psi <- CZ * (K1_l @ psi @ K2_l^T)`` with ``K1_l``/``K2_l`` the Kronecker products of the
 block's per-qubit gates ``R = RZ(c) RY(b) RX(a)`` on each half: ``K1`` is one GEMM from the
-left on (d1, B * d2), ``K2^T`` one GEMM from the right on the view (d1 * B, d2), no transposes.
+left on (d1, B * d2), ``K2^T`` one batched GEMM from the right on the view (d1, B, d2), no
+transposes; the CZ ring before a block is a +-1 sign per (row, column), folded into one right
+factor per row, ``diag(cz[i]) K2^T``, so no pass over the state applies it.
 The first block acts on the encoded product state, so it is no GEMM at all: each qubit's
 2-vector is rotated and the product state built once. The last block's CZ ring is diagonal, as
 is the readout, so it changes no probability and is skipped.
