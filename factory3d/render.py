@@ -106,10 +106,10 @@ class FactoryRenderer:
         portrait = aspect < 1.2  # the view beside the panel: the hall's long side runs up it
         if name == "overview" and portrait:
             # seen from the middle of a short wall, tilted; near robots are drawn largest
-            shift = long / 30
+            shift = long / 18
             cam.lookat[:] = [cx - shift, cy, 0.0] if long_x else [cx, cy - shift, 0.0]
             cam.azimuth = 0.0 if long_x else 90.0
-            cam.distance, cam.elevation = 1.07 * max(long, short / (0.72 * aspect)), -62.0
+            cam.distance, cam.elevation = 1.1 * max(long, short / (0.72 * aspect)), -62.0
         elif name == "overview":
             cam.lookat[:] = [cx, cy - 0.05 * (y1 - y0), 0.0]
             cam.distance, cam.azimuth, cam.elevation = 0.95 * long, 90.0, -52.0
