@@ -13,6 +13,7 @@ import numpy as np
 __all__ = [
     "DEFAULT_PRECISIONS",
     "PrecisionSchedule",
+    "agent_rewards",
     "amr_balance_utility",
     "amr_intake",
     "clip_load",
@@ -101,6 +102,16 @@ def warehouse_balance_utility(overflow, underflow, c_max):
 def reward(u_q, u_d, u_b, u_w, w_d: float, w_b: float, w_w: float) -> float:
     """Eq. 6: ``r = sum_n (u^q + w_d u^d + w_b u^b) + w_W sum_m u^W``."""
     return float(np.sum(u_q + w_d * np.asarray(u_d) + w_b * np.asarray(u_b)) + w_w * np.sum(u_w))
+
+
+def agent_rewards(u_q, u_d, u_b, u_w, w_d: float, w_b: float, w_w: float) -> np.ndarray:
+    """Eq. 6 split per AMR: ``r^n = u^q_n + w_d u^d_n + w_b u^b_n + (w_W / N) sum_m u^W_m``.
+
+    The shares sum to the shared reward ``r``; they are reported for learners that assign
+    credit per agent (the paper's learner uses only ``r``).
+    """
+    own = np.asarray(u_q, float) + w_d * np.asarray(u_d) + w_b * np.asarray(u_b)
+    return own + w_w * float(np.sum(u_w)) / len(own)
 
 
 class PrecisionSchedule:

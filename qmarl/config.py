@@ -27,6 +27,7 @@ __all__ = ["TrainConfig", "dump_toml", "load_config"]
 ENV_KEYS_IN_TRAIN = ("scenario", "drive", "n_amrs", "episode_rounds")
 MODEL_KEYS_IN_TRAIN = ("beta_actor", "beta_critic", "n_rotations")
 ADVANTAGES = ("td", "gae")
+CREDITS = ("shared", "shares")
 
 
 @dataclass
@@ -66,6 +67,10 @@ class TrainConfig:
     (generalised advantage estimation on the online critic, Schulman et al. 2016)"""
     gae_lambda: float = 0.95
     """lambda of GAE (advantage = gae); the critic regresses on the lambda-returns"""
+    credit: str = "shared"
+    """advantage per agent: shared (the paper: one TD error for all agents) or shares (GAE on
+    each agent's share of eq. 6 reported by the env, ``reward_share``, with the value split
+    per agent: the VDN heads ``v(z^n)``, else ``V(s) / N``); needs advantage = gae"""
     epochs: int = 1
     """passes over each collected batch (the paper: 1)"""
     clip_ratio: float = 0.0
@@ -128,6 +133,10 @@ class TrainConfig:
             bad("grad", f"must be backprop or parameter_shift, got {self.grad!r}")
         if self.advantage not in ADVANTAGES:
             bad("advantage", f"must be one of {', '.join(ADVANTAGES)}, got {self.advantage!r}")
+        if self.credit not in CREDITS:
+            bad("credit", f"must be one of {', '.join(CREDITS)}, got {self.credit!r}")
+        if self.credit == "shares" and self.advantage != "gae":
+            bad("credit", "credit = shares needs advantage = gae")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             bad("device", f"must be cpu or cuda, got {self.device!r}")
         for key, lo in (

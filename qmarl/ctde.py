@@ -82,28 +82,43 @@ def td_errors(critic, target, states, obs, rewards, next_states, next_obs, dones
     return rewards + gamma * v_next * (1.0 - dones) - v
 
 
+def agent_values(critic, states: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """(B, N) per-agent values: the VDN heads ``v(z^n)`` where the critic has them, else the
+    centralised ``V(s) / N`` (a state-only baseline, so the policy gradient stays unbiased)."""
+    if hasattr(critic, "per_agent"):
+        return critic.per_agent(states, obs)
+    n = obs.shape[1]
+    return (critic(states, obs) / n)[:, None].expand(-1, n)
+
+
 @torch.no_grad()
 def gae(critic, b: dict, rewards: torch.Tensor, gamma: float, lam: float):
-    """Generalised advantage estimation on the online critic, for (T, K) batches.
+    """Generalised advantage estimation on the online critic, for (T, K) or, with per-agent
+    reward shares, (T, K, N) batches.
 
     ``delta_t = r_t + gamma V(s_{t+1}) (1 - done_t) - V(s_t)``,
     ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``; returns ``(A, A + V)``, the second
-    being the lambda-returns the critic regresses on.
+    being the lambda-returns the critic regresses on (summed over agents for shares).
     """
-    t, k = rewards.shape
+    t, k = rewards.shape[:2]
     obs = b["obs"].shape[2:]
-    v = critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, *obs)).reshape(t, k)
-    v_next = critic(
-        b["next_states"].reshape(t * k, -1), b["next_obs"].reshape(t * k, *obs)
-    ).reshape(t, k)
-    not_done = 1.0 - b["dones"]
+
+    def value(states, o):
+        s, o = states.reshape(t * k, -1), o.reshape(t * k, *obs)
+        if rewards.dim() == 3:
+            return agent_values(critic, s, o).reshape(t, k, -1)
+        return critic(s, o).reshape(t, k)
+
+    v, v_next = value(b["states"], b["obs"]), value(b["next_states"], b["next_obs"])
+    not_done = (1.0 - b["dones"]).reshape(t, k, *([1] * (rewards.dim() - 2)))
     delta = rewards + gamma * v_next * not_done - v
     adv = torch.zeros_like(delta)
-    running = torch.zeros(k, dtype=delta.dtype, device=delta.device)
+    running = torch.zeros_like(delta[0])
     for i in range(t - 1, -1, -1):
         running = delta[i] + gamma * lam * not_done[i] * running
         adv[i] = running
-    return adv, adv + v
+    returns = adv + v
+    return adv, returns.sum(dim=2) if rewards.dim() == 3 else returns
 
 
 class Trainer:
@@ -204,7 +219,7 @@ class Trainer:
         t0 = time.perf_counter()
         obs, states = pool.reset(seeds)
         self.timing["env"] += time.perf_counter() - t0
-        keys = ("obs", "states", "actions", "rewards", "next_obs", "next_states", "dones")
+        keys = ("obs", "states", "actions", "rewards", "shares", "next_obs", "next_states", "dones")
         traj: dict[str, list] = {k: [] for k in keys}
         infos = []
         done = np.zeros(cfg.envs, bool)
@@ -216,9 +231,9 @@ class Trainer:
             next_obs, next_states, rewards, done, infos = pool.step(actions)
             self.timing["actor"] += t1 - t0
             self.timing["env"] += time.perf_counter() - t1
-            for key, val in zip(
-                keys, (obs, states, actions, rewards, next_obs, next_states, done), strict=True
-            ):
+            shares = np.array([info["reward_shares"] for info in infos])
+            step = (obs, states, actions, rewards, shares, next_obs, next_states, done)
+            for key, val in zip(keys, step, strict=True):
                 traj[key].append(val)
             if not np.all(np.isfinite(next_obs)):
                 raise QmarlError(
@@ -227,7 +242,7 @@ class Trainer:
             obs, states = next_obs, next_states
         dev = torch.device(cfg.device)
         batch = {k: torch.as_tensor(np.stack(v), device=dev) for k, v in traj.items()}
-        for k in ("obs", "states", "next_obs", "next_states", "rewards"):
+        for k in ("obs", "states", "next_obs", "next_states", "rewards", "shares"):
             batch[k] = batch[k].float()
         batch["dones"] = batch["dones"].float()
         return batch, infos
@@ -249,7 +264,8 @@ class Trainer:
             for opt, lr in ((opt_a, cfg.actor_lr), (opt_c, cfg.critic_lr)):
                 for group in opt.param_groups if opt is not None else ():
                     group["lr"] = lr * frac
-        rewards = b["rewards"] * cfg.reward_scale if cfg.reward_scale != 1.0 else b["rewards"]
+        rewards = b["shares"] if cfg.credit == "shares" else b["rewards"]
+        rewards = rewards * cfg.reward_scale if cfg.reward_scale != 1.0 else rewards
         t, k, n, o = b["obs"].shape
         actions = b["actions"].reshape(-1, 1).long()
         returns = adv = old_logp = None
@@ -278,7 +294,7 @@ class Trainer:
                 weight = (weight - weight.mean()) / (weight.std() + 1e-8)
             log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
             logp = log_pi.gather(1, actions).reshape(t, k, n)
-            w = weight[..., None]
+            w = weight if weight.dim() == 3 else weight[..., None]
             if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
                 if old_logp is None:
                     old_logp = logp.detach()

@@ -41,12 +41,17 @@ def _step(env, actions):
     obs, rewards, terms, truncs, infos = env.step(acts)
     first = env.possible_agents[0]
     done = bool(terms[first] or truncs[first])
+    info = dict(infos[first])
+    # each agent's share of the shared reward, where the environment reports one
+    info["reward_shares"] = [
+        float(infos[a].get("reward_share", rewards[a] / len(acts))) for a in env.possible_agents
+    ]
     return (
         _obs_matrix(env, obs),
         np.asarray(env.state(), np.float32),
         float(rewards[first]),
         done,
-        infos[first],
+        info,
     )
 
 

@@ -169,10 +169,14 @@ class VDNCritic(nn.Module):
         super().__init__()
         self.head = _mlp([n_obs, *hidden, 1], seed)
 
+    def per_agent(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Each agent's value ``v(z^n)``: (B, N, n_obs) -> (B, N)."""
+        b, n, d = obs.shape
+        return self.head(obs.reshape(b * n, d)).reshape(b, n)
+
     def forward(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """``obs``: (B, N, n_obs) -> (B,)."""
-        b, n, d = obs.shape
-        return self.head(obs.reshape(b * n, d)).reshape(b, n).sum(dim=1)
+        return self.per_agent(state, obs).sum(dim=1)
 
 
 class RandomActor(nn.Module):

@@ -22,6 +22,7 @@ METRICS = [
     *TABLE4_KEYS,
     "actor_loss",
     "critic_loss",
+    "entropy",
     "timeouts",
     "robot_contacts",
     "physics_cache_hit_rate",

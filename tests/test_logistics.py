@@ -99,3 +99,17 @@ def test_reward_is_never_positive(c_amr, p_amr, c_wh, requested, qc, dest, trip,
         10.0,
     )
     assert r <= 0.0
+
+
+def test_agent_reward_shares_sum_to_the_shared_reward():
+    rng = np.random.default_rng(0)
+    u_q, u_d, u_b = -rng.random(6), -1 - rng.random(6), -rng.random(6)
+    u_w = -rng.random(2)
+    shares = L.agent_rewards(u_q, u_d, u_b, u_w, 0.1, 1.0, 10.0)
+    assert shares.shape == (6,)
+    assert np.isclose(shares.sum(), L.reward(u_q, u_d, u_b, u_w, 0.1, 1.0, 10.0), atol=1e-12)
+    # an agent's own terms move only its own share
+    u_q2 = u_q.copy()
+    u_q2[2] -= 0.5
+    diff = L.agent_rewards(u_q2, u_d, u_b, u_w, 0.1, 1.0, 10.0) - shares
+    assert np.allclose(diff, np.eye(6)[2] * -0.5)

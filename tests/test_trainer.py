@@ -66,6 +66,63 @@ def test_each_scheme_trains_two_episodes_on_the_factory(tmp_path, scheme):
         assert (tmp_path / scheme / f).stat().st_size > 0
 
 
+LEARNING_OPTIONS = {
+    "gae": {"advantage": "gae"},
+    "shares": {"advantage": "gae", "credit": "shares"},
+    "ppo": {"advantage": "gae", "epochs": 3, "clip_ratio": 0.2},
+    "entropy": {"entropy_coef": 0.05},
+    "scale+clip+decay": {"reward_scale": 0.1, "max_grad_norm": 0.5, "lr_decay": True},
+    "normalised": {"normalize_advantage": True, "envs": 2},
+}
+
+
+@pytest.mark.parametrize("scheme", ["proposed", "comp2"])
+@pytest.mark.parametrize("option", sorted(LEARNING_OPTIONS))
+def test_each_learning_option_trains_and_changes_the_update(scheme, option):
+    """Every option runs end to end on the factory and changes what the update does."""
+    weights = {}
+    for name, extra in (("paper", {}), (option, LEARNING_OPTIONS[option])):
+        cfg = TrainConfig(scheme=scheme, episodes=2, seed=5, target_update=1, **extra)
+        trainer = Trainer(cfg, factory_fn(), log=lambda *a: None, progress=False)
+        rows = trainer.train()
+        assert len(rows) == 2 and all(torch.isfinite(torch.tensor(r["entropy"])) for r in rows)
+        weights[name] = torch.cat([p.detach().flatten() for p in trainer.actor.parameters()])
+    assert not torch.allclose(weights["paper"], weights[option]), option
+
+
+def test_factored_readout_gives_a_product_policy():
+    cfg = TrainConfig(scheme="proposed", model={"proposed": {"readout": "factored"}})
+    actor, _, _ = build_models(cfg, [6, 8, 16, 8])
+    logits = actor(torch.rand(5, 8, generator=torch.Generator().manual_seed(0)))
+    p = torch.softmax(logits, -1).reshape(5, 2, 2, 2)  # (i, p, q) of a = (i * 2 + p) * 2 + q
+    marg = [p.sum(dim=(2, 3)), p.sum(dim=(1, 3)), p.sum(dim=(1, 2))]
+    product = marg[0][:, :, None, None] * marg[1][:, None, :, None] * marg[2][:, None, None, :]
+    assert torch.allclose(p, product, atol=1e-6)
+    assert count_parameters(actor) == 54
+
+
+def test_rule_follows_its_definition():
+    import numpy as np
+
+    actor, critic, _ = build_models(TrainConfig(scheme="rule"), [6, 8, 16, 8])
+    assert critic is None and count_parameters(actor) == 0
+    # (bits b2 b1 b0, own load, W1, W2, precision, t/T)
+    obs = np.array(
+        [
+            [0, 0, 0, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr0, full enough: large quantity
+            [1, 0, 1, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr5: the other half of the fleet
+            [0, 0, 0, 0.2, 0.5, 0.5, 0.6, 0.0],  # carries 100 kg < 180: small quantity
+            [1, 0, 1, 0.5, 0.9, 0.1, 0.9, 0.0],  # W2 nearly empty: everyone goes there
+            [0, 0, 0, 0.5, 0.9, 0.1, 0.9, 0.0],
+        ],
+        dtype=np.float32,
+    )
+    i, p, q = actor.layout.split(actor.choose(obs))
+    assert i.tolist() == [0, 1, 0, 1, 1]
+    assert p.tolist() == [1, 1, 0, 1, 1]
+    assert q.tolist() == [0] * 5
+
+
 @pytest.mark.parametrize("scheme", ["proposed", "comp1"])
 def test_parameter_shift_and_autograd_give_the_same_first_update(scheme):
     grads = {}
