@@ -364,9 +364,12 @@ def test_cuda_matches_cpu():
     vqc = paper_circuit("actor", dtype=torch.float64)
     x = torch.rand(32, 8, dtype=torch.float64)
     cpu = vqc(x)
+    (g_cpu,) = torch.autograd.grad(cpu.sum(), vqc.theta)
     gpu = vqc.to("cuda")(x.cuda())
-    assert gpu.device.type == "cuda"
+    (g_gpu,) = torch.autograd.grad(gpu.sum(), vqc.theta)
+    assert gpu.device.type == "cuda" and vqc.resolve(32) == "adjoint"
     assert torch.allclose(cpu, gpu.cpu(), atol=1e-12)
+    assert torch.allclose(g_cpu, g_gpu.cpu(), atol=1e-12)
 
 
 def test_circuit_cli_prints_summary_and_writes_qasm(tmp_path):
