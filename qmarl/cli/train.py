@@ -59,11 +59,19 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from factory3d import FactoryError
     from qmarl.cli.common import env_factory, physics_cache_kwargs, resolve_env
     from qmarl.ctde import Trainer
+    from qmarl.errors import ConfigError
 
     cache = physics_cache_kwargs(args)
-    cfg = resolve_env(resolve_config(args))
+    cfg = resolve_config(args)
+    try:
+        cfg = resolve_env(cfg)
+    except FactoryError as exc:  # an [env] value the factory refuses: say where it came from
+        resumed = Path(args.out) / "config.toml"
+        where = resumed if args.resume and resumed.exists() else args.config or "command line"
+        raise ConfigError(f"{where}: [env]: {exc}") from None
     extra = {} if args.no_debug_images else {"debug_dir": str(Path(args.out) / "debug")}
     extra |= cache
     trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
