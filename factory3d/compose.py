@@ -1,7 +1,7 @@
 """Compose the MuJoCo model: a floor plan plus N AMR copies, attached with PyMJCF.
 
 Each AMR is ``assets/mjcf/amr.xml`` attached to the floor plan in its own namespace
-(``amr0/``, ``amr1/``, ...), as dm_control's composer does with entities. Two drive models:
+(``amr_0/``, ``amr_1/``, ...), as dm_control's composer does with entities. Two drive models:
 
 * ``wheels`` -- a free-floating base on two velocity-actuated wheels and two casters; motion
   comes from real wheel-ground contact (dt = 5 ms).
@@ -71,7 +71,7 @@ def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar"
     frames = []
     for k in range(n):
         amr = mjcf.from_path(str(ASSETS / "amr.xml"))
-        amr.model = f"amr{k}"
+        amr.model = f"amr_{k}"
         amr.find("geom", "chassis").rgba = colors[k]
         if drive == "planar":  # wheels are rigid and inert: no actuators, no wheel joints
             for act in amr.find_all("actuator"):
@@ -86,7 +86,7 @@ def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar"
             jy = frame.add("joint", name="y", type="slide", axis=[0, 1, 0], damping=0)
             jz = frame.add("joint", name="yaw", type="hinge", axis=[0, 0, 1], damping=0)
             for j, kv in ((jx, 600.0), (jy, 600.0), (jz, 80.0)):
-                arena.actuator.add("velocity", name=f"amr{k}_{j.name}", joint=j, kv=kv)
+                arena.actuator.add("velocity", name=f"amr_{k}_{j.name}", joint=j, kv=kv)
         frames.append(frame)
     model = mujoco.MjModel.from_xml_string(arena.to_xml_string(), arena.get_assets())
     # a NaN must reach the health check (and be reported), not be silently reset by MuJoCo
@@ -100,14 +100,14 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
     static = set(scenario.obstacle_names)
     base, qadr, vadr, cadr, chassis = [], [], [], [], []
     for k in range(n):
-        prefix = f"amr{k}/"
+        prefix = f"amr_{k}/"
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prefix)
         base.append(body)
         jnt = model.body_jntadr[body]
         qadr.append(model.jnt_qposadr[jnt])
         vadr.append(model.jnt_dofadr[jnt])
         chassis.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, prefix + "chassis"))
-        name = prefix + "wheel_left" if drive == "wheels" else f"amr{k}_x"
+        name = prefix + "wheel_left" if drive == "wheels" else f"amr_{k}_x"
         cadr.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name))
     robot_of_body = {}
     for k, b in enumerate(base):

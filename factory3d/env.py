@@ -160,7 +160,7 @@ class FactoryEnv(ParallelEnv):
         self.levels = np.linspace(cfg.p_min, cfg.p_max, cfg.quantity_levels)
         self.n_actions = self.m * cfg.quantity_levels * 2
         self.bits = max(1, math.ceil(math.log2(self.n)))
-        self.possible_agents = [f"amr{k}" for k in range(self.n)]
+        self.possible_agents = [f"amr_{k}" for k in range(self.n)]
         self.agents: list[str] = []
         self.render_mode = cfg.render_mode
         self.physics = PhysicsRunner(
@@ -479,7 +479,7 @@ class FactoryEnv(ParallelEnv):
                 "round %d: %s of %s at t = %.1f s; debug image %s",
                 self.t + 1,
                 kind,
-                ", ".join(f"amr{k}" for k in robots),
+                ", ".join(f"amr_{k}" for k in robots),
                 sim_time,
                 path,
             )

@@ -247,7 +247,7 @@ class PhysicsRunner:
         if not np.isfinite(d.qpos).all():
             q = d.qpos[self._pose_idx]
             bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
-            who = f"amr{bad[0]}" if len(bad) else "the model"
+            who = f"amr_{bad[0]}" if len(bad) else "the model"
             raise PhysicsError(f"NaN in the simulation state of {who} at t = {self.sim_time:.2f} s")
         x0, y0, x1, y1 = self._floor
         q = d.qpos[self._pose_idx]
@@ -258,7 +258,7 @@ class PhysicsRunner:
         if off.any():
             k = int(np.flatnonzero(off)[0])
             raise PhysicsError(
-                f"amr{k} left the floor at t = {self.sim_time:.2f} s "
+                f"amr_{k} left the floor at t = {self.sim_time:.2f} s "
                 f"(position {np.round(q[k, :2], 2).tolist()})"
             )
         if self.drive == "wheels":
@@ -268,7 +268,7 @@ class PhysicsRunner:
                 k = int(up.argmin())
                 tilt = math.degrees(math.acos(max(-1.0, min(1.0, up[k]))))
                 raise PhysicsError(
-                    f"amr{k} tipped over at t = {self.sim_time:.2f} s (tilt {tilt:.0f} deg)"
+                    f"amr_{k} tipped over at t = {self.sim_time:.2f} s (tilt {tilt:.0f} deg)"
                 )
 
     # -- one round ---------------------------------------------------------------------------
@@ -696,7 +696,7 @@ class _Fleet:
                     what = f"queued (position {self.queues[q].index(k) + 1}) for"
                 elif self.blocked_for[k] > 0:
                     what = f"blocked for {self.blocked_for[k]:.0f} s on the way to"
-                parts.append(f"amr{k} {what} {st.name}")
+                parts.append(f"amr_{k} {what} {st.name}")
             cause = f"round timed out after {r.timeout:.0f} s: " + "; ".join(parts)
         return RoundResult(
             travel_time=self.travel,

@@ -19,7 +19,7 @@ import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from qmarl.nets import RandomActor
 
@@ -30,12 +30,14 @@ MAX_BODY_BYTES = 1 << 20
 
 class ActRequest(BaseModel):
     observation: list[float]
-    agent: str | None = None
+    agent: str | None = Field(None, description="PettingZoo agent id", examples=["amr_0"])
 
 
 class ActBatchRequest(BaseModel):
     observations: list[list[float]]
-    agents: list[str] | None = None
+    agents: list[str] | None = Field(
+        None, description="PettingZoo agent ids, one per observation", examples=[["amr_0", "amr_1"]]
+    )
 
 
 class ApiError(Exception):

@@ -30,12 +30,12 @@ def test_pettingzoo_seed_test(scenario, drive, n):
 
 def test_spaces_follow_the_scenario():
     small, big = make_env("lcd_factory"), make_env("lcd_factory_xl")
-    assert small.observation_space("amr0").shape == (3 + 1 + 2 + 2,)  # 8 qubits for the actor
+    assert small.observation_space("amr_0").shape == (3 + 1 + 2 + 2,)  # 8 qubits for the actor
     assert small.state_space.shape == (2 * 6 + 2 + 2,)  # 16 entries: 8 dense-encoded qubits
-    assert small.action_space("amr0").n == 2 * 2 * 2
-    assert big.observation_space("amr11").shape == (4 + 1 + 3 + 2,)
-    assert big.action_space("amr0").n == 3 * 2 * 2 and big.state_space.shape == (2 * 12 + 3 + 2,)
-    assert small.observation_space("amr0") is small.observation_space("amr5")
+    assert small.action_space("amr_0").n == 2 * 2 * 2
+    assert big.observation_space("amr_11").shape == (4 + 1 + 3 + 2,)
+    assert big.action_space("amr_0").n == 3 * 2 * 2 and big.state_space.shape == (2 * 12 + 3 + 2,)
+    assert small.observation_space("amr_0") is small.observation_space("amr_5")
 
 
 def test_decode_action_round_trips():
@@ -79,11 +79,11 @@ def test_invalid_actions_raise_and_leave_the_state_unchanged():
     before, obs_before = env.state().copy(), env._observations()
     good = {a: 0 for a in env.agents}
     for bad, pattern in [
-        (good | {"amr0": 8}, "out of range"),
-        (good | {"amr0": -1}, "out of range"),
-        (good | {"amr9": 0}, "unknown agent id 'amr9'"),
-        ({a: 0 for a in env.agents[1:]}, "missing action for agent 'amr0'"),
-        (good | {"amr2": 1.5}, "must be an integer"),
+        (good | {"amr_0": 8}, "out of range"),
+        (good | {"amr_0": -1}, "out of range"),
+        (good | {"amr_9": 0}, "unknown agent id 'amr_9'"),
+        ({a: 0 for a in env.agents[1:]}, "missing action for agent 'amr_0'"),
+        (good | {"amr_2": 1.5}, "must be an integer"),
         ([0] * 6, "must be a dict"),
     ]:
         with pytest.raises(ActionError, match=pattern):
@@ -140,12 +140,12 @@ def test_infos_carry_table_iv_metrics_and_episode_totals():
     rewards = []
     while env.agents:
         _, rew, term, trunc, infos = env.step({a: 5 for a in env.agents})
-        rewards.append(rew["amr0"])
-        assert all(r == rew["amr0"] and r <= 0 for r in rew.values())
-    fac = infos["amr0"]["factory"]
+        rewards.append(rew["amr_0"])
+        assert all(r == rew["amr_0"] and r <= 0 for r in rew.values())
+    fac = infos["amr_0"]["factory"]
     for key in (*TABLE4, "sim_time", "timed_out"):
         assert key in fac
     ep = fac["episode"]
     assert np.isclose(ep["total_reward"], sum(rewards))
     assert all(trunc.values()) and not any(term.values()) and env.agents == []
-    assert {"travel_time", "wait_time", "robot_contacts", "distance"} <= set(infos["amr3"])
+    assert {"travel_time", "wait_time", "robot_contacts", "distance"} <= set(infos["amr_3"])

@@ -96,7 +96,7 @@ def test_time_out_is_reported_with_its_cause(default):
     runner = PhysicsRunner(default, n_amrs=1, drive="planar")
     runner.timeout = 5.0
     res = runner.run_round([Errand([Stop(default.warehouses[1], 3.0), Stop(runner.homes[0], 3.0)])])
-    assert res.timed_out[0] and "amr0 driving to W2" in res.timeout_cause
+    assert res.timed_out[0] and "amr_0 driving to W2" in res.timeout_cause
     assert np.linalg.norm(runner.poses()[0, :2] - runner.homes[0].pos) < 1e-6  # recovered
 
 
@@ -115,7 +115,7 @@ def test_nan_state_raises_physics_error_naming_robot_and_time(default):
     runner = PhysicsRunner(default, n_amrs=2, drive="planar")
     after_docking(runner, lambda r: r.data.qpos.__setitem__(r.fm.qpos_adr[1], math.nan))
     errands = [Errand([Stop(default.warehouses[0], 1.0), Stop(h, 1.0)]) for h in runner.homes]
-    with pytest.raises(PhysicsError, match=r"amr1 at t = \d+\.\d+ s"):
+    with pytest.raises(PhysicsError, match=r"amr_1 at t = \d+\.\d+ s"):
         runner.run_round(errands)
 
 
@@ -128,7 +128,7 @@ def test_tipped_over_robot_raises(default):
         r.data.qpos[a + 3 : a + 7] = [math.cos(0.8), math.sin(0.8), 0, 0]  # rolled 92 degrees
 
     after_docking(runner, roll)
-    with pytest.raises(PhysicsError, match="amr0 tipped over"):
+    with pytest.raises(PhysicsError, match="amr_0 tipped over"):
         runner.run_round([Errand([Stop(default.warehouses[0], 1.0), Stop(runner.homes[0], 1.0)])])
 
 
@@ -143,7 +143,7 @@ def test_composition_from_one_to_twenty_four_amrs(n):
     sc = load_scenario("lcd_factory_xl", n_amrs=n)
     runner = PhysicsRunner(sc, drive="planar")
     names = {runner.model.body(int(b)).name for b in runner.fm.base_body}
-    assert names == {f"amr{k}/" for k in range(n)}  # one namespace per robot
+    assert names == {f"amr_{k}/" for k in range(n)}  # one namespace per robot
     assert np.allclose(runner.poses()[:, :2], [s.pos for s in sc.spawns[:n]])
     res = runner.run_round([Errand([]) for _ in range(n)])  # nobody moves: an empty round
     assert res.sim_time == 0 and not res.timed_out.any()

@@ -123,7 +123,7 @@ def test_frames_are_taken_at_the_sim_time_interval():
     frames = []
     env._get_renderer().sink = frames.append
     _, _, _, _, infos = env.step({a: 0 for a in env.agents})
-    sim = infos["amr0"]["factory"]["sim_time"]
+    sim = infos["amr_0"]["factory"]["sim_time"]
     assert abs(len(frames) - (int(sim) + 1)) <= 1
 
 

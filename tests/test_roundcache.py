@@ -109,7 +109,7 @@ def test_infos_say_which_rounds_came_from_the_cache(tmp_path):
     cached = []
     for e, level in plans:
         _, _, _, _, infos = env.step(actions_of(env, *errand[e], level=level))
-        cached.append(infos["amr0"]["factory"]["physics_cached"])
+        cached.append(infos["amr_0"]["factory"]["physics_cached"])
     assert cached == [False, False, True, True]
     env2 = factory3d.make_env(
         "lcd_factory", physics_cache=str(tmp_path / "c.sqlite"), seed=0, episode_rounds=2
@@ -117,8 +117,8 @@ def test_infos_say_which_rounds_came_from_the_cache(tmp_path):
     env2.reset(seed=1)
     env2.step(actions_of(env2, *errand[0]))
     _, _, _, _, infos = env2.step(actions_of(env2, np.array([1, 0, 1, 0, 1, 0]), np.zeros(6, int)))
-    assert infos["amr3"]["factory"]["physics_cached"] is False
-    assert infos["amr3"]["factory"]["episode"]["physics_cache_hit_rate"] == 0.5
+    assert infos["amr_3"]["factory"]["physics_cached"] is False
+    assert infos["amr_3"]["factory"]["episode"]["physics_cache_hit_rate"] == 0.5
 
 
 def test_changed_floor_plan_drive_fleet_or_timeout_misses(tmp_path):
@@ -263,7 +263,7 @@ def test_off_never_touches_the_disk(tmp_path, monkeypatch):
         env.reset(seed=0)
         for _ in range(2):
             _, _, _, _, infos = env.step({a: 0 for a in env.agents})
-            assert infos["amr0"]["factory"]["physics_cached"] is False
+            assert infos["amr_0"]["factory"]["physics_cached"] is False
         env.close()
     assert list(home.iterdir()) == [] and list(xdg.iterdir()) == []
     # the default, for contrast, is the user cache dir
@@ -349,7 +349,7 @@ def test_debug_images_stop_bypassing_the_cache_at_their_limit(tmp_path):
     env.physics.timeout = 3.0  # every round times out: an event with a debug image
     for _ in range(3):
         _, _, _, _, infos = env.step({a: 0 for a in env.agents})
-        assert infos["amr0"]["factory"]["timed_out"]
+        assert infos["amr_0"]["factory"]["timed_out"]
     assert len(env.debug_images) <= 1 and env.physics.event_callback is None
     # the first time-out was simulated (and not stored), the second stored, the third a hit
-    assert infos["amr0"]["factory"]["physics_cached"] is True
+    assert infos["amr_0"]["factory"]["physics_cached"] is True

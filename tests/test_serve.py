@@ -97,7 +97,7 @@ def test_act_equals_in_process_argmax_and_batch_equals_singles(server):
     _, actor = load_policy(run)
     obs = np.random.default_rng(0).random((12, 8)).astype(np.float32)
     expected = Policy(actor).act(obs, greedy=True)
-    singles = [client.act(o, agent=f"amr{k % 6}")["action"] for k, o in enumerate(obs)]
+    singles = [client.act(o, agent=f"amr_{k % 6}")["action"] for k, o in enumerate(obs)]
     batch = client.act_batch(obs)
     assert singles == expected.tolist() == [r["action"] for r in batch]
     first = batch[0]
@@ -152,10 +152,10 @@ def test_bad_requests_get_4xx_with_one_line_and_the_server_survives(server):
         ("/act", json.dumps({"observation": [5.0] * 8}).encode(), TOKEN, 422, "outside [0, 1]"),
         (
             "/act",
-            json.dumps({"observation": good, "agent": "amr99"}).encode(),
+            json.dumps({"observation": good, "agent": "amr_99"}).encode(),
             TOKEN,
             404,
-            "unknown agent id 'amr99'",
+            "unknown agent id 'amr_99'",
         ),
         (
             "/act_batch",

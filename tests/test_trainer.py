@@ -109,8 +109,8 @@ def test_rule_follows_its_definition():
     # (bits b2 b1 b0, own load, W1, W2, precision, t/T)
     obs = np.array(
         [
-            [0, 0, 0, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr0, full enough: large quantity
-            [1, 0, 1, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr5: the other half of the fleet
+            [0, 0, 0, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr_0, full enough: large quantity
+            [1, 0, 1, 0.5, 0.5, 0.5, 0.9, 0.0],  # amr_5: the other half of the fleet
             [0, 0, 0, 0.2, 0.5, 0.5, 0.6, 0.0],  # carries 100 kg < 180: small quantity
             [1, 0, 1, 0.5, 0.9, 0.1, 0.9, 0.0],  # W2 nearly empty: everyone goes there
             [0, 0, 0, 0.5, 0.9, 0.1, 0.9, 0.0],
