@@ -20,7 +20,7 @@ sysdeps:
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,distributed,serve]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,distributed,serve,rl]"
 	touch $(STAMP)
 
 demo: install
