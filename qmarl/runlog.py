@@ -63,6 +63,9 @@ class RunDir:
         if force and not resume:
             for f in (self.metrics, self.checkpoint, self.curves):
                 f.unlink(missing_ok=True)
+        for f in (self.config, self.metrics, self.checkpoint, self.curves):
+            for tmp in self.path.glob(f".{f.name}.*.tmp"):  # a write cut short by a kill
+                tmp.unlink(missing_ok=True)
         return resume
 
     # -- metrics ------------------------------------------------------------------------------

@@ -93,6 +93,8 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
         if had_checkpoint:
             done = load_checkpoint(checkpoint)["episode"]  # never a corrupt checkpoint
             assert cfg is rare or done >= got - 1, "more than one episode of work lost"
+        out.mkdir(exist_ok=True)
+        (out / ".checkpoint.pt.cut.tmp").write_bytes(b"half a checkpoint")  # as a kill mid-write
         resumed = _train(out, cfg, "--resume")
         stdout, stderr = resumed.communicate(timeout=300)
         assert resumed.returncode == 0, stderr
