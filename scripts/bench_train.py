@@ -45,6 +45,9 @@ def main() -> None:
     ap.add_argument("--baseline-episodes", type=int, default=20)
     ap.add_argument("--warm-workers", type=int, default=2)
     ap.add_argument("--warm-limit", type=int, help="warm only N joint errands (a smoke test)")
+    ap.add_argument(
+        "--phases", default="baseline,cold,warm", help="runs of the study (comma-separated)"
+    )
     args = ap.parse_args()
     if args.cache_study:
         cache_study(Path(args.cache_study), args)
@@ -93,6 +96,7 @@ def _train(out: Path, cache: str, episodes: int) -> dict:
     argv = ["train", "--scheme", "proposed", "--episodes", str(episodes), "--seed", "0"]
     argv += ["--out", str(out), "--force", "--quiet", "--physics-cache", cache]
     wall, stdout = _qmarl(*argv)
+    print(f"  {out.name}: {wall:.0f} s; {stdout.strip().splitlines()[-1]}", flush=True)
     split = {
         k: float(re.search(rf"{k} ([0-9.]+) s", stdout).group(1))
         for k in ("env", "actor", "update")
@@ -110,21 +114,22 @@ def cache_study(folder: Path, args) -> None:
         f.unlink()
     n = args.study_episodes
     print(f"physics-cache study: default plan, planar drive, proposed, seed 0, {n} episodes")
-    base = _train(folder / "off", "off", args.baseline_episodes)
-    print(
-        f"baseline, cache off: {args.baseline_episodes} episodes in {base['wall']:.0f} s",
-        flush=True,
-    )
-    warm = ["physics", "warm", "--physics-cache", str(warm_cache), "--quiet"]
-    warm += ["--workers", str(args.warm_workers)]
-    warm += ["--limit", str(args.warm_limit)] if args.warm_limit else []
-    wall, stdout = _qmarl(*warm)
-    print(f"qmarl physics warm (--workers {args.warm_workers}): {wall:.0f} s; {stdout.strip()}")
-    runs = {"cold cache": _train(folder / "cold", str(cold_cache), n)}
-    print(f"cold run: {runs['cold cache']['wall']:.0f} s", flush=True)
-    runs["warm cache"] = _train(folder / "warm", str(warm_cache), n)
-    print(f"warm run: {runs['warm cache']['wall']:.0f} s", flush=True)
-    runs["cache off"] = base
+    phases = set(args.phases.split(","))
+    runs = {}
+    if "baseline" in phases:
+        runs["cache off"] = _train(folder / "off", "off", args.baseline_episodes)
+        print(f"baseline, cache off: {runs['cache off']['wall']:.0f} s", flush=True)
+    if "cold" in phases:
+        runs["cold cache"] = _train(folder / "cold", str(cold_cache), n)
+        print(f"cold run: {runs['cold cache']['wall']:.0f} s", flush=True)
+    if "warm" in phases:
+        warm = ["physics", "warm", "--physics-cache", str(warm_cache), "--quiet"]
+        warm += ["--workers", str(args.warm_workers)]
+        warm += ["--limit", str(args.warm_limit)] if args.warm_limit else []
+        wall, stdout = _qmarl(*warm)
+        print(f"qmarl physics warm (--workers {args.warm_workers}): {wall:.0f} s; {stdout.strip()}")
+        runs["warm cache"] = _train(folder / "warm", str(warm_cache), n)
+        print(f"warm run: {runs['warm cache']['wall']:.0f} s", flush=True)
     print()
     print(
         "| run | episodes | wall [min] | per episode [s] | env [s/ep] | actor [s/ep] "
@@ -143,7 +148,8 @@ def cache_study(folder: Path, args) -> None:
             f"| {per['actor']:.3f} | {per['update']:.3f} | {hits} |"
         )
     print()
-    for name in ("cold cache", "warm cache"):
+    base = runs.get("cache off")
+    for name in [k for k in ("cold cache", "warm cache") if k in runs and base]:
         r = runs[name]
         print(
             f"{name}: {r['wall'] / r['episodes']:.2f} s/episode vs {base['wall'] / base['episodes']:.2f} "
