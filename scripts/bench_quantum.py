@@ -249,6 +249,9 @@ def main() -> None:
     if args.peers_python and missing and not os.environ.get("QMARL_BENCH_REEXEC"):
         reexec_with_peers(args.peers_python)
     torch.set_num_threads(args.threads)
+    if args.threads == 1:  # the same for JAX (read when it is first imported)
+        flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
     if args.profile:
         profile(kinds, batches)
         return
