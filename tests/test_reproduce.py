@@ -84,3 +84,76 @@ def test_ray_backend_gives_the_same_numbers_as_local(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     a, b = (json.loads((d / "results.json").read_text()) for d in (local, ray))
     assert a["table4"] == b["table4"] and a["fig6"] == b["fig6"]
+
+
+def test_profile_applies_overrides_and_names_bad_fields():
+    from qmarl.errors import QmarlError
+    from qmarl.reproduce import PROFILES, Profile
+
+    p = Profile.named("paper", seeds=1, episodes=None, experiments=("fig6",))
+    assert (p.name, p.seeds, p.episodes) == ("paper", 1, PROFILES["paper"].episodes)
+    assert not p.needs_runs and Profile.named("quick", experiments=("fig5",)).schemes == (
+        "proposed",
+    )
+    with pytest.raises(QmarlError, match="unknown experiment 'fig7'"):
+        Profile.named("quick", experiments=("table4", "fig7"))
+    with pytest.raises(QmarlError, match="unknown backend 'dask'"):
+        Profile.named("quick", backend="dask")
+    with pytest.raises(QmarlError, match="unknown profile 'huge'"):
+        Profile.named("huge")
+    with pytest.raises(QmarlError, match="seeds must be >= 1"):
+        Profile.named("quick", seeds=0)
+
+
+def test_paper_table4_is_keyed_by_scheme_and_metric():
+    from qmarl.metrics import TABLE4_KEYS
+    from qmarl.reproduce import PAPER_TABLE4, SCHEME_ORDER
+
+    assert set(PAPER_TABLE4) == set(SCHEME_ORDER)
+    assert all(tuple(row) == TABLE4_KEYS for row in PAPER_TABLE4.values())
+    # spot checks against the paper's Table IV
+    assert PAPER_TABLE4["proposed"]["warehouse_load"] == 511
+    assert PAPER_TABLE4["comp3"]["warehouse_overflow"] == 5.1
+    assert PAPER_TABLE4["comp4"]["precision"] == 89.3
+
+
+def test_report_puts_each_scheme_beside_its_paper_numbers():
+    from qmarl.metrics import TABLE4_KEYS
+    from qmarl.reproduce.report import fig5_summary, report, table4
+
+    evals = [
+        {
+            "scheme": s,
+            "seed": seed,
+            "summary": {k: {"mean": 10.0 * i + seed} for k in ("total_reward", *TABLE4_KEYS)},
+        }
+        for i, s in enumerate(("comp3", "proposed"))
+        for seed in (0, 1)
+    ]
+    table = table4(evals)
+    assert list(table) == ["proposed", "comp3"]  # the paper's order, not the input's
+    assert (
+        table["comp3"]["amr_load"]["mean"] == 0.5 and table["proposed"]["amr_load"]["mean"] == 10.5
+    )
+    fig5 = fig5_summary({"precision": [[1, 1, 2, 2, 3, 3, 4, 4]], "qc_rate": [[0] * 8]}, 2)
+    assert fig5["phase_precision"] == [1.0, 2.0, 3.0, 4.0] and fig5["runs"] == 1
+    results = {
+        "command": "qmarl reproduce",
+        "profile": "quick",
+        "seeds": 2,
+        "episodes": 1,
+        "eval_episodes": 1,
+        "backend": "local",
+        "wall_time_s": 60.0,
+        "versions": {},
+        "experiments": ["table4", "fig5"],
+        "table4": table,
+        "fig5": fig5,
+    }
+    text = report(results, phase_rounds=2)
+    row = next(
+        line for line in text.splitlines() if line.startswith("| (b) avg. load of warehouse")
+    )
+    # ours: proposed 10.5 +- CI, comp3 0.5 +- CI; paper: proposed 511, comp3 244
+    assert row.split(" | ")[1].startswith("10.5 +- ") and row.rstrip(" |").endswith("511 | 244")
+    assert "(1 runs of 8 rounds.)" in text

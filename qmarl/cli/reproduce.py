@@ -33,31 +33,32 @@ def run(args: argparse.Namespace) -> int:
     import factory3d
     from qmarl.cli.common import env_factory
     from qmarl.config import TrainConfig
-    from qmarl.reproduce import reproduce
+    from qmarl.reproduce import FIG5_PHASE_ROUNDS, Profile, reproduce
 
-    for key in ("seeds", "episodes", "eval_episodes", "rounds", "fig5_runs"):
+    for key in ("seeds", "episodes", "eval_episodes", "rounds", "fig5_runs", "workers"):
         v = getattr(args, key)
         if v is not None and v < 1:
             raise QmarlError(f"--{key.replace('_', '-')} must be >= 1, got {v}")
-    if args.workers < 1:
-        raise QmarlError(f"--workers must be >= 1, got {args.workers}")
-    factory3d.load_scenario(args.scenario)
-    base = TrainConfig(env={"scenario": args.scenario, "drive": args.drive})
-    results = reproduce(
-        args.out,
-        env_fn=env_factory,
-        fig5_options={"precision_schedule": factory3d.PrecisionSchedule.robustness(15)},
-        profile=args.profile,
+    profile = Profile.named(
+        args.profile,
         seeds=args.seeds,
         episodes=args.episodes,
+        eval_episodes=args.eval_episodes,
+        rounds=args.rounds,
+        fig5_runs=args.fig5_runs,
         experiments=tuple(e.strip() for e in args.experiments.split(",") if e.strip()),
         backend=args.backend,
         workers=args.workers,
         ray_address=args.ray_address,
-        base=base,
-        rounds=args.rounds,
-        eval_episodes=args.eval_episodes,
-        fig5_runs=args.fig5_runs,
+    )
+    factory3d.load_scenario(args.scenario)
+    schedule = factory3d.PrecisionSchedule.robustness(FIG5_PHASE_ROUNDS)
+    results = reproduce(
+        args.out,
+        profile,
+        env_fn=env_factory,
+        fig5_options={"precision_schedule": schedule},
+        base=TrainConfig(env={"scenario": args.scenario, "drive": args.drive}),
         command="qmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
         versions={"factory3d": factory3d.__version__},
     )

@@ -1,0 +1,85 @@
+"""The reproduction's tasks: module-level functions, since they run in other processes."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+
+import numpy as np
+
+from qmarl.config import TrainConfig
+from qmarl.io import atomic_write_text
+
+
+def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn: Callable) -> dict:
+    """Train (or resume, or skip) one run and evaluate it greedily; returns its evaluation."""
+    import torch
+
+    from qmarl.ctde import Trainer
+    from qmarl.evaluate import evaluate_policy, load_policy, summarize
+    from qmarl.runlog import RunDir
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig.from_dict(cfg_dict, run_dir)
+    run = RunDir(run_dir)
+    done_file = run.path / "evaluation.json"
+    if done_file.exists():
+        return json.loads(done_file.read_text())
+    resume = run.checkpoint.exists()
+    if resume:
+        state = run.load_checkpoint()
+        finished = int(state["episode"]) >= cfg.episodes
+    else:
+        finished = False
+    if not finished:
+        Trainer(cfg, env_fn(cfg), out=run_dir, log=lambda *a: None, progress=False).train(
+            resume=resume, force=not resume
+        )
+    _, actor = load_policy(run_dir)
+    episodes = evaluate_policy(actor, env_fn(cfg), eval_episodes, seed=cfg.seed)
+    result = {
+        "scheme": cfg.scheme,
+        "seed": cfg.seed,
+        "episodes": episodes,
+        "summary": summarize(episodes),
+    }
+    atomic_write_text(done_file, json.dumps(result))
+    return result
+
+
+def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, options: dict) -> dict:
+    """Fig. 5: the trained proposed policy over ``rounds`` rounds in phases of input precision
+    (``options`` carries the factory's precision schedule)."""
+    import torch
+
+    from qmarl.ctde import Policy
+    from qmarl.envpool import EnvPool
+    from qmarl.evaluate import load_policy
+
+    torch.set_num_threads(1)
+    cfg, actor = load_policy(run_dir)
+    cfg.env = cfg.env | {"episode_rounds": rounds}
+    policy = Policy(actor)
+    precision, qc = [], []
+    with EnvPool(env_fn(cfg), 1, 0) as pool:
+        for r in range(runs):
+            obs, _ = pool.reset([9_000_000 + r], options=options)
+            done, p_run, q_run = np.zeros(1, bool), [], []
+            while not done.all():
+                actions = policy.act(obs.reshape(-1, pool.obs_dim), greedy=True)
+                obs, _, _, done, infos = pool.step(actions.reshape(1, -1))
+                p_run.append(infos[0]["factory"]["precision"])
+                q_run.append(infos[0]["factory"]["qc_requests"] / pool.n_agents)
+            precision.append(p_run)
+            qc.append(q_run)
+    return {"precision": precision, "qc_rate": qc}
+
+
+def encoding_run(encoding: str, seed: int, steps: int) -> list[float]:
+    """Fig. 6: one MSE curve of the state-encoding mini-experiment."""
+    import torch
+
+    from qmarl.encoding_experiment import run_encoding_experiment
+
+    torch.set_num_threads(1)
+    return run_encoding_experiment(encoding, seed, steps)
