@@ -7,7 +7,7 @@ from factory3d.gl import configure_gl as _configure_gl
 
 _configure_gl()  # must precede every `import mujoco`
 
-from factory3d.env import FactoryConfig, FactoryEnv, make_env  # noqa: E402
+from factory3d.env import TABLE4, FactoryConfig, FactoryEnv, make_env  # noqa: E402
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
 from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
 from factory3d.logistics import PrecisionSchedule  # noqa: E402
@@ -66,6 +66,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "Stop",
+    "TABLE4",
     "__version__",
     "builtin_path",
     "camera_names",

@@ -29,11 +29,13 @@ from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
 from factory3d.roundcache import RoundCache
 from factory3d.scenario import BUILTIN, Scenario
 
-__all__ = ["DELAY_SCALE", "FactoryConfig", "FactoryEnv", "make_env"]
+__all__ = ["DELAY_SCALE", "TABLE4", "FactoryConfig", "FactoryEnv", "make_env"]
 
 log = logging.getLogger("factory3d")
 
 DELAY_SCALE = 8.0  # -u^d of 8 (e.g. a 5x trip with QC) maps to 1 in the state
+# the paper's Table IV metrics in the per-round and episode infos; qmarl.metrics.TABLE4_KEYS is
+# the learner's copy (the packages never import each other): tests/test_boundaries.py checks both
 TABLE4 = (
     "amr_load",
     "warehouse_load",

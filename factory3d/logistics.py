@@ -135,8 +135,9 @@ class PrecisionSchedule:
         self.initial = initial
 
     @classmethod
-    def robustness(cls, rounds_per_phase: int = 15) -> PrecisionSchedule:
-        """The paper's Fig. 5: random from the set, then 61.9 %, 95.8 % and 97.1 %."""
+    def robustness(cls, rounds_per_phase: int) -> PrecisionSchedule:
+        """The paper's Fig. 5: random from the set, then 61.9 %, 95.8 % and 97.1 %, each phase
+        ``rounds_per_phase`` rounds long (the caller's experiment owns that number)."""
         k = rounds_per_phase
         return cls(
             [(0, DEFAULT_PRECISIONS), (k, (0.619,)), (2 * k, (0.958,)), (3 * k, (0.971,))],

@@ -1,4 +1,9 @@
-"""The paper's Table IV metrics as the learner reads them from ``infos[...]["factory"]["episode"]``."""
+"""The paper's Table IV metrics as the learner reads them from ``infos[...]["factory"]["episode"]``.
+
+The factory's own list is ``factory3d.TABLE4`` (neither package imports the other);
+``tests/test_boundaries.py`` checks that the two agree and that the env's infos carry every key
+read here.
+"""
 
 TABLE4_LABELS = {
     "amr_load": "(a) avg. load of AMR [kg]",
@@ -11,6 +16,10 @@ TABLE4_LABELS = {
     "processing_time": "(h) processing time [min]",
 }
 TABLE4_KEYS = tuple(TABLE4_LABELS)
+# everything the learner reads from an episode's ``infos[agent]["factory"]["episode"]``
+EPISODE_KEYS = (*TABLE4_KEYS, "timeouts", "robot_contacts")
+# what the robustness experiment (Fig. 5) reads from every round's ``infos[agent]["factory"]``
+ROUND_KEYS = ("precision", "qc_requests")
 # what `qmarl evaluate` and the demo print
 REPORT_LABELS = (
     {"total_reward": "total reward"} | TABLE4_LABELS | {"timeouts": "physics: rounds timed out"}

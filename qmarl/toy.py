@@ -12,7 +12,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from qmarl.metrics import TABLE4_KEYS
+from qmarl.metrics import EPISODE_KEYS
 
 __all__ = ["TargetGame"]
 
@@ -76,7 +76,7 @@ class TargetGame(ParallelEnv):
         agents = list(self.agents)
         if done:
             self.agents = []
-        episode = {"timeouts": 0, "robot_contacts": 0} | dict.fromkeys(TABLE4_KEYS, 0.0)
+        episode = dict.fromkeys(EPISODE_KEYS, 0)
         info = {"factory": {"episode": episode}}
         return (
             self._observations(),
