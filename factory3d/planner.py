@@ -13,6 +13,9 @@
 3. Each grid path is shortened by line-of-sight shortcuts that never lower its clearance, then
    shifted right of the direction of travel by up to ``lane_offset`` (right-hand traffic, so two
    AMRs meeting in an aisle pass each other), tapered to zero at both ends, and resampled.
+4. A leg between stations (:meth:`RoutePlanner.drive_path`) joins the station segments to the
+   route, resamples it keeping its corners and rounds the corners by a moving average wherever
+   that keeps clearance.
 """
 
 from __future__ import annotations
@@ -257,12 +260,39 @@ class RoutePlanner:
             self.drivable[cells].all() and (self.grid.clearance[cells] >= min_clearance).all()
         )
 
-    def _resample(self, pts: np.ndarray) -> np.ndarray:
+    def resample(self, pts: np.ndarray, keep_corners: bool = False) -> np.ndarray:
+        """Points every ``spacing`` metres along the polyline ``pts`` (also its own corners,
+        without repeated points, when ``keep_corners``)."""
+        if keep_corners:
+            pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])]
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         s = np.concatenate([[0], np.cumsum(seg)])
         n = max(2, int(math.ceil(s[-1] / self.spacing)) + 1)
         q = np.linspace(0, s[-1], n)
+        if keep_corners:
+            q = np.union1d(q, s)
         return np.column_stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])])
+
+    def round_corners(
+        self, pts: np.ndarray, window: int = 15, keep_start: float = 0.5, keep_end: float = 1.1
+    ) -> np.ndarray:
+        """Moving-average corner rounding, keeping the straight station segments at both ends
+        (the drive-in whole, so AMRs dock aligned) and every point that would lose clearance."""
+        if len(pts) < window + 2:
+            return pts
+        half = window // 2
+        padded = np.pad(pts, ((half, half), (0, 0)), mode="edge")
+        kernel = np.ones(window) / window
+        smooth = np.column_stack([np.convolve(padded[:, i], kernel, "valid") for i in (0, 1)])
+        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        fixed = (s < keep_start) | (s > s[-1] - keep_end)
+        fixed |= self.grid.clearance_at(smooth) <= self.grid.inflation
+        return np.where(fixed[:, None], pts, smooth)
+
+    def drive_path(self, pts: np.ndarray) -> np.ndarray:
+        """What an AMR follows along the polyline ``pts`` (a route with its station segments):
+        resampled at ``spacing`` keeping its corners, then the corners rounded."""
+        return self.round_corners(self.resample(pts, keep_corners=True))
 
     def _lane(self, pts: np.ndarray, taper: float = 1.2) -> np.ndarray:
         """Shift right of travel by up to ``lane_offset``, within clearance, tapered at the ends."""
@@ -287,6 +317,6 @@ class RoutePlanner:
         if key not in self._cache:
             raw = self.grid_path(np.asarray(a, float), np.asarray(b, float))
             self._cache[key] = (
-                None if raw is None else self._lane(self._resample(self._shortcut(raw)))
+                None if raw is None else self._lane(self.resample(self._shortcut(raw)))
             )
         return self._cache[key]

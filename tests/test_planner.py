@@ -47,3 +47,22 @@ def test_speed_profile_brakes_to_a_stop_and_free_flow_time_is_consistent():
     assert v[-1] == 0 and v.max() <= 1.2 + 1e-9 and (v >= 0).all()
     t = free_flow_time(path)
     assert path_length(path) / 1.2 < t < 1.5 * path_length(path) / 1.2
+
+
+def test_drive_path_keeps_corners_and_station_ends_and_rounds_inside():
+    planner = load_scenario("lcd_factory").planner
+    # an L through the open floor near the long aisle: 3 m east, then 3 m north
+    a = np.array([3.0, 5.0])
+    pts = np.array([a, a + [3.0, 0.0], a + [3.0, 3.0]])
+    dense = planner.resample(pts, keep_corners=True)
+    assert any(np.allclose(p, pts[1]) for p in dense)  # the corner itself is a sample
+    assert np.linalg.norm(np.diff(dense, axis=0), axis=1).max() <= planner.spacing + 1e-9
+    path = planner.drive_path(np.vstack([pts[:1], pts]))  # a repeated point is dropped
+    assert len(path) == len(dense)
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    ends = (s < 0.5) | (s > s[-1] - 1.1)
+    assert np.array_equal(path[ends], dense[ends])  # station segments untouched
+    clear = planner.grid.clearance_at(path) > planner.grid.inflation
+    moved = np.linalg.norm(path - dense, axis=1) > 1e-9
+    assert moved.any() and clear[moved].all()  # the corner is cut, where it keeps clearance
+    assert np.linalg.norm(path - pts[1], axis=1).min() > 0.2
