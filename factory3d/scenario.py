@@ -56,6 +56,14 @@ CONSTANTS: dict[str, tuple[float, float, float, bool, str]] = {
     "dwell_qc": (4, 0, 600, False, "seconds an AMR stops at the QC bay and defect point"),
     "round_timeout": (600, 1, 1e6, False, "simulated seconds before a round times out"),
 }
+# station kind: (what it is, an example of its <site> name)
+STATION_KINDS: dict[str, tuple[str, str]] = {
+    "pickup": ("pick-up dock", "pickup"),
+    "warehouse": ("warehouse dock", "warehouse:W1"),
+    "qc": ("quality-control bay", "qc"),
+    "defect": ("defect collection point", "defect"),
+    "spawn": ("AMR spawn pose", "spawn:0"),
+}
 
 
 @dataclass(frozen=True)
@@ -63,7 +71,7 @@ class Station:
     """A place AMRs stop at: position, drive-through heading, kind and (warehouses) capacity."""
 
     name: str
-    kind: str  # pickup | warehouse | qc | defect | spawn
+    kind: str  # a key of STATION_KINDS
     pos: np.ndarray
     yaw: float
     radius: float

@@ -16,17 +16,9 @@ import numpy as np
 
 from factory3d.errors import ScenarioError
 from factory3d.planner import Footprint
-from factory3d.scenario import CONSTANTS, MAX_EXTENT, Scenario, Station
+from factory3d.scenario import CONSTANTS, MAX_EXTENT, STATION_KINDS, Scenario, Station
 
 __all__ = ["parse_mjcf"]
-
-KINDS = {
-    "pickup": "pick-up dock",
-    "warehouse": "warehouse dock",
-    "qc": "quality-control bay",
-    "defect": "defect collection point",
-    "spawn": "AMR spawn pose",
-}
 
 
 @contextmanager
@@ -118,7 +110,7 @@ def _load(path: Path):
 
 def _stations(model, data, where: str, constants: dict, capacities: dict) -> dict:
     """Every static station ``<site>`` by kind; ``capacities`` is emptied as warehouses use it."""
-    stations: dict[str, list[Station]] = {k: [] for k in KINDS}
+    stations: dict[str, list[Station]] = {k: [] for k in STATION_KINDS}
     seen: set[str] = set()
     for i in range(model.nsite):
         if model.site_bodyid[i] != 0 and model.body_jntnum[model.site_bodyid[i]]:
@@ -152,9 +144,8 @@ def _stations(model, data, where: str, constants: dict, capacities: dict) -> dic
         raise ScenarioError(
             f"{where}: <numeric name='capacity:{extra}'>: no <site name='warehouse:{extra}'>"
         )
-    for kind, what in KINDS.items():
+    for kind, (what, example) in STATION_KINDS.items():
         if not stations[kind]:
-            example = {"warehouse": "warehouse:W1", "spawn": "spawn:0"}.get(kind, kind)
             raise ScenarioError(f"{where}: missing station: no <site name='{example}'> ({what})")
     return stations
 
