@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import sys
 import time
@@ -21,16 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 9: 2.262}
-
-
-def mean_ci(values) -> tuple[float, float]:
-    """Mean and half-width of the 95 % Student-t interval."""
-    v = np.asarray(values, float)
-    if len(v) < 2:
-        return float(v.mean()), float("nan")
-    t = T95.get(len(v) - 1, 1.96)
-    return float(v.mean()), float(t * v.std(ddof=1) / math.sqrt(len(v)))
+from qmarl.reproduce import confidence_interval as mean_ci
 
 
 def apply_overrides(cfg, sets: list[str]):
