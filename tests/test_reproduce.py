@@ -110,7 +110,7 @@ def test_paper_table4_is_keyed_by_scheme_and_metric():
     from qmarl.reproduce import PAPER_TABLE4, SCHEME_ORDER
 
     assert set(PAPER_TABLE4) == set(SCHEME_ORDER)
-    assert all(tuple(row) == TABLE4_KEYS for row in PAPER_TABLE4.values())
+    assert all(tuple(row) == TABLE4_KEYS[:8] for row in PAPER_TABLE4.values())
     # spot checks against the paper's Table IV
     assert PAPER_TABLE4["proposed"]["warehouse_load"] == 511
     assert PAPER_TABLE4["comp3"]["warehouse_overflow"] == 5.1

@@ -250,7 +250,7 @@ def _table4_md(table: dict) -> list[str]:
             m = table[s][key]
             ci = "" if math.isnan(m["ci95"]) else f" +- {m['ci95']:.1f}"
             ours.append(f"{m['mean']:.1f}{ci}")
-        paper = ["-" if key == "total_reward" else f"{PAPER_TABLE4[s][key]:g}" for s in schemes]
+        paper = [_paper(s, key) for s in schemes]
         lines.append(
             f"| {TABLE4_LABELS.get(key, 'total reward')} | "
             + " | ".join(ours)
@@ -259,6 +259,12 @@ def _table4_md(table: dict) -> list[str]:
             + " |"
         )
     return [*lines, ""]
+
+
+def _paper(scheme: str, key: str) -> str:
+    """The paper's number for ``scheme`` and ``key``, or '-' where the paper has none."""
+    value = PAPER_TABLE4.get(scheme, {}).get(key)
+    return "-" if value is None else f"{value:g}"
 
 
 def _fig5_md(f5: dict, phase_rounds: int) -> list[str]:
