@@ -24,15 +24,6 @@ ROUND_KEYS = ("precision", "qc_requests")
 REPORT_LABELS = (
     {"total_reward": "total reward"} | TABLE4_LABELS | {"timeouts": "physics: rounds timed out"}
 )
-# Fig. 4's nine training curves
-FIG4_KEYS = (
-    "total_reward",
-    "precision",
-    "processing_time",
-    "amr_load",
-    "warehouse_load",
-    "amr_overflow",
-    "warehouse_overflow",
-    "amr_underflow",
-    "warehouse_underflow",
-)
+# Fig. 4's nine training curves: the reward, precision and processing time first, then the loads
+_FIRST = ("total_reward", "precision", "processing_time")
+FIG4_KEYS = (*_FIRST, *(k for k in TABLE4_KEYS if k not in _FIRST))
