@@ -1,7 +1,9 @@
 """``qmarl demo``: the README's main job on the built-in default scenario.
 
-Trains a short ``proposed`` run, evaluates it greedily against the random walk (``comp4``),
-and renders a short video of the trained policy -- the whole pipeline in a few minutes.
+Trains a short ``proposed`` run with the tuned default config (``configs/proposed.toml``),
+evaluates it greedy and sampled on held-out episodes beside the random walk (``comp4``) and the
+hand-written ``rule``, and renders a video of the trained policy -- the whole pipeline in a few
+minutes (less once the physics cache is warm).
 """
 
 from __future__ import annotations
@@ -9,14 +11,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+DEMO_UPDATES = 25  # x 4 environments = 100 training episodes (docs/learning.md: demo budget)
+SCHEMES = ("proposed", "comp4", "rule")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="train a short proposed run, compare it with comp4, render a video"
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--episodes", type=int, default=10, help="training episodes (default 10)")
-    p.add_argument("--eval-episodes", type=int, default=3, help="evaluation episodes per scheme")
+    p.add_argument(
+        "--updates",
+        type=int,
+        default=DEMO_UPDATES,
+        help=f"training updates (default {DEMO_UPDATES})",
+    )
+    p.add_argument(
+        "--eval-episodes", type=int, default=10, help="evaluation episodes per scheme (default 10)"
+    )
     p.add_argument("--no-video", action="store_true", help="skip the video")
     p.set_defaults(run=run)
 
@@ -28,10 +40,17 @@ def run(args: argparse.Namespace) -> int:
 
     import factory3d  # first: it chooses the GL backend before mujoco is imported
     import qmarl
-    from qmarl.cli.common import env_factory
+    from qmarl.cli.common import env_factory, resolve_env
     from qmarl.cli.evaluate import LABELS, evaluate_run
-    from qmarl.config import TrainConfig
+    from qmarl.config import load_config
     from qmarl.ctde import Trainer
+    from qmarl.errors import QmarlError
+
+    if args.updates < 1 or args.eval_episodes < 1:
+        raise QmarlError("--updates and --eval-episodes must be >= 1")
+    configs = Path(__file__).resolve().parents[2] / "configs"
+    if not (configs / "proposed.toml").is_file():
+        raise QmarlError(f"{configs}: the demo needs the configs/ folder of a source checkout")
 
     print(
         f"qmarl-factory {qmarl.__version__}: mujoco {mujoco.__version__}, torch {torch.__version__}, "
@@ -39,16 +58,27 @@ def run(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     results = {}
-    for scheme, episodes in (("proposed", args.episodes), ("comp4", 1)):
-        cfg = TrainConfig(scheme=scheme, episodes=episodes, seed=0).validate("demo")
-        print(f"\n== train {scheme} for {episodes} episode(s) on lcd_factory -> {out / scheme}")
+    for scheme in SCHEMES:
+        cfg = load_config(configs / f"{scheme}.toml")
+        cfg.seed = 0
+        cfg.episodes = args.updates if scheme == "proposed" else 1
+        cfg = resolve_env(cfg)
+        print(
+            f"\n== train {scheme}: {cfg.episodes} update(s) x {cfg.envs} environments "
+            f"on {cfg.scenario} -> {out / scheme}"
+        )
         Trainer(cfg, env_factory(cfg), out=out / scheme).train(force=True)
         results[scheme] = evaluate_run(str(out / scheme), args.eval_episodes, seed=0)
-    print(f"\n== greedy evaluation, {args.eval_episodes} episodes each (mean)")
-    print(f"  {'metric':42s} {'proposed':>10s} {'comp4':>10s}")
+    print(f"\n== held-out evaluation, {args.eval_episodes} episodes each (mean)")
+    head = "".join(f" {s + ' ' + m[:6]:>16s}" for s in SCHEMES for m in ("greedy", "sampled"))
+    print(f"  {'metric':42s}{head}")
     for key, label in LABELS.items():
-        a, b = (results[s]["metrics"][key]["mean"] for s in ("proposed", "comp4"))
-        print(f"  {label:42s} {a:10.2f} {b:10.2f}")
+        cells = "".join(
+            f" {results[s]['by_mode'][m][key]['mean']:16.2f}"
+            for s in SCHEMES
+            for m in ("greedy", "sampled")
+        )
+        print(f"  {label:42s}{cells}")
     if not args.no_video:
         from qmarl.cli import render
 
@@ -59,6 +89,6 @@ def run(args: argparse.Namespace) -> int:
         )
         render.run(ns)
     print(
-        f"\ndone: runs, curves and checkpoints in {out}/; next: qmarl train --config configs/paper.toml"
+        f"\ndone: runs, curves and checkpoints in {out}/; next: qmarl train --config configs/proposed.toml"
     )
     return 0

@@ -1,4 +1,9 @@
-"""``qmarl evaluate``: greedy evaluation of a trained run, the paper's Table IV metrics."""
+"""``qmarl evaluate``: a trained run's Table IV metrics, greedy and sampled.
+
+Greedy (argmax of pi) is the paper's protocol; sampled play draws each action from pi, which
+is how the policy was trained. Both are reported and labelled: a shared actor whose greedy
+play herds (every AMR the same action) shows up as greedy far below sampled.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +16,18 @@ from qmarl.metrics import REPORT_LABELS as LABELS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="greedy evaluation of a trained run (Table IV metrics)")
+    p = sub.add_parser("evaluate", help="evaluate a trained run, greedy and sampled (Table IV)")
     p.add_argument("run_dir", help="a run directory written by qmarl train")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes (default 100)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument(
+        "--mode",
+        choices=["both", "greedy", "sampled"],
+        default="both",
+        help="greedy (argmax, the paper's protocol), sampled, or both (default)",
+    )
     p.add_argument(
         "--policy-url", default=None, help="fetch every action from a qmarl serve server"
     )
@@ -33,8 +44,10 @@ def evaluate_run(
     progress: bool = True,
     policy_url: str | None = None,
     token: str | None = None,
+    modes: tuple[str, ...] = ("greedy", "sampled"),
     **env_kwargs,
 ) -> dict:
+    """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all."""
     from qmarl.cli.common import env_factory
     from qmarl.envpool import env_sizes
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
@@ -49,16 +62,32 @@ def evaluate_run(
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     env_fn = env_factory(cfg, **env_kwargs)
     act_fn = remote_actions(policy_url, token, env_fn) if policy_url else None
-    eps = evaluate_policy(
-        actor, env_fn, episodes, seed, device=device, progress=progress, act_fn=act_fn
-    )
+    if act_fn is not None:
+        modes = ("greedy",)  # the policy server answers greedy actions
+    by_mode = {
+        mode: summarize(
+            evaluate_policy(
+                actor,
+                env_fn,
+                episodes,
+                seed,
+                greedy=mode == "greedy",
+                device=device,
+                progress=progress,
+                act_fn=act_fn,
+            )
+        )
+        for mode in modes
+    }
     return {
         "run": str(run_dir),
         "policy": policy_url or "in-process",
         "scheme": cfg.scheme,
         "scenario": cfg.scenario,
         "episodes": episodes,
-        "metrics": summarize(eps),
+        "modes": list(modes),
+        "metrics": by_mode[modes[0]],
+        "by_mode": by_mode,
     }
 
 
@@ -89,13 +118,16 @@ def remote_actions(url: str, token: str | None, env_fn):
 
 def print_table(result: dict) -> None:
     where = "" if result["policy"] == "in-process" else f", actions from {result['policy']}"
-    print(
-        f"{result['scheme']} on {result['scenario']}: greedy, {result['episodes']} episodes{where}"
-    )
-    print(f"  {'metric':42s} {'mean':>10s} {'std':>10s}")
+    modes = result["modes"]
+    print(f"{result['scheme']} on {result['scenario']}: {result['episodes']} episodes{where}")
+    head = "".join(f" {m + ' mean':>14s} {'std':>8s}" for m in modes)
+    print(f"  {'metric':42s}{head}")
     for key, label in LABELS.items():
-        m = result["metrics"][key]
-        print(f"  {label:42s} {m['mean']:10.2f} {m['std']:10.2f}")
+        cells = "".join(
+            f" {result['by_mode'][m][key]['mean']:14.2f} {result['by_mode'][m][key]['std']:8.2f}"
+            for m in modes
+        )
+        print(f"  {label:42s}{cells}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.json,
         policy_url=args.policy_url,
         token=read_token(args.token_file),
+        modes=("greedy", "sampled") if args.mode == "both" else (args.mode,),
         **physics_cache_kwargs(args),
     )
     if args.json:
