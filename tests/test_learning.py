@@ -1,8 +1,8 @@
 """The factory is learnable: a short run of the default config beats the random walk.
 
-Slow (it trains 800 physics rounds; measured: greedy -23.3 and sampled -25.1 against the
-random walk's -32.5 over the same 10 held-out ten-round episodes); the exact round cache in a temporary file keeps the
-evaluation cheap. Everything is seeded, so the numbers are the same on every run.
+Slow: it trains 800 physics rounds (measured: greedy -23.3 and sampled -25.1 against the
+random walk's -32.5 over the same 10 held-out ten-round episodes); the exact round cache in a
+temporary file keeps the evaluation cheap. Everything is seeded, so the numbers are the same on every run.
 """
 
 import numpy as np
