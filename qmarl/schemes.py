@@ -81,6 +81,13 @@ class Scheme:
         return self.builder(tuple(sizes), seed, **extra, **opts)
 
 
+def _quantum_actor(sizes: Sizes, seed, grad, beta_actor, n_rotations, readout) -> QuantumActor:
+    """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``)."""
+    n, o, _, a = sizes
+    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+    return QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
+
+
 def _proposed(
     sizes: Sizes,
     seed: int,
@@ -91,10 +98,8 @@ def _proposed(
     n_rotations: int = 54,
     readout: str = "paper",
 ):
-    n, o, st, a = sizes
-    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
-    actor = QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
-    return actor, QuantumCritic(st, beta_critic, n_rotations, seed + 1, grad=grad)
+    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout)
+    return actor, QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, grad=grad)
 
 
 def _comp1(
@@ -107,10 +112,8 @@ def _comp1(
     readout: str = "paper",
     critic_hidden: int = 3,
 ):
-    n, o, st, a = sizes
-    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
-    actor = QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
-    return actor, MLPCritic(st, [critic_hidden], seed=seed + 1)
+    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout)
+    return actor, MLPCritic(sizes[2], [critic_hidden], seed=seed + 1)
 
 
 def _comp2(sizes: Sizes, seed: int, *, actor_hidden: int = 4, critic_hidden: int = 3):
