@@ -25,7 +25,10 @@ def _curve(source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     path = Path(source)
     if path.suffix == ".csv":
         rows = list(csv.DictReader(path.open()))
-        return tuple(np.array([float(r[k]) for r in rows]) for k in ("episode", "mean", "ci"))
+        x, m, h = (np.array([float(r[k]) for r in rows]) for k in ("episode", "mean", "ci"))
+        w = max(1, len(x) // 15)  # the same smoothing as the runs' curves
+        kernel = np.ones(w) / w
+        return x[w - 1 :], np.convolve(m, kernel, "valid"), np.convolve(h, kernel, "valid")
     summary = json.loads((path / "summary.json").read_text())
     curves = np.array([s["curve"] for s in summary["seeds"]])
     envs = 1
