@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-DEMO_UPDATES = 25  # x 4 environments = 100 training episodes (docs/learning.md: demo budget)
+DEMO_UPDATES = 150  # x 2 environments = 300 training episodes: the budget at which the tuned
+# proposed beats the random walk over 5 seeds (docs/learning.md); its curve is still at the
+# random walk's level after 50-100 episodes, so a shorter demo would show a policy that loses
 SCHEMES = ("proposed", "comp4", "rule")
 
 
