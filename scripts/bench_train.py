@@ -12,7 +12,7 @@ warmed cache, and a short run with the cache off as the baseline; it prints the 
 the per-episode split (environment / actor / update) and the hit rate after 100, 300 and
 1000 episodes.
 
-    python scripts/bench_train.py --cache-study /tmp/study [--study-episodes 1000]
+    python scripts/bench_train.py --cache-study runs/cache-study [--study-episodes 1000]
 """
 
 from __future__ import annotations
