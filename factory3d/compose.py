@@ -1,13 +1,9 @@
 """Compose the MuJoCo model: a floor plan plus N AMR copies, attached with PyMJCF.
 
 Each AMR is ``assets/mjcf/amr.xml`` attached to the floor plan in its own namespace
-(``amr_0/``, ``amr_1/``, ...), as dm_control's composer does with entities. Two drive models:
-
-* ``wheels`` -- a free-floating base on two velocity-actuated wheels and two casters; motion
-  comes from real wheel-ground contact (dt = 5 ms).
-* ``planar`` -- the same body on planar joints (slide x, slide y, hinge yaw) with velocity
-  actuators fed unicycle-constrained velocities; wheels and casters do not touch the floor, the
-  chassis still collides with obstacles and other robots (dt = 10 ms, several times cheaper).
+(``amr_0/``, ``amr_1/``, ...), as dm_control's composer does with entities. The drive model
+(:mod:`factory3d.drives`: ``wheels`` or ``planar``) sets the time step and gives each copy its
+base joints and actuators.
 
 Collision bits after composition: floor 1; static obstacles and chassis 2; wheels and casters 1
 (``wheels``) or 0 (``planar``).
@@ -22,13 +18,11 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
+from factory3d.drives import Drive, drive_model
 from factory3d.errors import ScenarioError
 from factory3d.scenario import ASSETS, Scenario
 
-__all__ = ["DRIVES", "FactoryModel", "amr_colors", "compose"]
-
-# drive model -> (physics timestep in s, default control rate in Hz)
-DRIVES = {"wheels": (0.005, 10.0), "planar": (0.01, 4.0)}
+__all__ = ["FactoryModel", "amr_colors", "compose"]
 
 
 def amr_colors(n: int) -> np.ndarray:
@@ -57,44 +51,32 @@ class FactoryModel:
 
 def compose(scenario: Scenario, n_amrs: int | None = None, drive: str = "planar") -> FactoryModel:
     """Build and compile the factory with ``n_amrs`` robots in the ``drive`` model."""
-    if drive not in DRIVES:
-        raise ScenarioError(f"unknown drive model {drive!r}; choose one of {', '.join(DRIVES)}")
+    motion = drive_model(drive)
     n = scenario.n_amrs if n_amrs is None else n_amrs
     if not 1 <= n <= len(scenario.spawns):
         raise ScenarioError(
             f"{scenario.path}: {n} AMRs requested but the floor plan has {len(scenario.spawns)} spawn poses"
         )
     arena = mjcf.from_path(str(scenario.path))
-    arena.option.timestep = DRIVES[drive][0]
+    arena.option.timestep = motion.timestep
     arena.option.integrator = "implicitfast"
     colors = amr_colors(n)
-    frames = []
     for k in range(n):
         amr = mjcf.from_path(str(ASSETS / "amr.xml"))
         amr.model = f"amr_{k}"
         amr.find("geom", "chassis").rgba = colors[k]
-        if drive == "planar":  # wheels are rigid and inert: no actuators, no wheel joints
-            for act in amr.find_all("actuator"):
-                act.remove()
-            for joint in amr.find_all("joint"):
-                joint.remove()
+        motion.prepare_amr(amr)
         frame = arena.attach(amr)
-        if drive == "wheels":
-            frame.add("freejoint", name="base")
-        else:
-            jx = frame.add("joint", name="x", type="slide", axis=[1, 0, 0], damping=0)
-            jy = frame.add("joint", name="y", type="slide", axis=[0, 1, 0], damping=0)
-            jz = frame.add("joint", name="yaw", type="hinge", axis=[0, 0, 1], damping=0)
-            for j, kv in ((jx, 600.0), (jy, 600.0), (jz, 80.0)):
-                arena.actuator.add("velocity", name=f"amr_{k}_{j.name}", joint=j, kv=kv)
-        frames.append(frame)
+        motion.attach_joints(arena, frame, k)
     model = mujoco.MjModel.from_xml_string(arena.to_xml_string(), arena.get_assets())
     # a NaN must reach the health check (and be reported), not be silently reset by MuJoCo
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
-    return _index(model, scenario, n, drive)
+    return _index(model, scenario, n, motion)
 
 
-def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> FactoryModel:
+def _index(model: mujoco.MjModel, scenario: Scenario, n: int, motion: Drive) -> FactoryModel:
+    """Index the compiled model (bodies, joints, actuators, geom owners) and set the
+    collision bits of the module docstring."""
     T = mujoco.mjtGeom
     owner = np.full(model.ngeom, -3, dtype=np.int32)
     static = set(scenario.obstacle_names)
@@ -107,7 +89,7 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
         qadr.append(model.jnt_qposadr[jnt])
         vadr.append(model.jnt_dofadr[jnt])
         chassis.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, prefix + "chassis"))
-        name = prefix + "wheel_left" if drive == "wheels" else f"amr_{k}_x"
+        name = motion.first_actuator.format(k=k)
         cadr.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name))
     robot_of_body = {}
     for k, b in enumerate(base):
@@ -121,7 +103,7 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
         b = int(model.geom_bodyid[g])
         if b in robot_of_body:
             owner[g] = robot_of_body[b]
-            if g not in chassis and drive == "planar":
+            if g not in chassis and not motion.wheel_contacts:
                 model.geom_contype[g] = model.geom_conaffinity[g] = 0
         elif int(model.geom_type[g]) == int(T.mjGEOM_PLANE):
             owner[g] = -2
@@ -141,7 +123,7 @@ def _index(model: mujoco.MjModel, scenario: Scenario, n: int, drive: str) -> Fac
 
     return FactoryModel(
         model=model,
-        drive=drive,
+        drive=motion.name,
         n=n,
         base_body=np.array(base),
         qpos_adr=np.array(qadr),

@@ -57,7 +57,18 @@ CACHE_FILE = "physics-rounds.sqlite"
 SCHEMA = 1  # bump when the stored format of a RoundResult changes
 APP = "qmarl-factory physics rounds"
 MEMORY_LIMIT = 200_000  # results kept in the per-process dict (oldest dropped first)
-_SOURCES = ("physics.py", "planner.py", "scenario.py", "compose.py", "roundcache.py")
+_SOURCES = (
+    "physics.py",
+    "fleet.py",
+    "traffic.py",
+    "docks.py",
+    "kinematics.py",
+    "drives.py",
+    "planner.py",
+    "scenario.py",
+    "compose.py",
+    "roundcache.py",
+)
 _ARRAYS = (
     "travel_time",
     "distance",

@@ -147,3 +147,22 @@ def test_composition_from_one_to_twenty_four_amrs(n):
     assert np.allclose(runner.poses()[:, :2], [s.pos for s in sc.spawns[:n]])
     res = runner.run_round([Errand([]) for _ in range(n)])  # nobody moves: an empty round
     assert res.sim_time == 0 and not res.timed_out.any()
+
+
+def test_an_unknown_drive_is_refused_in_one_place_naming_the_choices(default):
+    from factory3d import ScenarioError
+    from factory3d.drives import DRIVES, drive_model
+
+    assert set(DRIVES) == {"planar", "wheels"}
+    with pytest.raises(ScenarioError, match=r"^unknown drive model 'tracks'; choose one of") as e:
+        PhysicsRunner(default, n_amrs=1, drive="tracks")
+    assert "\n" not in str(e.value) and "planar" in str(e.value) and "wheels" in str(e.value)
+    assert drive_model("wheels").timestep == 0.005 and drive_model("planar").control_hz == 4.0
+
+
+@pytest.mark.parametrize("drive", ["planar", "wheels"])
+def test_drive_writes_and_reads_back_a_pose(default, drive):
+    runner = PhysicsRunner(default, n_amrs=2, drive=drive)
+    runner.motion.park(runner.data.qpos, runner.fm.qpos_adr[1], 1.5, -2.0, 2.5)
+    assert np.allclose(runner.poses()[1], [1.5, -2.0, 2.5])
+    assert np.allclose(runner.poses()[0], [*runner.homes[0].pos, runner.homes[0].yaw])

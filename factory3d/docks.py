@@ -1,0 +1,92 @@
+"""Shared stations served one AMR at a time: FIFO queues and dock grants.
+
+Warehouse docks, the QC bay and the defect point are shared. An AMR within ``QUEUE_RADIUS``
+of path before such a station joins its FIFO queue and holds ``QUEUE_SPACING`` behind the one
+ahead of it along its own path (the first waits ``APPROACH_HOLD`` before the busy station);
+the dock is granted to the queue head once the previous AMR has driven clear of it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from factory3d.scenario import Station
+
+__all__ = ["DockQueues"]
+
+QUEUE_RADIUS = 7.0  # m of path before a shared station at which an AMR joins its queue
+QUEUE_SPACING = 1.4  # m between queued AMRs
+APPROACH_HOLD = 1.6  # m before a busy station where the first queued AMR waits
+CLEAR_DISTANCE = 1.2  # m from a station at which its last occupant has driven clear
+_any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
+
+
+class DockQueues:
+    """Queues, occupants and grants of the shared stations during one round of N robots."""
+
+    def __init__(self, stations: list[Station], n: int):
+        self.stations = stations
+        self.index = {s.name: i for i, s in enumerate(stations)}
+        self.queues: list[list[int]] = [[] for _ in stations]
+        self.occupant = np.full(len(stations), -1)
+        self.occupied: set[int] = set()  # shared stations with an occupant
+        self.target = np.full(n, -1)  # index of the shared station a robot drives to, or -1
+        self.granted = np.zeros(n, dtype=bool)
+        self.needs_dock = np.zeros(n, dtype=bool)  # driving to a shared station not yet granted
+        self.joined: dict[str, list[int]] = {}  # shared station -> robots in queue-join order
+
+    def head_for(self, k: int, station: Station) -> None:
+        """Robot ``k`` starts a leg to ``station``: it needs a grant if the station is shared."""
+        self.target[k] = self.index.get(station.name, -1)
+        self.granted[k] = self.target[k] < 0
+        self.needs_dock[k] = not self.granted[k]
+
+    def hold(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
+        """Join FIFO queues near shared stations and grant docks; return each robot's hold
+        distance before its path's end (-1: go on), or None when nobody has to hold."""
+        waiting = moving & self.needs_dock & (remaining <= QUEUE_RADIUS)
+        if not _any(waiting):
+            return None
+        hold = np.full(len(self.target), -1.0)
+        for k in np.flatnonzero(waiting):
+            st = self.target[k]
+            q = self.queues[st]
+            if k not in q:
+                q.append(k)
+                self.joined.setdefault(self.stations[st].name, []).append(int(k))
+            if self.occupant[st] == -1 and q[0] == k:
+                self.occupant[st] = k
+                self.occupied.add(int(st))
+                self.granted[k] = True
+                self.needs_dock[k] = False
+                continue
+            ahead = q.index(k) + (self.occupant[st] >= 0)
+            station = self.stations[st]
+            hold[k] = station.radius + APPROACH_HOLD + QUEUE_SPACING * max(ahead - 1, 0)
+        return hold
+
+    def arrived(self, k: int) -> None:
+        """Robot ``k`` reached the end of its leg: it leaves the queue it was in."""
+        st = self.target[k]
+        if st >= 0 and k in self.queues[st]:
+            self.queues[st].remove(k)
+
+    def release(self, pose: np.ndarray, here: list[Station], left: np.ndarray, done) -> None:
+        """Free every station whose occupant has driven ``CLEAR_DISTANCE`` clear of it
+        (``left[k]``: robot k has finished its dwell there) or finished its errand."""
+        for st in list(self.occupied):
+            k = self.occupant[st]
+            station = self.stations[st]
+            gone = here[k].name == station.name and left[k]
+            if done[k] or (gone and math.dist(pose[k, :2], station.pos) > CLEAR_DISTANCE):
+                self.occupant[st] = -1
+                self.occupied.discard(st)
+
+    def describe(self, k: int) -> str | None:
+        """'queued (position p) for' if robot ``k`` waits in a queue, else None."""
+        q = self.target[k]
+        if q >= 0 and k in self.queues[q] and not self.granted[k]:
+            return f"queued (position {self.queues[q].index(k) + 1}) for"
+        return None

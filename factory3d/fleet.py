@@ -1,0 +1,295 @@
+"""The fleet controller: every AMR's errand driven at once, one round, measured.
+
+Interface: an :class:`Errand` per AMR (its :class:`Stop` s in order) goes in, a
+:class:`RoundResult` (travel times, distances, waits, contacts, time-outs, docking orders)
+comes out. :class:`FleetRound` holds one round's state, vectorised over the robots:
+
+* **Path following** -- each leg is a planner path with a precomputed speed profile
+  (:mod:`factory3d.kinematics`); a vectorised pure-pursuit controller turns it into
+  (v, omega) for all robots at once, within speed and acceleration limits, and the drive model
+  (:mod:`factory3d.drives`) turns those into actuator controls.
+* **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.docks`).
+* **Yielding** -- robots give way to each other and back out of blocks
+  (:mod:`factory3d.traffic`).
+* **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
+  ``timeout_cause`` naming the robots still out and what they were waiting for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from factory3d.docks import DockQueues
+from factory3d.kinematics import ACCEL, pure_pursuit, stopping_speed
+from factory3d.scenario import Station
+from factory3d.traffic import Traffic
+
+if TYPE_CHECKING:
+    from factory3d.physics import PhysicsRunner
+
+__all__ = ["Errand", "FleetRound", "RoundResult", "Stop", "has_events"]
+
+STOP_TOL = 0.08  # m, arrival tolerance at a station
+CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
+HEALTH_EVERY = 5  # control ticks between full health checks
+LOOK_WINDOW = 12  # path points ahead of the last progress point searched for the nearest
+DRIVE, DWELL, DONE = 0, 1, 2  # phases of a robot
+_any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
+
+
+@dataclass
+class Stop:
+    """One station of an errand and how long the AMR stays there (seconds)."""
+
+    station: Station
+    dwell: float
+
+
+@dataclass
+class Errand:
+    """The stations one AMR visits this round, in order (the last is usually its home bay)."""
+
+    stops: list[Stop]
+
+
+@dataclass
+class RoundResult:
+    """What the physics measured for one round, one entry per AMR."""
+
+    travel_time: np.ndarray  # s from round start until the AMR finished its errand
+    distance: np.ndarray  # m driven
+    wait_time: np.ndarray  # s spent queued at docks or yielding
+    robot_contacts: np.ndarray  # robot-robot contact onsets
+    obstacle_contacts: np.ndarray  # robot-obstacle contact onsets
+    timed_out: np.ndarray  # bool
+    sim_time: float  # s simulated this round
+    steps: int  # physics steps taken
+    timeout_cause: str = ""
+    stop_order: dict[str, list[int]] = field(default_factory=dict)  # station -> docking order
+    queue_order: dict[str, list[int]] = field(default_factory=dict)  # station -> joining order
+
+
+def has_events(result: RoundResult) -> bool:
+    """Whether the round called ``event_callback`` (a robot-robot contact or a time-out)."""
+    return bool(result.robot_contacts.any() or result.timed_out.any())
+
+
+class FleetRound:
+    """One round of N robots: legs, progress, phases, docks and traffic (vectorised).
+
+    Each robot's current leg is a row of ``path_xy`` (points as x + iy), ``path_s`` (arc
+    length) and ``path_v`` (speed limit), padded with its last point up to ``capacity``.
+    """
+
+    def __init__(self, runner: PhysicsRunner, errands: list[Errand]):
+        self.runner, self.errands = runner, errands
+        n = self.n = runner.n
+        self.rows = np.arange(n)
+        self.window = np.arange(LOOK_WINDOW)
+        self.spacing = runner.scenario.planner.spacing
+        self.start_time = runner.sim_time
+        self.travel, self.dist, self.wait = np.zeros(n), np.zeros(n), np.zeros(n)
+        self.robot_hits, self.obstacle_hits = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+        self.touching: set[tuple[int, int]] = set()  # contact pairs (j = -1: an obstacle)
+        self.phase = np.full(n, DRIVE)
+        self.dwell_until = np.zeros(n)
+        self.stop_idx = np.zeros(n, dtype=int)
+        self.here: list[Station] = list(runner.homes)
+        self.order: dict[str, list[int]] = {}  # station -> robots in the order they docked
+        self.docks = DockQueues(runner.shared, n)
+        self.traffic = Traffic(n, runner.scenario.planner.grid, runner.tick)
+        self.prog = np.zeros(n, dtype=int)  # index of each robot's progress point on its path
+        self.v_cmd = np.zeros(n)
+        self.capacity = 64
+        self.path_xy = np.zeros((n, self.capacity), dtype=complex)
+        self.path_s = np.zeros((n, self.capacity))
+        self.path_v = np.zeros((n, self.capacity))
+        self.last = np.zeros(n, dtype=int)  # index of each path's last point
+        self.length = np.zeros(n)  # length of each robot's current path
+        for k in range(n):
+            if errands[k].stops:
+                self._start_leg(k)
+            else:
+                self.phase[k] = DONE
+
+    def _station(self, k: int) -> Station:
+        return self.errands[k].stops[self.stop_idx[k]].station
+
+    def _start_leg(self, k: int) -> None:
+        """Load robot k's path from where it is to its next stop into row k."""
+        target = self._station(k)
+        path, profile = self.runner.leg(self.here[k], target)
+        if len(path) > self.capacity:
+            grow = len(path) - self.capacity + 64
+            self.path_xy = np.pad(self.path_xy, ((0, 0), (0, grow)), mode="edge")
+            self.path_s = np.pad(self.path_s, ((0, 0), (0, grow)), mode="edge")
+            self.path_v = np.pad(self.path_v, ((0, 0), (0, grow)))
+            self.capacity += grow
+        m = len(path)
+        zpath = path[:, 0] + 1j * path[:, 1]
+        self.path_xy[k, :m], self.path_xy[k, m:] = zpath, zpath[-1]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        self.path_s[k, :m], self.path_s[k, m:] = s, s[-1]
+        self.path_v[k, :m], self.path_v[k, m:] = profile, 0.0
+        self.last[k] = m - 1
+        self.length[k] = s[-1]
+        self.prog[k] = 0
+        self.docks.head_for(k, target)
+
+    def run(self, frame_callback) -> RoundResult:
+        """Drive until every robot is done (or the time-out); ``frame_callback(sim_time)``
+        every ``frame_interval`` simulated seconds."""
+        runner, n = self.runner, self.n
+        next_frame = runner.sim_time
+        pose = runner.poses()
+        z = pose[:, 0] + 1j * pose[:, 1]
+        timed_out = False
+        ticks = 0
+        while True:
+            if (
+                frame_callback is not None
+                and runner.frame_interval
+                and runner.sim_time >= next_frame - 1e-9
+            ):
+                frame_callback(runner.sim_time)
+                next_frame += runner.frame_interval
+            moving = self.phase == DRIVE
+            if not _any(moving) and not _any(self.phase == DWELL):
+                break
+            if runner.sim_time - self.start_time > runner.timeout:
+                timed_out = True
+                break
+            remaining, v, omega = self._control(pose, z, moving)
+            runner.actuate(v, omega, pose[:, 2])
+            runner.step()
+            ticks += 1
+            if ticks % HEALTH_EVERY == 0:
+                runner.check_health()
+            if runner.data.ncon:
+                self._count_contacts()
+            pose = runner.poses()
+            z_was, z = z, pose[:, 0] + 1j * pose[:, 1]
+            self.dist += np.abs(z - z_was)
+            self._arrive(moving, remaining, pose, z)
+        runner.actuate(np.zeros(n), np.zeros(n), pose[:, 2])
+        return self._result(timed_out)
+
+    def _track(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Progress along the paths (the nearest point in a window ahead of the last one):
+        ``(remaining path length, look-ahead point)`` per robot."""
+        rows = self.rows
+        win = np.minimum(self.prog[:, None] + self.window, self.last[:, None])
+        self.prog = win[rows, np.abs(self.path_xy[rows[:, None], win] - z[:, None]).argmin(axis=1)]
+        remaining = self.length - self.path_s[rows, self.prog]
+        ahead = (0.5 + 0.5 * np.abs(self.v_cmd)) * (1 / self.spacing) + 1
+        look = self.path_xy[rows, np.minimum(self.prog + ahead.astype(int), self.last)]
+        return remaining, look
+
+    def _control(self, pose: np.ndarray, z: np.ndarray, moving: np.ndarray):
+        """One control tick: ``(remaining, v, omega)`` per robot. Speeds follow the path's
+        profile, brake to the leg's end or the queue's hold point, and yield to others."""
+        runner = self.runner
+        h = np.exp(1j * pose[:, 2])
+        remaining, look = self._track(z)
+        hold = self.docks.hold(moving, remaining)
+        stop_dist = remaining if hold is None else np.where(hold >= 0, remaining - hold, remaining)
+        v_des = stopping_speed(self.path_v[self.rows, self.prog], stop_dist, STOP_TOL, CREEP)
+        waiting = moving & ((hold >= 0) & (stop_dist < 0.3) if hold is not None else False)
+        v_des, held = self.traffic.limit(
+            z, h, v_des, self.v_cmd, moving, self.phase != DRIVE, runner.sim_time
+        )
+        if held is not None:
+            waiting |= moving & held
+        self.wait += waiting * runner.tick
+        v, omega = pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick)
+        self.v_cmd = v
+        return remaining, v, omega
+
+    def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
+        """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
+        now = self.runner.sim_time
+        close = moving & self.docks.granted & (remaining < 0.25)
+        if _any(close):
+            end = self.path_xy[self.rows, self.last]
+            near = np.abs(z - end) < 0.25
+            at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
+            for k in np.flatnonzero(at_end):
+                stop = self.errands[k].stops[self.stop_idx[k]]
+                self.phase[k] = DWELL
+                self.dwell_until[k] = now + stop.dwell
+                self.order.setdefault(stop.station.name, []).append(int(k))
+                self.docks.arrived(k)
+                self.v_cmd[k] = 0.0
+        done = (self.phase == DWELL) & (self.dwell_until <= now)
+        for k in np.flatnonzero(done) if _any(done) else ():
+            self.here[k] = self._station(k)
+            self.stop_idx[k] += 1
+            if self.stop_idx[k] >= len(self.errands[k].stops):
+                self.phase[k] = DONE
+                self.travel[k] = now - self.start_time
+            else:
+                self.phase[k] = DRIVE
+                self._start_leg(k)
+        if self.docks.occupied:
+            self.docks.release(pose, self.here, self.phase != DWELL, self.phase == DONE)
+
+    def _count_contacts(self) -> None:
+        """Count contact onsets: robot-robot pairs and robot-obstacle touches that are new."""
+        runner = self.runner
+        owner = runner.fm.geom_owner
+        g = runner.data.contact.geom
+        o1, o2 = owner[g[:, 0]], owner[g[:, 1]]
+        robot_robot = (o1 >= 0) & (o2 >= 0) & (o1 != o2)
+        robot_obst = ((o1 >= 0) & (o2 == -1)) | ((o2 >= 0) & (o1 == -1))
+        now = set()
+        for a, b in zip(o1[robot_robot].tolist(), o2[robot_robot].tolist(), strict=True):
+            now.add((min(a, b), max(a, b)))
+        for a, b in zip(o1[robot_obst].tolist(), o2[robot_obst].tolist(), strict=True):
+            now.add((max(a, b), -1))
+        first = not self.robot_hits.any()
+        for a, b in now - self.touching:
+            if b == -1:
+                self.obstacle_hits[a] += 1
+            else:
+                self.robot_hits[a] += 1
+                self.robot_hits[b] += 1
+                if first and runner.event_callback is not None:
+                    runner.event_callback("collision", [a, b], runner.sim_time)
+                    first = False
+        self.touching = now
+
+    def _result(self, timed_out: bool) -> RoundResult:
+        """The round's :class:`RoundResult`; a time-out names what every robot still out was
+        doing."""
+        runner = self.runner
+        elapsed = runner.sim_time - self.start_time
+        cause = ""
+        if timed_out:
+            out = np.flatnonzero(self.phase != DONE)
+            self.travel[out] = elapsed
+            parts = []
+            for k in out:
+                what = "dwelling at" if self.phase[k] == DWELL else "driving to"
+                queued = self.docks.describe(k)
+                if queued is not None:
+                    what = queued
+                elif self.traffic.blocked_for[k] > 0:
+                    what = f"blocked for {self.traffic.blocked_for[k]:.0f} s on the way to"
+                parts.append(f"amr_{k} {what} {self._station(k).name}")
+            cause = f"round timed out after {runner.timeout:.0f} s: " + "; ".join(parts)
+        return RoundResult(
+            travel_time=self.travel,
+            distance=self.dist,
+            wait_time=self.wait,
+            robot_contacts=self.robot_hits,
+            obstacle_contacts=self.obstacle_hits,
+            timed_out=self.phase != DONE,
+            sim_time=elapsed,
+            steps=int(round(elapsed / runner.model.opt.timestep)),
+            timeout_cause=cause,
+            stop_order=self.order,
+            queue_order=self.docks.joined,
+        )
