@@ -27,7 +27,8 @@ from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
 from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
-from qmarl.nets import RandomActor, count_parameters
+from qmarl.nets import count_parameters
+from qmarl.rollout import Policy, Round, rollout
 from qmarl.runlog import RunDir
 from qmarl.schemes import get_scheme
 
@@ -46,29 +47,6 @@ def build_models(cfg: TrainConfig, sizes):
     if target is not None:
         target.requires_grad_(False)
     return actor, critic, target
-
-
-class Policy:
-    """The decentralised part: a shared actor mapping each agent's observation to an action."""
-
-    def __init__(
-        self, actor: torch.nn.Module, device: str = "cpu", generator: torch.Generator | None = None
-    ):
-        self.actor, self.device = actor, torch.device(device)
-        self.generator = generator or torch.Generator().manual_seed(0)
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, greedy: bool) -> np.ndarray:
-        """Actions for a batch of observations: argmax of pi (evaluation) or a sample (training).
-
-        The random walk (Comp4) samples in both cases; its argmax would be a constant action.
-        """
-        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        logits = self.actor(x)
-        if greedy and not isinstance(self.actor, RandomActor):
-            return logits.argmax(dim=-1).cpu().numpy()
-        probs = torch.softmax(logits.double().cpu(), dim=-1)
-        return torch.multinomial(probs, 1, generator=self.generator)[:, 0].numpy()
 
 
 def td_errors(critic, target, states, obs, rewards, next_states, next_obs, dones, gamma: float):
@@ -216,36 +194,21 @@ class Trainer:
         """One episode from every environment, actions sampled from the shared actor."""
         cfg = self.cfg
         seeds = [cfg.seed * 100_003 + episode * cfg.envs + k for k in range(cfg.envs)]
-        t0 = time.perf_counter()
-        obs, states = pool.reset(seeds)
-        self.timing["env"] += time.perf_counter() - t0
-        keys = ("obs", "states", "actions", "rewards", "shares", "next_obs", "next_states", "dones")
-        traj: dict[str, list] = {k: [] for k in keys}
-        infos = []
-        done = np.zeros(cfg.envs, bool)
-        while not done.all():
-            t0 = time.perf_counter()
-            flat = obs.reshape(-1, pool.obs_dim)
-            actions = policy.act(flat, greedy=False).reshape(cfg.envs, pool.n_agents)
-            t1 = time.perf_counter()
-            next_obs, next_states, rewards, done, infos = pool.step(actions)
-            self.timing["actor"] += t1 - t0
-            self.timing["env"] += time.perf_counter() - t1
-            shares = np.array([info["reward_shares"] for info in infos])
-            step = (obs, states, actions, rewards, shares, next_obs, next_states, done)
-            for key, val in zip(keys, step, strict=True):
-                traj[key].append(val)
-            if not np.all(np.isfinite(next_obs)):
+
+        def check(r: Round) -> None:
+            if not np.all(np.isfinite(r.next_obs)):
                 raise QmarlError(
                     f"scheme {cfg.scheme}, episode {episode + 1}: non-finite observation from the environment"
                 )
-            obs, states = next_obs, next_states
+
+        ep = rollout(pool, policy, seeds, greedy=False, on_round=check, timing=self.timing)
+        keys = ("obs", "states", "actions", "rewards", "shares", "next_obs", "next_states", "dones")
         dev = torch.device(cfg.device)
-        batch = {k: torch.as_tensor(np.stack(v), device=dev) for k, v in traj.items()}
+        batch = {k: torch.as_tensor(ep.stacked(k), device=dev) for k in keys}
         for k in ("obs", "states", "next_obs", "next_states", "rewards", "shares"):
             batch[k] = batch[k].float()
         batch["dones"] = batch["dones"].float()
-        return batch, infos
+        return batch, ep.final_infos
 
     def _update(self, b: dict, opt_a, opt_c, episode: int) -> dict:
         """``cfg.epochs`` gradient steps of actor and critic on one collected batch.

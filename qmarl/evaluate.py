@@ -9,10 +9,11 @@ import numpy as np
 import torch
 
 from qmarl.config import TrainConfig
-from qmarl.ctde import Policy, build_models, check_checkpoint
+from qmarl.ctde import build_models, check_checkpoint
 from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError
 from qmarl.metrics import TABLE4_KEYS
+from qmarl.rollout import Policy, rollout
 from qmarl.runlog import RunDir, load_checkpoint
 
 __all__ = ["evaluate_policy", "load_policy", "summarize"]
@@ -72,19 +73,11 @@ def evaluate_policy(
 
             it = tqdm(it, unit="ep", desc="evaluate", dynamic_ncols=True)
         for e in it:
-            obs, _ = pool.reset([EVAL_SEED_OFFSET + seed * 1009 + e])
-            done = np.zeros(1, bool)
-            total = 0.0
-            while not done.all():
-                flat = obs.reshape(-1, pool.obs_dim)
-                actions = act_fn(flat) if act_fn is not None else policy.act(flat, greedy=greedy)
-                obs, _, rewards, done, infos = pool.step(
-                    np.asarray(actions).reshape(1, pool.n_agents)
-                )
-                total += float(rewards[0])
-            ep = infos[0]["factory"]["episode"]
+            seeds = [EVAL_SEED_OFFSET + seed * 1009 + e]
+            played = rollout(pool, policy, seeds, greedy, remote=act_fn)
+            ep = played.final_infos[0]["factory"]["episode"]
             out.append(
-                {"total_reward": total}
+                {"total_reward": played.total_reward()}
                 | {k: float(ep[k]) for k in TABLE4_KEYS}
                 | {"timeouts": ep["timeouts"]}
             )

@@ -21,7 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
-from qmarl.nets import RandomActor
+from qmarl.rollout import Policy
 
 __all__ = ["MicroBatcher", "create_app"]
 
@@ -49,26 +49,22 @@ class MicroBatcher:
     """Collects observations from concurrent requests and runs one forward per batch."""
 
     def __init__(self, actor: torch.nn.Module, device: str, max_batch: int, max_wait_ms: float):
-        self.actor, self.device = actor, torch.device(device)
         self.max_batch, self.max_wait = max_batch, max_wait_ms / 1000.0
         self.queue: asyncio.Queue | None = None
         self.batches = 0
         self.observations = 0
         self.requests = 0  # answered /act and /act_batch requests (reported by /health)
-        self.random = isinstance(actor, RandomActor)
-        self.generator = torch.Generator().manual_seed(0)
+        # greedy answers (the random walk samples, seeded; see qmarl.rollout.Policy)
+        self.policy = Policy(actor, device, torch.Generator().manual_seed(0))
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-            probs = torch.softmax(self.actor(x), dim=-1).cpu()
-        if self.random:
-            actions = torch.multinomial(probs.double(), 1, generator=self.generator)[:, 0]
-        else:
-            actions = probs.argmax(dim=-1)
+        """Actions and action probabilities pi for a batch of observations."""
+        logits = self.policy.logits(obs)
+        probs = torch.softmax(logits, dim=-1).cpu()
+        actions = self.policy.choose(logits, greedy=True)
         self.batches += 1
         self.observations += len(obs)
-        return actions.numpy(), probs.numpy()
+        return actions, probs.numpy()
 
     async def submit(self, obs: np.ndarray):
         if self.queue is None:

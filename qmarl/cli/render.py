@@ -64,16 +64,16 @@ def register_defaults(**values) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     import imageio.v2 as imageio
-    import numpy as np
     from PIL import Image
     from tqdm import tqdm
 
     import factory3d
     from qmarl.cli.common import env_factory
     from qmarl.config import TrainConfig
-    from qmarl.ctde import Policy, build_models
-    from qmarl.envpool import env_sizes
+    from qmarl.ctde import build_models
+    from qmarl.envpool import EnvPool, env_sizes
     from qmarl.evaluate import load_policy
+    from qmarl.rollout import Policy, Round, rollout
 
     if bool(args.run_dir) == bool(args.scheme):
         raise QmarlError("give a run directory or --scheme NAME (exactly one)")
@@ -129,20 +129,24 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         total = args.episodes * env.horizon
+        pool = EnvPool(lambda: env, 1, 0)  # the one environment, in this process
         with tqdm(total=total, unit="round", desc="render", dynamic_ncols=True) as bar:
+
+            def finish(r: Round) -> None:
+                round_time = r.infos[0]["factory"]["sim_time"]
+                renderer.finish_round(round_time)
+                simulated[0] += round_time
+                bar.update(1)
+
             for e in range(args.episodes):
-                obs, _ = env.reset(seed=args.seed + e)
-                sink(renderer.frame(env))
-                while env.agents:
-                    flat = np.stack([obs[a] for a in env.possible_agents])
-                    actions = policy.act(flat, greedy=True)
-                    obs, _, _, _, infos = env.step(
-                        {a: int(actions[k]) for k, a in enumerate(env.possible_agents)}
-                    )
-                    round_time = infos[env.possible_agents[0]]["factory"]["sim_time"]
-                    renderer.finish_round(round_time)
-                    simulated[0] += round_time
-                    bar.update(1)
+                rollout(
+                    pool,
+                    policy,
+                    [args.seed + e],
+                    greedy=True,
+                    on_reset=lambda obs: sink(renderer.frame(env)),
+                    on_round=finish,
+                )
         writer.close()
         os.replace(tmp, out)
     except BaseException:

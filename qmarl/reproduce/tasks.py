@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
-import numpy as np
-
 from qmarl.config import TrainConfig
 from qmarl.io import atomic_write_text
 
@@ -52,9 +50,9 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
     (``options`` carries the factory's precision schedule)."""
     import torch
 
-    from qmarl.ctde import Policy
     from qmarl.envpool import EnvPool
     from qmarl.evaluate import load_policy
+    from qmarl.rollout import Policy, rollout
 
     torch.set_num_threads(1)
     cfg, actor = load_policy(run_dir)
@@ -63,15 +61,10 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
     precision, qc = [], []
     with EnvPool(env_fn(cfg), 1, 0) as pool:
         for r in range(runs):
-            obs, _ = pool.reset([9_000_000 + r], options=options)
-            done, p_run, q_run = np.zeros(1, bool), [], []
-            while not done.all():
-                actions = policy.act(obs.reshape(-1, pool.obs_dim), greedy=True)
-                obs, _, _, done, infos = pool.step(actions.reshape(1, -1))
-                p_run.append(infos[0]["factory"]["precision"])
-                q_run.append(infos[0]["factory"]["qc_requests"] / pool.n_agents)
-            precision.append(p_run)
-            qc.append(q_run)
+            played = rollout(pool, policy, [9_000_000 + r], greedy=True, options=options)
+            facts = [rnd.infos[0]["factory"] for rnd in played.rounds]
+            precision.append([f["precision"] for f in facts])
+            qc.append([f["qc_requests"] / pool.n_agents for f in facts])
     return {"precision": precision, "qc_rate": qc}
 
 
