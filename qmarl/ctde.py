@@ -7,12 +7,14 @@ at the episode's end), actor loss ``-sum_t sum_n y_t log pi(a_t^n | z_t^n)`` (y 
 paper's MAPG eq. for L_actor), critic loss ``sum_t y_t^2`` (eq. for L_critic), one Adam step each;
 the target critic is copied every ``target_update`` episodes. Quantum circuits get their
 gradients by autograd or, with ``grad = "parameter_shift"``, by the parameter-shift rule.
+Episodes are played by :func:`qmarl.rollout.rollout`; the TD and GAE estimators live in
+:mod:`qmarl.advantage`, the run directory's files (metrics.csv, checkpoints, curves) in
+:mod:`qmarl.runlog`.
 """
 
 from __future__ import annotations
 
 import copy
-import os
 import signal
 import time
 from collections.abc import Callable
@@ -22,14 +24,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from qmarl.advantage import gae, td_errors
 from qmarl.config import TrainConfig, dump_toml
 from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
-from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
+from qmarl.metrics import TABLE4_KEYS
 from qmarl.nets import count_parameters
 from qmarl.rollout import Policy, Round, rollout
-from qmarl.runlog import RunDir
+from qmarl.runlog import RunDir, check_checkpoint, plot_curves
 from qmarl.schemes import get_scheme
 
 __all__ = ["Policy", "Trainer", "build_models", "gae", "td_errors"]
@@ -47,56 +50,6 @@ def build_models(cfg: TrainConfig, sizes):
     if target is not None:
         target.requires_grad_(False)
     return actor, critic, target
-
-
-def td_errors(critic, target, states, obs, rewards, next_states, next_obs, dones, gamma: float):
-    """``y_t = r_t + gamma V_target(s_{t+1}) (1 - done_t) - V(s_t)`` for (T, K) batches."""
-    t, k = rewards.shape
-    v = critic(states.reshape(t * k, -1), obs.reshape(t * k, *obs.shape[2:])).reshape(t, k)
-    with torch.no_grad():
-        v_next = target(
-            next_states.reshape(t * k, -1), next_obs.reshape(t * k, *obs.shape[2:])
-        ).reshape(t, k)
-    return rewards + gamma * v_next * (1.0 - dones) - v
-
-
-def agent_values(critic, states: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-    """(B, N) per-agent values: the VDN heads ``v(z^n)`` where the critic has them, else the
-    centralised ``V(s) / N`` (a state-only baseline, so the policy gradient stays unbiased)."""
-    if hasattr(critic, "per_agent"):
-        return critic.per_agent(states, obs)
-    n = obs.shape[1]
-    return (critic(states, obs) / n)[:, None].expand(-1, n)
-
-
-@torch.no_grad()
-def gae(critic, b: dict, rewards: torch.Tensor, gamma: float, lam: float):
-    """Generalised advantage estimation on the online critic, for (T, K) or, with per-agent
-    reward shares, (T, K, N) batches.
-
-    ``delta_t = r_t + gamma V(s_{t+1}) (1 - done_t) - V(s_t)``,
-    ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``; returns ``(A, A + V)``, the second
-    being the lambda-returns the critic regresses on (summed over agents for shares).
-    """
-    t, k = rewards.shape[:2]
-    obs = b["obs"].shape[2:]
-
-    def value(states, o):
-        s, o = states.reshape(t * k, -1), o.reshape(t * k, *obs)
-        if rewards.dim() == 3:
-            return agent_values(critic, s, o).reshape(t, k, -1)
-        return critic(s, o).reshape(t, k)
-
-    v, v_next = value(b["states"], b["obs"]), value(b["next_states"], b["next_obs"])
-    not_done = (1.0 - b["dones"]).reshape(t, k, *([1] * (rewards.dim() - 2)))
-    delta = rewards + gamma * v_next * not_done - v
-    adv = torch.zeros_like(delta)
-    running = torch.zeros_like(delta[0])
-    for i in range(t - 1, -1, -1):
-        running = delta[i] + gamma * lam * not_done[i] * running
-        adv[i] = running
-    returns = adv + v
-    return adv, returns.sum(dim=2) if rewards.dim() == 3 else returns
 
 
 class Trainer:
@@ -122,18 +75,7 @@ class Trainer:
             self.pool = pool
             actor, critic, target = build_models(cfg, pool.sizes)
             self.actor, self.critic, self.target = actor, critic, target
-            opt_a = (
-                torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
-                if count_parameters(actor)
-                else None
-            )
-            opt_c = (
-                torch.optim.Adam(
-                    critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay
-                )
-                if critic is not None
-                else None
-            )
+            opt_a, opt_c = _optimizers(cfg, actor, critic)
             gen = torch.Generator().manual_seed(cfg.seed)
             policy = Policy(actor, cfg.device, gen)
             start, rows = 0, []
@@ -143,12 +85,7 @@ class Trainer:
                     rows = self.run.read_metrics()[:start]
                 atomic_write_text(self.run.config, dump_toml(cfg))
                 self.run.start_metrics(start)
-            n_params = count_parameters(actor) + count_parameters(critic)
-            self.log(
-                f"scheme {cfg.scheme}: {count_parameters(actor)} actor + {count_parameters(critic)} critic "
-                f"= {n_params} trainable parameters; {pool.n_agents} agents, obs {pool.obs_dim}, "
-                f"state {pool.state_dim}, {pool.n_actions} actions"
-            )
+            self._describe(pool)
             self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
@@ -163,24 +100,11 @@ class Trainer:
                         target.load_state_dict(critic.state_dict())
                     row = _row(episode, batch, infos, losses)
                     rows.append(row)
-                    if board is not None:
-                        for key, value in row.items():
-                            if key != "episode":
-                                board.add_scalar(key, float(value), int(row["episode"]))
-                    if self.run is not None:
-                        self.run.append_metrics(row)
-                        last = episode + 1 == cfg.episodes
-                        if (episode + 1) % cfg.checkpoint_every == 0 or last or self._stop_signal:
-                            self._save(episode + 1, actor, critic, target, opt_a, opt_c, gen)
+                    self._record(row, board, episode, (actor, critic, target, opt_a, opt_c, gen))
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(reward=f"{row['total_reward']:.1f}")
                     if self._stop_signal:
-                        self.stopped_by = self._stop_signal
-                        where = self.run.path if self.run is not None else "the run directory"
-                        self.log(
-                            f"stopped by {self._stop_signal} after episode {episode + 1}; checkpoint written. "
-                            f"Resume with: qmarl train --out {where} --resume"
-                        )
+                        self._stopped(episode)
                         break
             finally:
                 self._restore_signal_handlers(handlers)
@@ -189,6 +113,35 @@ class Trainer:
             if self.run is not None:
                 self.plot(rows)
             return rows
+
+    def _describe(self, pool: EnvPool) -> None:
+        a, c = count_parameters(self.actor), count_parameters(self.critic)
+        self.log(
+            f"scheme {self.cfg.scheme}: {a} actor + {c} critic = {a + c} trainable parameters; "
+            f"{pool.n_agents} agents, obs {pool.obs_dim}, state {pool.state_dim}, "
+            f"{pool.n_actions} actions"
+        )
+
+    def _record(self, row: dict, board, episode: int, state: tuple) -> None:
+        """One episode's row to TensorBoard and metrics.csv; a checkpoint of ``state`` (models,
+        optimisers, generator) every ``checkpoint_every`` episodes, at the end or on a signal."""
+        if board is not None:
+            for key, value in row.items():
+                if key != "episode":
+                    board.add_scalar(key, float(value), int(row["episode"]))
+        if self.run is not None:
+            self.run.append_metrics(row)
+            last = episode + 1 == self.cfg.episodes
+            if (episode + 1) % self.cfg.checkpoint_every == 0 or last or self._stop_signal:
+                self._save(episode + 1, *state)
+
+    def _stopped(self, episode: int) -> None:
+        self.stopped_by = self._stop_signal
+        where = self.run.path if self.run is not None else "the run directory"
+        self.log(
+            f"stopped by {self._stop_signal} after episode {episode + 1}; checkpoint written. "
+            f"Resume with: qmarl train --out {where} --resume"
+        )
 
     def _collect(self, pool: EnvPool, policy: Policy, episode: int):
         """One episode from every environment, actions sampled from the shared actor."""
@@ -229,68 +182,84 @@ class Trainer:
                     group["lr"] = lr * frac
         rewards = b["shares"] if cfg.credit == "shares" else b["rewards"]
         rewards = rewards * cfg.reward_scale if cfg.reward_scale != 1.0 else rewards
-        t, k, n, o = b["obs"].shape
-        actions = b["actions"].reshape(-1, 1).long()
         returns = adv = old_logp = None
         if cfg.advantage == "gae":
             adv, returns = gae(self.critic, b, rewards, cfg.gamma, cfg.gae_lambda)
         for _ in range(cfg.epochs):
-            if cfg.advantage == "td":
-                y = td_errors(
-                    self.critic,
-                    self.target,
-                    b["states"],
-                    b["obs"],
-                    rewards,
-                    b["next_states"],
-                    b["next_obs"],
-                    b["dones"],
-                    cfg.gamma,
-                )
-                critic_loss = (y**2).sum(dim=0).mean()
-                weight = y.detach()
-            else:
-                v = self.critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o))
-                critic_loss = ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean()
-                weight = adv
-            if cfg.normalize_advantage and weight.numel() > 1:
-                weight = (weight - weight.mean()) / (weight.std() + 1e-8)
-            log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
-            logp = log_pi.gather(1, actions).reshape(t, k, n)
-            w = weight if weight.dim() == 3 else weight[..., None]
-            if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
-                if old_logp is None:
-                    old_logp = logp.detach()
-                ratio = torch.exp(logp - old_logp)
-                clipped = ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio)
-                surrogate = torch.minimum(ratio * w, clipped * w)
-            else:
-                surrogate = w * logp
-            actor_loss = -surrogate.sum(dim=(0, 2)).mean()
-            entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
-            if cfg.entropy_coef > 0:
-                actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
-            for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
-                self._check_finite(name, value, episode)
-            opt_c.zero_grad()
-            critic_loss.backward()
-            if opt_a is not None:
-                opt_a.zero_grad()
-                actor_loss.backward()
-            for name, module in (("actor", self.actor), ("critic", self.critic)):
-                for pname, p in module.named_parameters():
-                    if p.grad is not None and not torch.isfinite(p.grad).all():
-                        self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
-                if cfg.max_grad_norm > 0:
-                    torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.max_grad_norm)
-            opt_c.step()
-            if opt_a is not None:
-                opt_a.step()
+            critic_loss, weight = self._critic_loss(b, rewards, adv, returns)
+            actor_loss, entropy, old_logp = self._actor_loss(b, weight, old_logp)
+            self._step(critic_loss, actor_loss, opt_a, opt_c, episode)
         return {
             "actor_loss": actor_loss.item(),
             "critic_loss": critic_loss.item(),
             "entropy": entropy.item(),
         }
+
+    def _critic_loss(self, b: dict, rewards, adv, returns):
+        """(critic loss, actor weight): ``sum_t y_t^2`` and ``y_t`` (td, eq. for L_critic), or
+        ``sum_t (V(s_t) - return_t)^2`` and the GAE advantage ``A_t`` (gae)."""
+        cfg = self.cfg
+        if cfg.advantage == "td":
+            y = td_errors(
+                self.critic,
+                self.target,
+                b["states"],
+                b["obs"],
+                rewards,
+                b["next_states"],
+                b["next_obs"],
+                b["dones"],
+                cfg.gamma,
+            )
+            return (y**2).sum(dim=0).mean(), y.detach()
+        t, k, n, o = b["obs"].shape
+        v = self.critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o))
+        return ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean(), adv
+
+    def _actor_loss(self, b: dict, weight: torch.Tensor, old_logp):
+        """(actor loss, entropy, old log-probabilities): MAPG's
+        ``-sum_t sum_n weight_t log pi(a^n_t | z^n_t)`` (eq. for L_actor), or PPO's clipped
+        surrogate (``clip_ratio > 0``, ratios to the first epoch's ``old_logp``), minus the
+        entropy bonus."""
+        cfg = self.cfg
+        t, k, n, o = b["obs"].shape
+        if cfg.normalize_advantage and weight.numel() > 1:
+            weight = (weight - weight.mean()) / (weight.std() + 1e-8)
+        log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
+        logp = log_pi.gather(1, b["actions"].reshape(-1, 1).long()).reshape(t, k, n)
+        w = weight if weight.dim() == 3 else weight[..., None]
+        if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
+            if old_logp is None:
+                old_logp = logp.detach()
+            ratio = torch.exp(logp - old_logp)
+            clipped = ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio)
+            surrogate = torch.minimum(ratio * w, clipped * w)
+        else:
+            surrogate = w * logp
+        actor_loss = -surrogate.sum(dim=(0, 2)).mean()
+        entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
+        if cfg.entropy_coef > 0:
+            actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
+        return actor_loss, entropy, old_logp
+
+    def _step(self, critic_loss, actor_loss, opt_a, opt_c, episode: int) -> None:
+        """Backward both losses (finite, or a one-line error), clip the gradients, Adam steps."""
+        for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
+            self._check_finite(name, value, episode)
+        opt_c.zero_grad()
+        critic_loss.backward()
+        if opt_a is not None:
+            opt_a.zero_grad()
+            actor_loss.backward()
+        for name, module in (("actor", self.actor), ("critic", self.critic)):
+            for pname, p in module.named_parameters():
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
+            if self.cfg.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), self.cfg.max_grad_norm)
+        opt_c.step()
+        if opt_a is not None:
+            opt_a.step()
 
     def _check_finite(self, name: str, value: torch.Tensor, episode: int) -> None:
         if torch.isfinite(value).all():
@@ -362,21 +331,19 @@ class Trainer:
         )
 
 
-def check_checkpoint(state: dict, path, scheme: str, sizes: list[int]) -> None:
-    """Refuse a checkpoint of another scheme or scenario size, naming what differs."""
-    if state.get("scheme") != scheme:
-        raise CheckpointError(
-            f"{path}: checkpoint of scheme {state.get('scheme')!r}, this run is {scheme!r}"
-        )
-    if list(state.get("sizes", [])) != list(sizes):
-        names = ("agents", "observation size", "state size", "actions")
-        got = list(state.get("sizes", []))
-        diff = [
-            f"{n} {a} vs {b}" for n, a, b in zip(names, got, sizes, strict=False) if a != b
-        ] or ["sizes"]
-        raise CheckpointError(
-            f"{path}: checkpoint is for another scenario size ({', '.join(diff)})"
-        )
+def _optimizers(cfg: TrainConfig, actor, critic):
+    """Adam for the actor (None when it has no parameters) and the critic (None without one)."""
+    opt_a = (
+        torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
+        if count_parameters(actor)
+        else None
+    )
+    opt_c = (
+        torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay)
+        if critic is not None
+        else None
+    )
+    return opt_a, opt_c
 
 
 def _row(episode: int, batch: dict, infos: list[dict], losses: dict) -> dict:
@@ -410,29 +377,3 @@ def _progress(it, total: int, start: int, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(it, total=total, initial=start, unit="ep", dynamic_ncols=True, desc="train")
-
-
-def plot_curves(rows: list[dict], out, title: str = "") -> None:
-    """The paper's Fig. 4 panels for one run: reward and Table IV metrics per episode."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    keys = FIG4_KEYS
-    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
-    ep = [int(r["episode"]) for r in rows]
-    for ax, key in zip(axes.flat, keys, strict=True):
-        vals = np.array([float(r[key]) for r in rows])
-        ax.plot(ep, vals, lw=0.8, alpha=0.5)
-        if len(vals) >= 5:
-            w = max(1, len(vals) // 20)
-            ax.plot(ep[w - 1 :], np.convolve(vals, np.ones(w) / w, "valid"), lw=1.5)
-        ax.set_title(key.replace("_", " "), fontsize=9)
-        ax.set_xlabel("episode", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    tmp = f"{out}.tmp.png"
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out)

@@ -9,12 +9,12 @@ import numpy as np
 import torch
 
 from qmarl.config import TrainConfig
-from qmarl.ctde import build_models, check_checkpoint
+from qmarl.ctde import build_models
 from qmarl.envpool import EnvPool
 from qmarl.errors import CheckpointError
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.rollout import Policy, rollout
-from qmarl.runlog import RunDir, load_checkpoint
+from qmarl.runlog import RunDir, check_checkpoint, load_checkpoint
 
 __all__ = ["evaluate_policy", "load_policy", "summarize"]
 

@@ -8,13 +8,14 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_bytes
-from qmarl.metrics import TABLE4_KEYS
+from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
 
-__all__ = ["METRICS", "RunDir"]
+__all__ = ["METRICS", "RunDir", "check_checkpoint", "load_checkpoint", "plot_curves"]
 
 METRICS = [
     "episode",
@@ -128,3 +129,46 @@ def _fmt(v):
     if isinstance(v, float):
         return repr(v)
     return v
+
+
+def check_checkpoint(state: dict, path, scheme: str, sizes: list[int]) -> None:
+    """Refuse a checkpoint of another scheme or scenario size, naming what differs."""
+    if state.get("scheme") != scheme:
+        raise CheckpointError(
+            f"{path}: checkpoint of scheme {state.get('scheme')!r}, this run is {scheme!r}"
+        )
+    if list(state.get("sizes", [])) != list(sizes):
+        names = ("agents", "observation size", "state size", "actions")
+        got = list(state.get("sizes", []))
+        diff = [
+            f"{n} {a} vs {b}" for n, a, b in zip(names, got, sizes, strict=False) if a != b
+        ] or ["sizes"]
+        raise CheckpointError(
+            f"{path}: checkpoint is for another scenario size ({', '.join(diff)})"
+        )
+
+
+def plot_curves(rows: list[dict], out, title: str = "") -> None:
+    """The paper's Fig. 4 panels for one run: reward and Table IV metrics per episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = FIG4_KEYS
+    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
+    ep = [int(r["episode"]) for r in rows]
+    for ax, key in zip(axes.flat, keys, strict=True):
+        vals = np.array([float(r[key]) for r in rows])
+        ax.plot(ep, vals, lw=0.8, alpha=0.5)
+        if len(vals) >= 5:
+            w = max(1, len(vals) // 20)
+            ax.plot(ep[w - 1 :], np.convolve(vals, np.ones(w) / w, "valid"), lw=1.5)
+        ax.set_title(key.replace("_", " "), fontsize=9)
+        ax.set_xlabel("episode", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = f"{out}.tmp.png"
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, out)

@@ -123,71 +123,10 @@ def create_app(
         description="Decentralised execution of a trained qmarl-factory policy: each AMR posts its observation, the server returns its action.",
     )
     batcher = MicroBatcher(actor, device, max_batch, max_wait_ms)
-    obs_dim, low, high = meta["observation_dim"], meta["observation_low"], meta["observation_high"]
-    known = set(agents)
     app.state.batcher = batcher
-
-    @app.middleware("http")
-    async def guard(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > MAX_BODY_BYTES:
-            return JSONResponse(
-                {"detail": f"request body of {length} bytes exceeds {MAX_BODY_BYTES}"}, 413
-            )
-        if token is not None and request.url.path not in ("/docs", "/openapi.json"):
-            got = request.headers.get("authorization", "")
-            if not hmac.compare_digest(got, f"Bearer {token}"):
-                return JSONResponse({"detail": "missing or wrong bearer token"}, 401)
-        try:
-            return await call_next(request)
-        except Exception:
-            return JSONResponse({"detail": "internal error"}, 500)
-
-    @app.exception_handler(RequestValidationError)
-    async def invalid(request: Request, exc: RequestValidationError):
-        errs = exc.errors()
-        first = errs[0] if errs else {}
-        where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
-        kind = (
-            "malformed JSON"
-            if first.get("type") == "json_invalid"
-            else first.get("msg", "invalid request")
-        )
-        return JSONResponse(
-            {
-                "detail": f"{kind}"
-                + (f" at '{where}'" if where and first.get("type") != "json_invalid" else "")
-            },
-            400 if first.get("type") == "json_invalid" else 422,
-        )
-
-    @app.exception_handler(ApiError)
-    async def api_error(request: Request, exc: ApiError):
-        return JSONResponse({"detail": exc.detail}, exc.status)
-
-    def check(obs: list[list[float]], names: list[str] | None) -> np.ndarray:
-        if not obs:
-            raise ApiError(422, "no observations")
-        if len(obs) > max_batch:
-            raise ApiError(
-                413, f"batch of {len(obs)} observations exceeds the limit of {max_batch}"
-            )
-        for k, o in enumerate(obs):
-            if len(o) != obs_dim:
-                raise ApiError(
-                    422, f"observation {k} has {len(o)} entries, the policy takes {obs_dim}"
-                )
-            if not all(math.isfinite(v) for v in o):
-                raise ApiError(422, f"observation {k} contains NaN or infinity")
-            if any(v < low - 1e-6 or v > high + 1e-6 for v in o):
-                raise ApiError(422, f"observation {k} has values outside [{low:g}, {high:g}]")
-        if names is not None:
-            if len(names) != len(obs):
-                raise ApiError(422, f"{len(names)} agent ids for {len(obs)} observations")
-            for name in names:
-                if name not in known:
-                    raise ApiError(404, f"unknown agent id {name!r}")
-        return np.asarray(obs, np.float32)
+    _add_guard(app, token)
+    _add_error_handlers(app)
+    check = _request_checker(meta, agents, max_batch)
 
     def answer(a: int, p: np.ndarray) -> dict:
         return {"action": int(a), "decoded": decode(int(a)), "probabilities": [float(v) for v in p]}
@@ -224,3 +163,85 @@ def create_app(
         }
 
     return app
+
+
+def _add_guard(app: FastAPI, token: str | None) -> None:
+    """Refuse oversized bodies (413) and a missing or wrong bearer token (401); an unexpected
+    error is a 500 with a one-line detail, never a traceback."""
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next):
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > MAX_BODY_BYTES:
+            return JSONResponse(
+                {"detail": f"request body of {length} bytes exceeds {MAX_BODY_BYTES}"}, 413
+            )
+        if token is not None and request.url.path not in ("/docs", "/openapi.json"):
+            got = request.headers.get("authorization", "")
+            if not hmac.compare_digest(got, f"Bearer {token}"):
+                return JSONResponse({"detail": "missing or wrong bearer token"}, 401)
+        try:
+            return await call_next(request)
+        except Exception:
+            return JSONResponse({"detail": "internal error"}, 500)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Malformed JSON is a 400, a request of the wrong shape a 422 naming the field, an
+    :class:`ApiError` its own status; each with a one-line ``detail``."""
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
+        kind = (
+            "malformed JSON"
+            if first.get("type") == "json_invalid"
+            else first.get("msg", "invalid request")
+        )
+        return JSONResponse(
+            {
+                "detail": f"{kind}"
+                + (f" at '{where}'" if where and first.get("type") != "json_invalid" else "")
+            },
+            400 if first.get("type") == "json_invalid" else 422,
+        )
+
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, exc: ApiError):
+        return JSONResponse({"detail": exc.detail}, exc.status)
+
+
+def _request_checker(meta: dict, agents: list[str], max_batch: int):
+    """``check(observations, agent ids or None) -> (B, O) float32``, raising :class:`ApiError`
+    for an empty or oversized batch, a wrong length, NaN or infinity, a value outside the
+    observation space, or an unknown agent id."""
+    obs_dim, low, high = meta["observation_dim"], meta["observation_low"], meta["observation_high"]
+    known = set(agents)
+
+    def check(obs: list[list[float]], names: list[str] | None) -> np.ndarray:
+        if not obs:
+            raise ApiError(422, "no observations")
+        if len(obs) > max_batch:
+            raise ApiError(
+                413, f"batch of {len(obs)} observations exceeds the limit of {max_batch}"
+            )
+        for k, o in enumerate(obs):
+            if len(o) != obs_dim:
+                raise ApiError(
+                    422, f"observation {k} has {len(o)} entries, the policy takes {obs_dim}"
+                )
+            if not all(math.isfinite(v) for v in o):
+                raise ApiError(422, f"observation {k} contains NaN or infinity")
+            if any(v < low - 1e-6 or v > high + 1e-6 for v in o):
+                raise ApiError(422, f"observation {k} has values outside [{low:g}, {high:g}]")
+        if names is not None:
+            if len(names) != len(obs):
+                raise ApiError(422, f"{len(names)} agent ids for {len(obs)} observations")
+            for name in names:
+                if name not in known:
+                    raise ApiError(404, f"unknown agent id {name!r}")
+        return np.asarray(obs, np.float32)
+
+    return check

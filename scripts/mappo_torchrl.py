@@ -113,7 +113,7 @@ def build(env, hidden: int, depth: int):
 
 class GreedyOrSampledActor:
     """``obs (N, O) -> logits (N, A)`` of the trained MultiAgentMLP, the interface our
-    evaluation (:class:`qmarl.ctde.Policy`) drives: argmax when greedy, else a seeded sample."""
+    evaluation (:class:`qmarl.rollout.Policy`) drives: argmax when greedy, else a seeded sample."""
 
     def __init__(self, actor_net):
         self.net = actor_net

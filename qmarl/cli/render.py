@@ -63,18 +63,32 @@ def register_defaults(**values) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    import imageio.v2 as imageio
-    from PIL import Image
-    from tqdm import tqdm
-
     import factory3d
-    from qmarl.cli.common import env_factory
-    from qmarl.config import TrainConfig
-    from qmarl.ctde import build_models
-    from qmarl.envpool import EnvPool, env_sizes
-    from qmarl.evaluate import load_policy
-    from qmarl.rollout import Policy, Round, rollout
 
+    speed = _speed(args)
+    env, policy = _env_and_policy(args, speed)
+    renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
+    env.set_renderer(renderer)
+    video = _Video(Path(args.out), args.fps, args.frames)
+    renderer.sink = video.append
+    t0 = time.perf_counter()
+    try:
+        simulated = _play(env, renderer, policy, args.episodes, args.seed, video.append)
+        video.finish()
+    except BaseException:
+        video.abort()
+        raise
+    finally:
+        env.close()
+    print(
+        f"wrote {video.out}: {video.count} frames at {args.fps} fps ({video.count / args.fps:.1f} s "
+        f"of video of {simulated:.0f} s simulated, {speed:g}x) in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
+def _speed(args: argparse.Namespace) -> float:
+    """Simulated seconds per second of video, after checking the arguments."""
     if bool(args.run_dir) == bool(args.scheme):
         raise QmarlError("give a run directory or --scheme NAME (exactly one)")
     if not args.out.endswith(".mp4"):
@@ -88,7 +102,19 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, key)
         if value is not None and not value > 0:
             raise QmarlError(f"--{key.replace('_', '-')} must be > 0, got {value}")
-    speed = args.fps / args.sim_fps if args.sim_fps else (args.speed or DEFAULT_SPEED)
+    return args.fps / args.sim_fps if args.sim_fps else (args.speed or DEFAULT_SPEED)
+
+
+def _env_and_policy(args: argparse.Namespace, speed: float):
+    """The rendering environment (the run's, with the command line's overrides) and the policy
+    (the run's trained actor, or an untrained ``--scheme``)."""
+    from qmarl.cli.common import env_factory
+    from qmarl.config import TrainConfig
+    from qmarl.ctde import build_models
+    from qmarl.envpool import env_sizes
+    from qmarl.evaluate import load_policy
+    from qmarl.rollout import Policy
+
     if args.run_dir:
         cfg, actor = load_policy(args.run_dir)
     else:
@@ -105,58 +131,69 @@ def run(args: argparse.Namespace) -> int:
     if actor is None:
         actor, _, _ = build_models(cfg, env_sizes(env))
     env.scheme_name = cfg.scheme
-    renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
-    env.set_renderer(renderer)
-    policy = Policy(actor)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.mp4")
-    frames_dir = Path(args.frames) if args.frames else None
-    if frames_dir:
-        frames_dir.mkdir(parents=True, exist_ok=True)
-    count, simulated = [0], [0.0]
-    writer = imageio.get_writer(
-        tmp, fps=args.fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p"
-    )
+    return env, Policy(actor)
 
-    def sink(img):
-        writer.append_data(img)
-        if frames_dir:
-            Image.fromarray(img).save(frames_dir / f"frame{count[0]:06d}.png")
-        count[0] += 1
 
-    renderer.sink = sink
-    t0 = time.perf_counter()
-    try:
-        total = args.episodes * env.horizon
-        pool = EnvPool(lambda: env, 1, 0)  # the one environment, in this process
-        with tqdm(total=total, unit="round", desc="render", dynamic_ncols=True) as bar:
+def _play(env, renderer, policy, episodes: int, seed: int, sink) -> float:
+    """Greedy episodes (seeds ``seed``, ``seed + 1``, ...): a frame after each reset, the
+    renderer's frames during each round; returns the simulated seconds."""
+    from tqdm import tqdm
 
-            def finish(r: Round) -> None:
-                round_time = r.infos[0]["factory"]["sim_time"]
-                renderer.finish_round(round_time)
-                simulated[0] += round_time
-                bar.update(1)
+    from qmarl.envpool import EnvPool
+    from qmarl.rollout import Round, rollout
 
-            for e in range(args.episodes):
-                rollout(
-                    pool,
-                    policy,
-                    [args.seed + e],
-                    greedy=True,
-                    on_reset=lambda obs: sink(renderer.frame(env)),
-                    on_round=finish,
-                )
-        writer.close()
-        os.replace(tmp, out)
-    except BaseException:
-        writer.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    finally:
-        env.close()
-    print(
-        f"wrote {out}: {count[0]} frames at {args.fps} fps ({count[0] / args.fps:.1f} s of video "
-        f"of {simulated[0]:.0f} s simulated, {speed:g}x) in {time.perf_counter() - t0:.1f} s"
-    )
-    return 0
+    simulated = 0.0
+    pool = EnvPool(lambda: env, 1, 0)  # the one environment, in this process
+    with tqdm(total=episodes * env.horizon, unit="round", desc="render", dynamic_ncols=True) as bar:
+
+        def finish(r: Round) -> None:
+            nonlocal simulated
+            round_time = r.infos[0]["factory"]["sim_time"]
+            renderer.finish_round(round_time)
+            simulated += round_time
+            bar.update(1)
+
+        for e in range(episodes):
+            rollout(
+                pool,
+                policy,
+                [seed + e],
+                greedy=True,
+                on_reset=lambda obs: sink(renderer.frame(env)),
+                on_round=finish,
+            )
+    return simulated
+
+
+class _Video:
+    """An H.264 file written under a temporary name and renamed when complete (``abort``
+    removes it), and optionally every frame as a PNG."""
+
+    def __init__(self, out: Path, fps: int, frames: str | None):
+        import imageio.v2 as imageio
+
+        self.out, self.count = out, 0
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = out.with_name(f".{out.name}.tmp.mp4")
+        self.frames_dir = Path(frames) if frames else None
+        if self.frames_dir:
+            self.frames_dir.mkdir(parents=True, exist_ok=True)
+        self.writer = imageio.get_writer(
+            self.tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p"
+        )
+
+    def append(self, img) -> None:
+        from PIL import Image
+
+        self.writer.append_data(img)
+        if self.frames_dir:
+            Image.fromarray(img).save(self.frames_dir / f"frame{self.count:06d}.png")
+        self.count += 1
+
+    def finish(self) -> None:
+        self.writer.close()
+        os.replace(self.tmp, self.out)
+
+    def abort(self) -> None:
+        self.writer.close()
+        self.tmp.unlink(missing_ok=True)
