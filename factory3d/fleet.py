@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from factory3d.docks import DockQueues
-from factory3d.kinematics import ACCEL, pure_pursuit, stopping_speed
+from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.safety import SafetyEnvelope
 from factory3d.scenario import Station
 from factory3d.traffic import Traffic
 
@@ -32,10 +33,13 @@ if TYPE_CHECKING:
 
 __all__ = ["Errand", "FleetRound", "RoundResult", "Stop", "has_events"]
 
-STOP_TOL = 0.08  # m, arrival tolerance at a station
+STOP_TOL = 0.08  # m, arrival tolerance at a station (of the remaining path)
+ARRIVE_NEAR = 0.12  # m from a station within which a robot that has slowed down has arrived
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 HEALTH_EVERY = 5  # control ticks between full health checks
 LOOK_WINDOW = 12  # path points ahead of the last progress point searched for the nearest
+ALIGN_GAIN = 2.0  # 1/s: yaw rate per radian of misalignment while dwelling at a station
+ALIGN_TOL = 0.02  # rad of misalignment left alone
 DRIVE, DWELL, DONE = 0, 1, 2  # phases of a robot
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
@@ -96,11 +100,13 @@ class FleetRound:
         self.touching: set[tuple[int, int]] = set()  # contact pairs (j = -1: an obstacle)
         self.phase = np.full(n, DRIVE)
         self.dwell_until = np.zeros(n)
+        self.dock_yaw = np.array([h.yaw for h in runner.homes])  # of a robot's station
         self.stop_idx = np.zeros(n, dtype=int)
         self.here: list[Station] = list(runner.homes)
         self.order: dict[str, list[int]] = {}  # station -> robots in the order they docked
         self.docks = DockQueues(runner.shared, n)
         self.traffic = Traffic(n, runner.scenario.planner.grid, runner.tick)
+        self.safety = SafetyEnvelope(n, runner.tick, ACCEL * runner.tick)
         self.prog = np.zeros(n, dtype=int)  # index of each robot's progress point on its path
         self.v_cmd = np.zeros(n)
         self.capacity = 64
@@ -203,10 +209,27 @@ class FleetRound:
         )
         if held is not None:
             waiting |= moving & held
-        self.wait += waiting * runner.tick
         v, omega = pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick)
+        omega = self._align(pose, omega)
+        if self.n > 1:
+            order = self.traffic.priority(runner.sim_time)
+            v, omega = self.safety.filter(z, pose[:, 2], v, omega, self.v_cmd, order)
+            self.traffic.vetoes = self.safety.vetoed_by
+            waiting |= moving & _any(self.safety.vetoed_by, axis=1)
+        self.wait += waiting * runner.tick
         self.v_cmd = v
         return remaining, v, omega
+
+    def _align(self, pose: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """Robots dwelling at a station (or done, in their bay) turn in place to its heading
+        (either way round: the footprint is symmetric), as a docking station aligns them, so
+        they do not stick out into the lane; ``omega`` of the others is kept."""
+        dwelling = self.phase != DRIVE
+        if not _any(dwelling):
+            return omega
+        err = (self.dock_yaw - pose[:, 2] + np.pi / 2) % np.pi - np.pi / 2
+        turn = np.clip(ALIGN_GAIN * err, -TURN_RATE, TURN_RATE)
+        return np.where(dwelling & (np.abs(err) > ALIGN_TOL), turn, omega)
 
     def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
         """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
@@ -214,12 +237,13 @@ class FleetRound:
         close = moving & self.docks.granted & (remaining < 0.25)
         if _any(close):
             end = self.path_xy[self.rows, self.last]
-            near = np.abs(z - end) < 0.25
+            near = np.abs(z - end) < ARRIVE_NEAR
             at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
             for k in np.flatnonzero(at_end):
                 stop = self.errands[k].stops[self.stop_idx[k]]
                 self.phase[k] = DWELL
                 self.dwell_until[k] = now + stop.dwell
+                self.dock_yaw[k] = stop.station.yaw
                 self.order.setdefault(stop.station.name, []).append(int(k))
                 self.docks.arrived(k)
                 self.v_cmd[k] = 0.0

@@ -61,6 +61,7 @@ _SOURCES = (
     "physics.py",
     "fleet.py",
     "traffic.py",
+    "safety.py",
     "docks.py",
     "kinematics.py",
     "drives.py",

@@ -25,6 +25,7 @@ NEAR = 6.0  # m: robots further apart than this never interact in one tick
 BACKOFF_TIME = 1.5  # s a robot reverses to resolve a mutual block
 BACKOFF_SPEED = 0.25  # m/s
 BLOCKED_LONG = 1.0  # s stopped by others after which the wait-for graph is searched for cycles
+STALL_MEMORY = 5.0  # s a robot whose back-off the safety envelope stopped is not asked again
 STUCK_LONG = 3.0  # s blocked in a cycle nobody can back out of before right of way is given
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
@@ -95,6 +96,14 @@ class Traffic:
         self.blocked_for = np.zeros(n)
         self.backing = np.zeros(n)
         self.right_of_way = np.zeros(n)
+        self.vetoes = np.zeros((n, n), dtype=bool)  # [i, j]: i's safety envelope met j's
+        self.stalled_until = np.zeros(n)  # sim time until which a robot is not asked to back
+
+    def priority(self, now: float) -> np.ndarray:
+        """Robot indices, highest priority first: those backing off or with the right of way,
+        then by index."""
+        special = (self.backing > now) | (self.right_of_way > now)
+        return np.argsort(~special, kind="stable")
 
     def limit(self, z, h, v_des, v_now, moving, docked, now: float):
         """``(v_des, held)``: the desired speeds after yielding (0 to stop, negative to back
@@ -107,9 +116,15 @@ class Traffic:
         if stop is None:
             self.blocked_for[:] = 0.0
             return v_des, None
-        self.blocked_for = np.where(stop & moving, self.blocked_for + self.tick, 0.0)
+        vetoed = _any(self.vetoes, axis=1)
+        if _any(vetoed):  # braked by the safety envelope last tick: blocked as well
+            waits_for = waits_for | self.vetoes
+            stalled = vetoed & (self.backing > now)  # a back-off that cannot be driven
+            self.stalled_until = np.where(stalled, now + STALL_MEMORY, self.stalled_until)
+            self.backing = np.where(stalled, now, self.backing)
+        self.blocked_for = np.where((stop | vetoed) & moving, self.blocked_for + self.tick, 0.0)
         if _any(self.blocked_for > BLOCKED_LONG):
-            self._break_deadlocks(waits_for, z, h, now)
+            self._break_deadlocks(waits_for, z, h, moving, now)
         passing = self.right_of_way > now
         stop = np.where(passing, touching, stop)
         back = self.backing > now
@@ -119,17 +134,18 @@ class Traffic:
         v_des = np.where(back, -BACKOFF_SPEED, np.where(stop, 0.0, v_des))
         return v_des, stop | back
 
-    def _break_deadlocks(self, waits_for: np.ndarray, z, h, now: float) -> None:
-        """In every cycle of robots waiting for each other, the highest index that has room
-        behind it reverses for ``BACKOFF_TIME`` (or, if none has, the highest of the robots
-        waiting behind the cycle); if none can, the lowest index gets the right of way for as
-        long (it stops only when about to touch)."""
+    def _break_deadlocks(self, waits_for: np.ndarray, z, h, moving, now: float) -> None:
+        """In every cycle of robots waiting for each other, the highest index that is driving
+        and has room behind it reverses for ``BACKOFF_TIME`` (or, if none has, the highest of
+        the robots waiting behind the cycle); if none can, the lowest index gets the right of
+        way for as long (it stops only when about to touch). A robot whose last back-off the
+        safety envelope stopped is passed over for ``STALL_MEMORY``, so another one tries."""
         reach = waits_closure(waits_for)
         cyc = reach & reach.T  # i and j wait for each other: a deadlock
         stuck = np.diag(cyc) & (self.blocked_for > BLOCKED_LONG) & (self.backing <= now)
         if not stuck.any():
             return
-        can_back = self.room_behind(z, h)
+        can_back = self.room_behind(z, h) & moving & (self.stalled_until <= now)
         done: set[int] = set()
         for i in np.flatnonzero(stuck):
             members = [int(j) for j in np.flatnonzero(cyc[i])]

@@ -1,0 +1,76 @@
+"""Fleets that never touch: random traffic, zero robot-robot contacts (the safety envelope)."""
+
+import numpy as np
+import pytest
+
+from factory3d import Errand, PhysicsRunner, Stop, load_scenario
+from factory3d.safety import SafetyEnvelope, separation
+
+
+def random_errands(sc, runner, rng):
+    """A random policy's joint errand: a uniform warehouse each, QC with probability 1/2."""
+    c = sc.constants
+    out = []
+    for k in range(runner.n):
+        w = sc.warehouses[int(rng.integers(len(sc.warehouses)))]
+        qc = [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
+        stops = qc if rng.random() < 0.5 else []
+        out.append(
+            Errand([*stops, Stop(w, c["dwell_dock"]), Stop(runner.homes[k], c["dwell_dock"])])
+        )
+    return out
+
+
+def contacts_and_timeouts(name, drive, n, rounds):
+    sc = load_scenario(name, n_amrs=n)
+    runner = PhysicsRunner(sc, drive=drive)
+    contacts = timeouts = 0
+    for i in range(rounds):
+        res = runner.run_round(random_errands(sc, runner, np.random.default_rng([0, i])))
+        contacts += int(res.robot_contacts.sum())
+        timeouts += int(res.timed_out.any())
+    return contacts, timeouts
+
+
+def test_random_traffic_on_the_default_plan_never_touches():
+    # the controller before the safety envelope touched in rounds 3, 5 and 7 of these
+    contacts, timeouts = contacts_and_timeouts("lcd_factory", "planar", 6, 30)
+    assert contacts == 0
+    assert timeouts == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name,drive,n,rounds",
+    [
+        ("lcd_factory", "wheels", 6, 40),
+        ("lcd_factory_xl", "planar", 6, 40),
+        ("lcd_factory_xl", "planar", 12, 25),
+    ],
+)
+def test_random_traffic_never_touches(name, drive, n, rounds):
+    contacts, _ = contacts_and_timeouts(name, drive, n, rounds)
+    assert contacts == 0
+
+
+def test_separation_is_the_gap_between_footprints():
+    half = (0.45, 0.3)
+    east, north = np.exp(0j), np.exp(0.5j * np.pi)
+    assert separation(0j, east, 1.0 + 0j, east, half) == pytest.approx(0.1)  # nose to tail
+    assert separation(0j, east, 0.7j, east, half) == pytest.approx(0.1)  # side by side
+    assert separation(0j, east, 0.8 + 0j, north, half) == pytest.approx(0.05)  # T-bone
+    assert separation(0j, east, 0.5 + 0j, east, half) < 0  # overlapping
+
+
+def test_envelope_brakes_the_robot_that_would_drive_into_another():
+    env = SafetyEnvelope(2, tick=0.25, dv_max=0.5)
+    z = np.array([0j, 1.2 + 0j])  # robot 0 faces robot 1, 0.3 m nose to tail
+    yaw, still = np.zeros(2), np.zeros(2)
+    # at 1 m/s, speeding up to 1.2 would need 0.52 m to stop: braked (one step, to 0.5 m/s)
+    v, _ = env.filter(z, yaw, np.array([1.2, 0.0]), still, np.array([1.0, 0.0]), [0, 1])
+    assert v[0] == 0.5 and env.vetoed_by[0, 1] and not env.vetoed_by[1].any()
+    # a slow approach that stops 0.18 m short is granted, and so is driving away
+    v, _ = env.filter(z, yaw, np.array([0.5, 0.0]), still, still, [0, 1])
+    assert v[0] == 0.5 and not env.vetoed_by.any()
+    v, _ = env.filter(z, yaw, np.array([-0.25, 0.0]), still, still, [0, 1])
+    assert v[0] == -0.25 and not env.vetoed_by.any()
