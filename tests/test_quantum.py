@@ -1,14 +1,15 @@
 """The state-vector simulator against closed forms, known states and its own reference path."""
 
+import cmath
 import math
 import re
 
 import pytest
 import torch
 
-from qmarl.quantum import VQC, Circuit, Encoding, Readout, paper_circuit
-from qmarl.quantum import gates as G
-from qmarl.quantum.statevector import apply_single, zero_state
+from qmarl.quantum import VQC, Circuit, Encoding, Op, Readout, paper_circuit
+from qmarl.quantum.circuit import GATE_TABLE
+from qmarl.quantum.statevector import zero_state
 
 C128 = torch.complex128
 
@@ -18,13 +19,18 @@ def _unitary_error(u: torch.Tensor) -> float:
     return (u @ u.conj().transpose(-1, -2) - eye).abs().max().item()
 
 
-def test_every_gate_is_unitary():
+@pytest.mark.parametrize("gate", GATE_TABLE, ids=lambda g: g.name)
+def test_every_gate_of_the_table_is_unitary(gate):
     t = torch.linspace(-7, 7, 11, dtype=torch.float64)
-    for name in ("rx", "ry", "rz"):
-        assert _unitary_error(G.rotation(name, t)) < 1e-12
-        assert _unitary_error(G.controlled(G.rotation(name, t))) < 1e-12
-    for name in G.FIXED_GATES:
-        assert _unitary_error(G.fixed(name, torch.float64)) < 1e-12
+    op = Op(
+        gate.name,
+        tuple(range(gate.arity)),
+        matrix=torch.linalg.qr(
+            torch.randn(2, 2, dtype=C128, generator=torch.Generator().manual_seed(0))
+        )[0],
+    )
+    u = gate.unitary(op, t if gate.takes_angle else None, torch.float64, None)
+    assert u.shape[-2:] == (2**gate.arity, 2**gate.arity) and _unitary_error(u) < 1e-12
 
 
 def test_bell_and_ghz_states():
@@ -311,28 +317,84 @@ def test_paper_circuits_shape_and_deterministic_init():
 _QASM_GATE = re.compile(r"^(\w+)(?:\(([^)]*)\))? (q\[\d+\](?:,q\[\d+\])*);$")
 
 
+def _qelib1(name: str, args: list[float]) -> torch.Tensor:
+    """The matrix of a qelib1.inc gate, written from the OpenQASM 2.0 definitions (independent
+    of qmarl's gate table): u3, its controlled cu3, crz, cx, cz and the one-qubit gates."""
+
+    def u3(t, p, lam):
+        c, s = math.cos(t / 2), math.sin(t / 2)
+        e = cmath.exp
+        return [[c, -e(1j * lam) * s], [e(1j * p) * s, e(1j * (p + lam)) * c]]
+
+    def ctrl(m):
+        return [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, *m[0]], [0, 0, *m[1]]]
+
+    r = 1 / math.sqrt(2)
+    table = {
+        "h": lambda: [[r, r], [r, -r]],
+        "x": lambda: [[0, 1], [1, 0]],
+        "y": lambda: [[0, -1j], [1j, 0]],
+        "z": lambda: [[1, 0], [0, -1]],
+        "s": lambda: [[1, 0], [0, 1j]],
+        "t": lambda: [[1, 0], [0, cmath.exp(1j * math.pi / 4)]],
+        "rx": lambda a: u3(a, -math.pi / 2, math.pi / 2),
+        "ry": lambda a: u3(a, 0, 0),
+        "rz": lambda a: [[cmath.exp(-0.5j * a), 0], [0, cmath.exp(0.5j * a)]],
+        "u3": u3,
+        "cu3": lambda t, p, lam: ctrl(u3(t, p, lam)),
+        "crz": lambda a: ctrl([[cmath.exp(-0.5j * a), 0], [0, cmath.exp(0.5j * a)]]),
+        "cx": lambda: ctrl([[0, 1], [1, 0]]),
+        "cz": lambda: ctrl([[1, 0], [0, -1]]),
+    }
+    if name not in table:
+        raise AssertionError(f"unexpected gate {name}")
+    return torch.tensor(table[name](*args), dtype=C128)
+
+
 def _simulate_qasm(text: str) -> torch.Tensor:
-    """A small independent OpenQASM 2.0 reader for the gates our export uses."""
+    """A small independent OpenQASM 2.0 reader for the gates our export uses (dense matrices
+    on the whole register; global phases of u3 compared up to a phase by the callers)."""
     lines = [ln.strip() for ln in text.strip().splitlines()]
     assert lines[0] == "OPENQASM 2.0;" and lines[1] == 'include "qelib1.inc";'
     n = int(re.match(r"qreg q\[(\d+)\];", lines[2]).group(1))
-    psi = zero_state(n, 1, torch.float64)
+    psi = zero_state(n, 1, torch.float64)[0]
     for ln in lines[4:]:
         if ln.startswith("measure"):
             continue
         name, args, wires = _QASM_GATE.match(ln).groups()
         qs = [int(w) for w in re.findall(r"\d+", wires)]
-        if name in ("rx", "ry", "rz"):
-            psi = apply_single(
-                psi, G.rotation(name, torch.tensor(float(args), dtype=torch.float64)), qs[0], n
-            )
-        elif name == "cz":
-            idx = torch.arange(2**n)
-            b0, b1 = (idx >> (n - 1 - qs[0])) & 1, (idx >> (n - 1 - qs[1])) & 1
-            psi = psi * (1 - 2 * (b0 & b1)).to(C128)
-        else:
-            raise AssertionError(f"unexpected gate {name}")
-    return psi
+        m = _qelib1(name, [float(a) for a in args.split(",")] if args else [])
+        rest = [q for q in range(n) if q not in qs]
+        t = psi.reshape([2] * n).permute(*qs, *rest).reshape(2 ** len(qs), -1)
+        t = (m @ t).reshape([2] * n).permute(*torch.argsort(torch.tensor(qs + rest)).tolist())
+        psi = t.reshape(-1)
+    return psi[None]
+
+
+@pytest.mark.parametrize("gate", GATE_TABLE, ids=lambda g: g.name)
+def test_every_gate_of_the_table_simulates_and_exports_like_qelib1(gate):
+    """Each row on wires (2,) or (2, 0) after a layer that makes the state generic: the
+    simulator's state equals the independent reader's state of the exported QASM."""
+    c = Circuit(3).add("ry", 0, param=0.4).add("ry", 1, param=1.1).add("rx", 2, param=2.3)
+    c.add("crz", 0, 1, param=0.9)
+    wires = (2,) if gate.arity == 1 else (2, 0)
+    u = torch.linalg.qr(torch.randn(2, 2, dtype=C128, generator=torch.Generator().manual_seed(1)))[
+        0
+    ]
+    c.add(gate.name, *wires, param=0.77 if gate.takes_angle else None, matrix=u)
+    psi = c.state(dtype=torch.float64)
+    back = _simulate_qasm(c.to_qasm())
+    phase = (back.conj() * psi).sum() / (back.abs() ** 2).sum()  # u3 is U up to a global phase
+    assert abs(abs(phase) - 1) < 1e-12 and torch.allclose(back * phase, psi, atol=1e-12)
+    if gate.name != "unitary":
+        assert torch.allclose(back, psi, atol=1e-12)
+
+
+def test_unknown_gates_and_wrong_arity_are_refused():
+    with pytest.raises(ValueError, match="unknown gate 'swap'"):
+        Circuit(2).add("swap", 0, 1)
+    with pytest.raises(ValueError, match="gate cz acts on 2 qubit"):
+        Circuit(2).add("cz", 0)
 
 
 def test_qasm_export_parses_back_to_the_same_state():

@@ -3,30 +3,91 @@
 Angles come from one of three sources: a trainable parameter ``theta[i]``, an input
 ``scale * x[:, j]`` (batched), or a constant. This is the slow, obviously-correct way that
 every fast path in :mod:`qmarl.quantum.vqc` is tested against, and the source of QASM export,
-the summary and the ASCII drawing.
+the summary and the ASCII drawing. One table, :data:`GATE_TABLE` (name, arity, matrix, QASM
+name), drives the simulation, the drawing and the export: a new gate is one row.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 
 from qmarl.quantum import gates as G
-from qmarl.quantum.statevector import (
-    apply_controlled,
-    apply_diagonal,
-    apply_single,
-    basis_bits,
-    zero_state,
+from qmarl.quantum.statevector import apply_single, apply_two, zero_state
+
+__all__ = ["GATES", "Circuit", "Gate", "Op"]
+
+
+@dataclass(frozen=True)
+class Gate:
+    """One row of the gate table: what the simulator, the drawing and the QASM export know."""
+
+    name: str
+    """the name ``Circuit.add`` takes"""
+    arity: int
+    """qubits it acts on; a two-qubit gate's first wire is the matrix's high bit (the control)"""
+    matrix: Callable[[torch.Tensor], torch.Tensor] | list | None
+    """its (2^arity, 2^arity) matrix: a function of the angle (batched over its leading
+    dimensions), constant entries, or None for the op's own matrix (``Circuit.unitary``)"""
+    qasm: str
+    """its OpenQASM 2.0 name (``qelib1.inc``)"""
+    qasm_params: tuple[float, ...] = ()
+    """constant QASM parameters after the angle (``cu3``'s phi and lambda)"""
+
+    @property
+    def takes_angle(self) -> bool:
+        return callable(self.matrix)
+
+    def unitary(self, op: Op, angle, real: torch.dtype, device) -> torch.Tensor:
+        """The matrix of ``op`` (this gate) at ``angle`` (None for a gate without one)."""
+        if self.matrix is None:
+            return op.matrix.to(dtype=G.complex_dtype_for(real), device=device)
+        if callable(self.matrix):
+            return self.matrix(angle)
+        return torch.tensor(self.matrix, dtype=G.complex_dtype_for(real), device=device)
+
+    def qasm_line(self, op: Op, angle: float | None) -> str:
+        """``name(params) q[a],q[b];`` for ``op`` at ``angle``."""
+        if self.matrix is None:
+            params = _zyz(op.matrix)
+        else:
+            params = () if angle is None else (angle, *self.qasm_params)
+        args = f"({','.join(repr(float(v)) for v in params)})" if params else ""
+        return f"{self.qasm}{args} {','.join(f'q[{w}]' for w in op.wires)};"
+
+
+_S2 = 1 / math.sqrt(2)
+_HALF_PI = math.pi / 2
+GATE_TABLE = (
+    # name, arity, matrix, QASM name[, QASM parameters after the angle]
+    Gate("rx", 1, G.rx, "rx"),
+    Gate("ry", 1, G.ry, "ry"),
+    Gate("rz", 1, G.rz, "rz"),
+    Gate("crx", 2, lambda a: G.controlled(G.rx(a)), "cu3", (-_HALF_PI, _HALF_PI)),
+    Gate("cry", 2, lambda a: G.controlled(G.ry(a)), "cu3", (0.0, 0.0)),
+    Gate("crz", 2, lambda a: G.controlled(G.rz(a)), "crz"),
+    Gate("h", 1, [[_S2, _S2], [_S2, -_S2]], "h"),
+    Gate("x", 1, [[0, 1], [1, 0]], "x"),
+    Gate("y", 1, [[0, -1j], [1j, 0]], "y"),
+    Gate("z", 1, [[1, 0], [0, -1]], "z"),
+    Gate("s", 1, [[1, 0], [0, 1j]], "s"),
+    Gate("t", 1, [[1, 0], [0, complex(_S2, _S2)]], "t"),
+    Gate("cnot", 2, [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]], "cx"),
+    Gate("cz", 2, [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, -1]], "cz"),
+    Gate("unitary", 1, None, "u3"),  # a general one-qubit unitary, exported as U3 (ZYZ angles)
 )
+GATES: dict[str, Gate] = {g.name: g for g in GATE_TABLE}
 
-__all__ = ["Circuit", "Op"]
 
-ROTATION_NAMES = ("rx", "ry", "rz")
-CONTROLLED_ROTATIONS = ("crx", "cry", "crz")
-FIXED_1Q = tuple(G.FIXED_GATES)
+def gate(name: str) -> Gate:
+    """The table's row for ``name``; an unknown name is a ValueError naming the known ones."""
+    try:
+        return GATES[name]
+    except KeyError:
+        raise ValueError(f"unknown gate {name!r}; known: {', '.join(GATES)}") from None
 
 
 @dataclass(frozen=True)
@@ -50,7 +111,10 @@ class Circuit:
 
     # -- building ---------------------------------------------------------------------------
     def add(self, name: str, *wires: int, param: tuple | float | None = None, matrix=None):
-        """Append a gate; a float ``param`` is a constant angle."""
+        """Append a gate of the table (:data:`GATES`); a float ``param`` is a constant angle."""
+        arity = gate(name).arity
+        if len(wires) != arity:
+            raise ValueError(f"gate {name} acts on {arity} qubit(s), got wires {wires}")
         for w in wires:
             if not 0 <= w < self.n_qubits:
                 raise ValueError(f"gate {name} on qubit {w}, circuit has {self.n_qubits} qubits")
@@ -93,27 +157,13 @@ class Circuit:
         n = self.n_qubits
         psi = zero_state(n, b, self._real, device)
         for op in self.ops:
-            if op.name in ROTATION_NAMES:
-                psi = apply_single(
-                    psi, G.rotation(op.name, self._angle(op, x, theta)), op.wires[0], n
-                )
-            elif op.name in CONTROLLED_ROTATIONS:
-                u = G.rotation(op.name[1:], self._angle(op, x, theta))
-                psi = apply_controlled(psi, u, op.wires[0], op.wires[1], n)
-            elif op.name in FIXED_1Q:
-                psi = apply_single(psi, G.fixed(op.name, self._real, device), op.wires[0], n)
-            elif op.name == "unitary":
-                u = op.matrix.to(dtype=psi.dtype, device=device)
+            g = gate(op.name)
+            angle = self._angle(op, x, theta) if g.takes_angle else None
+            u = g.unitary(op, angle, self._real, device)
+            if g.arity == 1:
                 psi = apply_single(psi, u, op.wires[0], n)
-            elif op.name == "cnot":
-                x_gate = G.fixed("x", self._real, device)
-                psi = apply_controlled(psi, x_gate, op.wires[0], op.wires[1], n)
-            elif op.name == "cz":
-                bits = basis_bits(n, device)
-                sign = 1 - 2 * (bits[:, op.wires[0]] & bits[:, op.wires[1]])
-                psi = apply_diagonal(psi, sign.to(psi.dtype))
             else:
-                raise ValueError(f"unknown gate {op.name!r}")
+                psi = apply_two(psi, u, op.wires[0], op.wires[1], n)
         return psi
 
     # -- description -------------------------------------------------------------------------
@@ -150,9 +200,9 @@ class Circuit:
             for w in op.wires:
                 level[w] = d + 1
             cell = cols.setdefault(d, {})
-            if op.name in ("cz", "cnot") or op.name in CONTROLLED_ROTATIONS:
+            if gate(op.name).arity == 2:  # control * and the target's gate (CZ: Z)
                 cell[op.wires[0]] = "*"
-                cell[op.wires[1]] = "Z" if op.name == "cz" else self._label(op).lstrip("C")
+                cell[op.wires[1]] = self._label(op).lstrip("C")
             else:
                 cell[op.wires[0]] = self._label(op)
         shown = sorted(cols)[:max_columns]
@@ -172,27 +222,9 @@ class Circuit:
         lines = ["OPENQASM 2.0;", 'include "qelib1.inc";', f"qreg q[{self.n_qubits}];"]
         lines.append(f"creg c[{self.n_qubits}];")
         for op in self.ops:
-            w = op.wires
-            if op.name in ROTATION_NAMES:
-                lines.append(
-                    f"{op.name}({float(self._angle(op, xb, th).reshape(-1)[0])!r}) q[{w[0]}];"
-                )
-            elif op.name in CONTROLLED_ROTATIONS:
-                a = float(self._angle(op, xb, th).reshape(-1)[0])
-                if op.name == "crz":
-                    lines.append(f"crz({a!r}) q[{w[0]}],q[{w[1]}];")
-                else:
-                    phi, lam = (-math.pi / 2, math.pi / 2) if op.name == "crx" else (0.0, 0.0)
-                    lines.append(f"cu3({a!r},{phi!r},{lam!r}) q[{w[0]}],q[{w[1]}];")
-            elif op.name in FIXED_1Q:
-                lines.append(f"{op.name} q[{w[0]}];")
-            elif op.name == "cnot":
-                lines.append(f"cx q[{w[0]}],q[{w[1]}];")
-            elif op.name == "cz":
-                lines.append(f"cz q[{w[0]}],q[{w[1]}];")
-            elif op.name == "unitary":
-                t, p, lam = _zyz(op.matrix)
-                lines.append(f"u3({t!r},{p!r},{lam!r}) q[{w[0]}];")
+            g = gate(op.name)
+            angle = float(self._angle(op, xb, th).reshape(-1)[0]) if g.takes_angle else None
+            lines.append(g.qasm_line(op, angle))
         lines.append("measure q -> c;")
         return "\n".join(lines) + "\n"
 

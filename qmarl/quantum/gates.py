@@ -2,24 +2,15 @@
 
 Convention: a rotation is ``R_P(theta) = exp(-i theta P / 2)`` (PennyLane, Qiskit, torchquantum).
 Qubit 0 is the most significant bit of a basis-state index (``|q0 q1 ... q_{n-1}>``).
+The gate table (every gate's name, arity, matrix and QASM name) is
+:data:`qmarl.quantum.circuit.GATE_TABLE`; the functions here build its parametrised matrices.
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-__all__ = [
-    "FIXED_GATES",
-    "ROTATIONS",
-    "complex_dtype_for",
-    "controlled",
-    "rotation",
-    "rx",
-    "ry",
-    "rz",
-]
+__all__ = ["complex_dtype_for", "controlled", "rx", "ry", "rz"]
 
 
 def complex_dtype_for(dtype: torch.dtype) -> torch.dtype:
@@ -54,30 +45,6 @@ def rz(theta: torch.Tensor) -> torch.Tensor:
     e = torch.exp(-1j * half)
     zero = torch.zeros_like(e)
     return _mat(e, zero, zero, torch.conj(e))
-
-
-ROTATIONS = {"rx": rx, "ry": ry, "rz": rz}
-
-
-def rotation(axis: str, theta: torch.Tensor) -> torch.Tensor:
-    """The rotation gate named ``axis`` ('rx', 'ry' or 'rz')."""
-    return ROTATIONS[axis](theta)
-
-
-_S2 = 1 / math.sqrt(2)
-FIXED_GATES: dict[str, list[list[complex]]] = {
-    "h": [[_S2, _S2], [_S2, -_S2]],
-    "x": [[0, 1], [1, 0]],
-    "y": [[0, -1j], [1j, 0]],
-    "z": [[1, 0], [0, -1]],
-    "s": [[1, 0], [0, 1j]],
-    "t": [[1, 0], [0, complex(_S2, _S2)]],
-}
-
-
-def fixed(name: str, dtype: torch.dtype, device: torch.device | str | None = None) -> torch.Tensor:
-    """A parameter-free single-qubit gate (h, x, y, z, s, t) as a (2, 2) tensor."""
-    return torch.tensor(FIXED_GATES[name], dtype=complex_dtype_for(dtype), device=device)
 
 
 def controlled(u: torch.Tensor) -> torch.Tensor:

@@ -8,11 +8,9 @@ from __future__ import annotations
 
 import torch
 
-from qmarl.quantum.gates import complex_dtype_for, controlled
+from qmarl.quantum.gates import complex_dtype_for
 
 __all__ = [
-    "apply_controlled",
-    "apply_diagonal",
     "apply_single",
     "apply_two",
     "basis_bits",
@@ -62,18 +60,6 @@ def apply_two(
     rest = [2] * (n_qubits - 2)
     out = torch.movedim(out.reshape(b, 2, 2, *rest), (1, 2), (q0 + 1, q1 + 1))
     return out.reshape(b, -1)
-
-
-def apply_controlled(
-    state: torch.Tensor, gate: torch.Tensor, control: int, target: int, n_qubits: int
-) -> torch.Tensor:
-    """Apply a (2, 2) or (B, 2, 2) gate to ``target`` where ``control`` is |1>."""
-    return apply_two(state, controlled(gate), control, target, n_qubits)
-
-
-def apply_diagonal(state: torch.Tensor, diagonal: torch.Tensor) -> torch.Tensor:
-    """Multiply by a diagonal operator given as its (2**n,) diagonal."""
-    return state * diagonal
 
 
 def product_state(qubit_states: torch.Tensor, bits: torch.Tensor | None = None) -> torch.Tensor:
