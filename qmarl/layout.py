@@ -61,3 +61,49 @@ class FactoryLayout:
     def split(self, a):
         """``(i, p, q)`` of ``a`` (works elementwise on arrays)."""
         return a // (2 * self.n_levels), (a // 2) % self.n_levels, a % 2
+
+    def factor_needs(self) -> list[list[int]]:
+        """For each action factor (destination, quantity, QC), the observation entries a good
+        choice of it depends on: the warehouse loads and the index bits (which AMR goes where),
+        the AMR's own load (how much it can convey), the load's precision (whether QC pays)."""
+        wh = list(range(self.warehouses.start, self.warehouses.stop))
+        return [wh + list(range(self.bits)), [self.own_load], [self.precision]]
+
+    def lightcone_order(self, n_qubits: int, radius: int, readout: list[list[int]]) -> list[int]:
+        """A wiring of the observation onto the qubits: ``order[q]`` is the entry encoded on
+        qubit ``q``, chosen so that every action factor's readout qubits (``readout[f]``) have
+        the entries that factor needs (:meth:`factor_needs`) inside their light cone.
+
+        After ``radius`` CZ rings, ``<Z_r>`` depends only on the inputs of the qubits within ring
+        distance ``radius`` of ``r`` (docs/learning.md, diagnosis 6). The score counts, over
+        factors, needed entries and that factor's readout qubits, the pairs within reach; it is
+        maximised by pairwise swaps from the natural order, deterministically (first best swap).
+        """
+        n = n_qubits
+
+        def reach(a: int, b: int) -> bool:
+            d = abs(a - b) % n
+            return min(d, n - d) <= radius
+
+        pairs = [
+            (e, r) for f, needs in enumerate(self.factor_needs()) for e in needs for r in readout[f]
+        ]
+
+        def score(order: list[int]) -> int:
+            pos = {e: q for q, e in enumerate(order)}
+            return sum(reach(pos[e], r) for e, r in pairs if e in pos)
+
+        order = list(range(n))
+        best = score(order)
+        improved = True
+        while improved:
+            improved = False
+            for i in range(n):
+                for j in range(i + 1, n):
+                    order[i], order[j] = order[j], order[i]
+                    s = score(order)
+                    if s > best:
+                        best, improved = s, True
+                    else:
+                        order[i], order[j] = order[j], order[i]
+        return order

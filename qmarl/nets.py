@@ -52,6 +52,7 @@ def _mlp(sizes: list[int], seed: int) -> nn.Sequential:
 
 
 READOUTS = ("paper", "factored")
+WIRINGS = ("natural", "lightcone")
 
 
 def factor_matrix(layout: FactoryLayout) -> torch.Tensor:
@@ -70,7 +71,10 @@ class QuantumActor(nn.Module):
     """Parameter-shared quantum policy: logits = beta_a * <O_a>(z) (paper eq. for pi_theta).
 
     ``readout``: ``"paper"`` (one <Z> per action) or ``"factored"`` (one <Z> per action-factor
-    value, summed per action; needs ``layout``).
+    value, summed per action; needs ``layout``). ``wiring``: ``"natural"`` (observation entry k
+    on qubit k, the paper) or ``"lightcone"`` (a fixed permutation of the entries onto the
+    qubits, :meth:`FactoryLayout.lightcone_order`, so that each factor's readout qubits can see
+    the entries that factor needs; factored readout only). Neither adds a parameter.
     """
 
     def __init__(
@@ -82,11 +86,16 @@ class QuantumActor(nn.Module):
         seed: int = 0,
         readout: str = "paper",
         layout: FactoryLayout | None = None,
+        wiring: str = "natural",
         **vqc,
     ):
         super().__init__()
         if readout not in READOUTS:
             raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {readout!r}")
+        if wiring not in WIRINGS:
+            raise ConfigError(f"wiring must be one of {', '.join(WIRINGS)}, got {wiring!r}")
+        if wiring == "lightcone" and readout != "factored":
+            raise ConfigError("wiring 'lightcone' needs readout 'factored'")
         self.beta = beta
         factors = None
         if readout == "factored":
@@ -99,6 +108,17 @@ class QuantumActor(nn.Module):
         else:
             circuit_readout = readout_for(n_obs, n_actions)
         self.register_buffer("factors", factors)
+        order = None
+        if wiring == "lightcone":
+            m, levels, q = layout.factors
+            groups = [
+                list(range(m)),
+                list(range(m, m + levels)),
+                list(range(m + levels, m + levels + q)),
+            ]
+            radius = n_rotations // (3 * n_obs)  # one CZ ring per complete ansatz block
+            order = torch.tensor(layout.lightcone_order(n_obs, radius, groups))
+        self.register_buffer("order", order)
         self.vqc = VQC(
             n_obs,
             n_obs,
@@ -111,7 +131,7 @@ class QuantumActor(nn.Module):
         self.n_actions = n_actions
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        z = self.vqc(obs)
+        z = self.vqc(obs if self.order is None else obs[:, self.order])
         if self.factors is not None:
             return self.beta * (z @ self.factors.to(z.dtype))
         return self.beta * z[:, : self.n_actions]

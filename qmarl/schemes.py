@@ -81,11 +81,14 @@ class Scheme:
         return self.builder(tuple(sizes), seed, **extra, **opts)
 
 
-def _quantum_actor(sizes: Sizes, seed, grad, beta_actor, n_rotations, readout) -> QuantumActor:
-    """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``)."""
+def _quantum_actor(
+    sizes: Sizes, seed, grad, beta_actor, n_rotations, readout, wiring
+) -> QuantumActor:
+    """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``,
+    ``wiring`` of the observation onto the qubits)."""
     n, o, _, a = sizes
     layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
-    return QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, grad=grad)
+    return QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, wiring, grad=grad)
 
 
 def _proposed(
@@ -97,8 +100,9 @@ def _proposed(
     beta_critic: float = 35.0,
     n_rotations: int = 54,
     readout: str = "paper",
+    wiring: str = "natural",
 ):
-    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout)
+    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
     return actor, QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, grad=grad)
 
 
@@ -110,9 +114,10 @@ def _comp1(
     beta_actor: float = 3.0,
     n_rotations: int = 54,
     readout: str = "paper",
+    wiring: str = "natural",
     critic_hidden: int = 3,
 ):
-    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout)
+    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
     return actor, MLPCritic(sizes[2], [critic_hidden], seed=seed + 1)
 
 

@@ -4,6 +4,10 @@
     python scripts/diagnose_learning.py reward      # what QC and the large quantity cost
     python scripts/diagnose_learning.py init        # how far from uniform untrained actors are
     python scripts/diagnose_learning.py herding RUN_DIR [RUN_DIR ...]  # greedy vs sampled
+    python scripts/diagnose_learning.py factors     # where the rule's margin comes from
+    python scripts/diagnose_learning.py lightcone   # which inputs each readout qubit can see
+    python scripts/diagnose_learning.py capacity    # can each actor represent the rule at all?
+    python scripts/diagnose_learning.py quantity [RUN_DIR ...]  # the quantity's delayed credit
 
 Every number is a mean over held-out evaluation seeds; the physics comes from the exact round
 cache when it is warm (``qmarl physics warm``), so each subcommand takes seconds to minutes.
@@ -178,12 +182,168 @@ def cmd_herding(args) -> None:
             )
 
 
+def _obs(env, choose, episodes: int, offset: int) -> np.ndarray:
+    """Observations (rows of one AMR each) met while ``choose`` plays ``episodes`` episodes."""
+    xs = []
+    for e in range(episodes):
+        rng = np.random.default_rng(offset + e)
+        o, _ = env.reset(seed=offset + e)
+        while env.agents:
+            x = np.stack([o[a] for a in env.possible_agents])
+            xs.append(x)
+            a = np.asarray(choose(x, rng))
+            o, *_ = env.step({ag: int(a[k]) for k, ag in enumerate(env.possible_agents)})
+    return np.concatenate(xs).astype(np.float32)
+
+
+def cmd_factors(args) -> None:
+    """The rule's margin over the random walk, factor by factor (never QC throughout)."""
+    env = _env()
+    lay = FactoryLayout.from_sizes(*[env_sizes(env)[i] for i in (0, 1, 3)])
+    m, levels, _ = lay.factors
+    rule = _rule(env)
+
+    def mix(dest: str, qty: str):
+        def choose(x, rng):
+            ri, rp, _ = lay.split(rule(x, rng))
+            n = len(x)
+            i = ri if dest == "rule" else rng.integers(0, m, n)
+            p = {"rule": rp, "random": rng.integers(0, levels, n)}.get(qty)
+            p = np.full(n, int(qty)) if p is None else p
+            return lay.action(i, p, np.zeros(n, int))
+
+        return choose
+
+    print(f"destination x quantity, rule or random (never QC), {SEEDS} episodes: total reward")
+    for dest in ("random", "rule"):
+        for qty in ("random", "rule", "0", str(levels - 1)):
+            res = play(env, mix(dest, qty))
+            tot = [r["total"] for r in res]
+            label = f"destination {dest}, quantity {qty if qty in ('random', 'rule') else 'level ' + qty}"
+            print(f"  {label:40s} {np.mean(tot):7.1f} +- {np.std(tot):5.1f}")
+
+
+def cmd_lightcone(args) -> None:
+    """Mean |d<Z_r>/dx_k| of each readout qubit r over each observation entry k."""
+    env = _env()
+    sizes = env_sizes(env)
+    x0 = torch.as_tensor(_obs(env, _rule(env), 3, EVAL_SEED_OFFSET))
+    names = ["bit"] * FactoryLayout.from_sizes(sizes[0], sizes[1], sizes[3]).bits
+    names += ["load"] + ["W"] * (sizes[1] - len(names) - 3) + ["prec", "t/T"]
+    for wiring in ("natural", "lightcone"):
+        cfg = TrainConfig(model={"proposed": {"readout": "factored", "wiring": wiring}})
+        actor, _, _ = build_models(cfg, sizes)
+        print(f"wiring {wiring}: readout qubit (factor) x observation entry " + " ".join(names))
+        labels = ["dest"] * 2 + ["qty"] * 2 + ["QC"] * 2
+        for r in range(actor.factors.shape[0]):
+            x = x0.clone().requires_grad_(True)
+            z = actor.vqc(x if actor.order is None else x[:, actor.order])
+            (g,) = torch.autograd.grad(z[:, r].sum(), x)
+            row = " ".join(f"{v:5.2f}" for v in g.abs().mean(0).tolist())
+            print(f"  Z_{r} ({labels[r] if r < len(labels) else '?':4s}) {row}")
+
+
+def cmd_capacity(args) -> None:
+    """Behaviour-clone the rule into each untrained actor (cross-entropy on the rule's actions
+    over observations from rule and random play), then play the clone on held-out episodes: a
+    clone near the rule's score means the architecture can represent a rule-level policy."""
+    env = _env()
+    sizes = env_sizes(env)
+    rule = _rule(env)
+    n_act = sizes[3]
+    x = np.concatenate(
+        [
+            _obs(env, rule, 15, 777_000),
+            _obs(env, lambda xx, rng: rng.integers(0, n_act, len(xx)), 15, 778_000),
+        ]
+    )
+    y = torch.as_tensor(rule(x, None))
+    x = torch.as_tensor(x)
+    print(f"behaviour cloning the rule on {len(x)} observations, 400 Adam steps")
+    for scheme, model, lr in (
+        ("proposed", {"readout": "paper"}, 0.05),
+        ("proposed", {"readout": "factored"}, 0.05),
+        ("proposed", {"readout": "factored", "wiring": "lightcone"}, 0.05),
+        ("comp2", {}, 0.01),
+        ("comp3", {}, 0.01),
+    ):
+        for seed in range(2):
+            cfg = TrainConfig(scheme=scheme, seed=seed, model={scheme: model})
+            actor, _, _ = build_models(cfg, sizes)
+            opt = torch.optim.Adam(actor.parameters(), lr=lr)
+            for _ in range(400):
+                loss = torch.nn.functional.cross_entropy(actor(x), y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            with torch.no_grad():
+                acc = float((actor(x).argmax(-1) == y).float().mean())
+            clone = Policy(actor, generator=torch.Generator().manual_seed(seed))
+            tot = np.mean([r["total"] for r in play(env, lambda xx, rng, c=clone: c.act(xx, True))])
+            label = f"{scheme} {model or ''}"
+            print(f"  {label:52s} seed {seed}: agreement {acc:.2f}, greedy clone {tot:7.1f}")
+
+
+def cmd_quantity(args) -> None:
+    """What choosing the large quantity does to an AMR's own reward share in the same round,
+    by its load (random walk, never QC), and what trained policies choose at each load."""
+    env = _env()
+    lay = FactoryLayout.from_sizes(*[env_sizes(env)[i] for i in (0, 1, 3)])
+    m, levels, _ = lay.factors
+    bins = np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.01])
+    rows = []  # (own load, level, own share)
+    for e in range(SEEDS):
+        rng = np.random.default_rng(e)
+        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + e)
+        while env.agents:
+            x = np.stack([obs[a] for a in env.possible_agents])
+            n = len(x)
+            p = rng.integers(0, levels, n)
+            a = lay.action(rng.integers(0, m, n), p, np.zeros(n, int))
+            obs, _, _, _, infos = env.step(
+                {ag: int(a[k]) for k, ag in enumerate(env.possible_agents)}
+            )
+            share = [infos[ag]["reward_share"] for ag in env.possible_agents]
+            rows += list(zip(x[:, lay.own_load], p, share, strict=True))
+    load, level, share = (np.array(c) for c in zip(*rows, strict=True))
+    print(f"own reward share in the same round, random walk never QC, {SEEDS} episodes")
+    print("  own load      n   smallest   largest   largest - smallest")
+    for lo, hi in zip(bins[:-1], bins[1:], strict=True):
+        k = (load >= lo) & (load < hi)
+        small, large = share[k & (level == 0)].mean(), share[k & (level == levels - 1)].mean()
+        print(
+            f"  [{lo:.1f}, {min(hi, 1):.1f})  {k.sum():5d}   {small:7.2f}  {large:7.2f}   {large - small:+7.2f}"
+        )
+    for run in args.runs:
+        cfg, actor = load_policy(run)
+        policy = Policy(actor, generator=torch.Generator().manual_seed(0))
+        x = torch.as_tensor(
+            _obs(env, lambda xx, rng, pol=policy: pol.act(xx, False), 5, EVAL_SEED_OFFSET)
+        )
+        with torch.no_grad():
+            prob = torch.softmax(actor(x), -1).numpy()
+        _, p, _ = lay.split(np.arange(prob.shape[1]))
+        large = prob[:, p == levels - 1].sum(1)
+        at = np.clip(np.digitize(x[:, lay.own_load].numpy(), bins[1:-1]), 0, len(bins) - 2)
+        by_bin = " ".join(
+            f"{large[at == b].mean():.2f}" if (at == b).any() else "  - "
+            for b in range(len(bins) - 1)
+        )
+        print(f"  {run}: P(largest quantity) by own-load bin (as above): {by_bin}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("returns").set_defaults(fn=cmd_returns)
     sub.add_parser("reward").set_defaults(fn=cmd_reward)
     sub.add_parser("init").set_defaults(fn=cmd_init)
+    sub.add_parser("factors").set_defaults(fn=cmd_factors)
+    sub.add_parser("lightcone").set_defaults(fn=cmd_lightcone)
+    sub.add_parser("capacity").set_defaults(fn=cmd_capacity)
+    q = sub.add_parser("quantity")
+    q.add_argument("runs", nargs="*")
+    q.set_defaults(fn=cmd_quantity)
     h = sub.add_parser("herding")
     h.add_argument("runs", nargs="+")
     h.set_defaults(fn=cmd_herding)
