@@ -3,20 +3,15 @@
 One ``step`` is one decision round: every AMR's action is decoded into (destination
 warehouse ``i``, conveyed quantity level ``p``, quality-control request ``q``), turned into an
 errand (bay -> [QC bay -> defect point] -> warehouse dock -> bay), driven in MuJoCo, and the
-measured trips feed the logistics model of :mod:`factory3d.logistics`.
-
-Observation of AMR n (all in [0, 1], one RY-encoded qubit each): its index in binary
-(``ceil(log2 N)`` bits), its load / c^A_max, every warehouse's load / c^W_max, the precision of
-its load, and the episode's progress t / T. State (for the centralised critic): every AMR's
-load / c^A_max and last delay (``-u^d / DELAY_SCALE``, clipped to 1), every warehouse's load /
-c^W_max, the mean precision of the AMRs' loads, and t / T.
+measured trips feed the logistics model of :mod:`factory3d.logistics`. What the learner sees
+(observations, state, infos) is built by :mod:`factory3d.observation`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +19,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from factory3d import logistics as L
+from factory3d import observation as O
+from factory3d.config import FactoryConfig
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
+from factory3d.observation import DELAY_SCALE
 from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
 from factory3d.roundcache import RoundCache
 from factory3d.scenario import BUILTIN, Scenario
@@ -33,7 +31,6 @@ __all__ = ["DELAY_SCALE", "TABLE4", "FactoryConfig", "FactoryEnv", "make_env"]
 
 log = logging.getLogger("factory3d")
 
-DELAY_SCALE = 8.0  # -u^d of 8 (e.g. a 5x trip with QC) maps to 1 in the state
 # the paper's Table IV metrics in the per-round and episode infos; qmarl.metrics.TABLE4_KEYS is
 # the learner's copy (the packages never import each other): tests/test_boundaries.py checks both
 TABLE4 = (
@@ -46,82 +43,6 @@ TABLE4 = (
     "precision",
     "processing_time",
 )
-
-
-@dataclass
-class FactoryConfig:
-    """Everything that defines a factory environment (defaults: the paper's Table II)."""
-
-    scenario: str = "lcd_factory"
-    """built-in floor plan name or path to an MJCF file"""
-    n_amrs: int | None = None
-    """AMRs (None: the floor plan's ``n_amrs``)"""
-    drive: str = "planar"
-    """physics drive model: 'planar' (cheap) or 'wheels' (wheel-ground contact)"""
-    seed: int | None = None
-    """seed of the environment's random draws (intake, outflow, precision, initial loads)"""
-    quantity_levels: int = 2
-    """|P|, the number of conveyed-quantity levels"""
-    p_min: float = 60.0
-    """smallest conveyed quantity, kg (10 LCDs)"""
-    p_max: float = 180.0
-    """largest conveyed quantity, kg (30 LCDs)"""
-    w_d: float = 0.1
-    """reward weight of the delay utility"""
-    w_b: float = 1.0
-    """reward weight of the AMR load-balance utility"""
-    w_W: float = 10.0
-    """reward weight of the warehouse load-balance utility"""
-    episode_rounds: int | None = None
-    """rounds per episode (None: the floor plan's ``episode_rounds``, 30)"""
-    precisions: tuple[float, ...] = L.DEFAULT_PRECISIONS
-    """precisions of the incoming goods, drawn per AMR and round"""
-    render_mode: str | None = None
-    """None or 'rgb_array'"""
-    frame_interval: float = 0.1
-    """simulated seconds between rendered frames during a round (10 fps of sim time)"""
-    debug_dir: str | None = None
-    """folder for debug images of time-outs, collisions and physics faults"""
-    max_debug_images: int = 20
-    """debug images saved at most; then collisions and time-outs are reported in infos only
-    (and rounds with them may come from the physics cache, which debug images bypass)"""
-    physics_cache: str | None = None
-    """exact memo of physics rounds (:mod:`factory3d.roundcache`): an SQLite file path;
-    None: ``$QMARL_PHYSICS_CACHE``, else the user cache dir
-    (``$XDG_CACHE_HOME/qmarl-factory/physics-rounds.sqlite``); ``"off"``: simulate every
-    round and never touch the disk"""
-
-    def validate(self) -> None:
-        if self.drive not in ("planar", "wheels"):
-            raise ScenarioError(f"drive must be 'planar' or 'wheels', got {self.drive!r}")
-        if not (isinstance(self.quantity_levels, int) and 1 <= self.quantity_levels <= 16):
-            raise ScenarioError(
-                f"quantity_levels must be an integer in [1, 16], got {self.quantity_levels!r}"
-            )
-        if not (0 < self.p_min <= self.p_max) or not math.isfinite(self.p_max):
-            raise ScenarioError(
-                f"need 0 < p_min <= p_max, got p_min={self.p_min}, p_max={self.p_max}"
-            )
-        for name in ("w_d", "w_b", "w_W"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ScenarioError(f"{name} must be a finite number >= 0, got {v!r}")
-        if self.episode_rounds is not None and not (
-            isinstance(self.episode_rounds, int) and self.episode_rounds >= 1
-        ):
-            raise ScenarioError(
-                f"episode_rounds must be an integer >= 1, got {self.episode_rounds!r}"
-            )
-        if self.render_mode not in (None, "rgb_array"):
-            raise ScenarioError(
-                f"render_mode must be None or 'rgb_array', got {self.render_mode!r}"
-            )
-        if self.physics_cache is not None and not isinstance(self.physics_cache, str | Path):
-            raise ScenarioError(
-                f"physics_cache must be a path, 'off' or None, got {self.physics_cache!r}"
-            )
-        if not all(0 < p <= 1 for p in self.precisions):
-            raise ScenarioError(f"precisions must be in (0, 1], got {self.precisions}")
 
 
 def make_env(scenario: str = "lcd_factory", **overrides) -> FactoryEnv:
@@ -174,10 +95,7 @@ class FactoryEnv(ParallelEnv):
         self._obs_space = spaces.Box(0.0, 1.0, shape=(obs_dim,), dtype=np.float32)
         self._act_space = spaces.Discrete(self.n_actions)
         self.state_space = spaces.Box(0.0, 1.0, shape=(2 * self.n + self.m + 2,), dtype=np.float32)
-        self._index_bits = np.array(
-            [[(k >> (self.bits - 1 - b)) & 1 for b in range(self.bits)] for k in range(self.n)],
-            dtype=np.float32,
-        )
+        self._index_bits = O.index_bits(self.n, self.bits)
         self.c_amr_max = float(sc.constants["amr_capacity"])
         self.c_wh_max = np.array([w.capacity for w in sc.warehouses])
         self.schedule = L.PrecisionSchedule([(0, tuple(cfg.precisions))])
@@ -236,15 +154,14 @@ class FactoryEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        delay = np.minimum(-self.last_delay / DELAY_SCALE, 1.0)
-        return np.concatenate(
-            [
-                self.c_amr / self.c_amr_max,
-                delay,
-                self.c_wh / self.c_wh_max,
-                [self.p_amr.mean(), self.t / self.horizon],
-            ]
-        ).astype(np.float32)
+        """The centralised critic's state ``s`` (see :mod:`factory3d.observation`)."""
+        return O.state(
+            self.c_amr / self.c_amr_max,
+            self.last_delay,
+            self.c_wh / self.c_wh_max,
+            self.p_amr.mean(),
+            self.t / self.horizon,
+        )
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -419,59 +336,29 @@ class FactoryEnv(ParallelEnv):
         return metrics, r
 
     def _observations(self) -> dict:
-        wh = (self.c_wh / self.c_wh_max).astype(np.float32)
-        progress = np.float32(self.t / self.horizon)
-        out = {}
-        for k, agent in enumerate(self.possible_agents):
-            own = np.float32(self.c_amr[k] / self.c_amr_max)
-            out[agent] = np.concatenate(
-                [self._index_bits[k], [own], wh, [np.float32(self.p_amr[k]), progress]]
-            ).astype(np.float32)
-        return out
+        return O.observations(
+            self.possible_agents,
+            self._index_bits,
+            self.c_amr / self.c_amr_max,
+            self.c_wh / self.c_wh_max,
+            self.p_amr,
+            self.t / self.horizon,
+        )
 
     def _infos(self, metrics: dict, result: RoundResult, done: bool) -> dict:
-        factory = dict(metrics) | {
-            "round": self.t,
-            "sim_time": float(result.sim_time),
-            "timed_out": bool(result.timed_out.any()),
-            "timeout_cause": result.timeout_cause,
-            "robot_contacts": int(result.robot_contacts.sum() // 2),
-            "obstacle_contacts": int(result.obstacle_contacts.sum()),
-            "physics_cached": self.physics.last_cached,
-        }
-        if done:
-            n = self.horizon
-            ep = dict(self._episode)
-            for k in ("amr_load", "warehouse_load", "precision"):
-                ep[k] /= n  # averages over rounds; the rest are totals
-            ep["total_reward"] = self._reward_total
-            ep["physics_cache_hit_rate"] = ep["physics_cached_rounds"] / n
-            factory["episode"] = ep
-        out = {}
-        pa = self._per_agent
-        for k, agent in enumerate(self.possible_agents):
-            out[agent] = {
-                "load": float(pa["load"][k]),
-                "precision": float(100 * pa["precision"][k]),
-                "delivered": float(pa["delivered"][k]),
-                "amr_overflow": float(pa["overflow"][k]),
-                "amr_underflow": float(pa["underflow"][k]),
-                "destination": self.scenario.warehouses[int(pa["destination"][k])].name,
-                "quantity": float(pa["quantity"][k]),
-                "qc": int(pa["qc"][k]),
-                "u_q": float(pa["u_q"][k]),
-                "u_d": float(pa["u_d"][k]),
-                "u_b": float(pa["u_b"][k]),
-                "reward_share": float(pa["reward_share"][k]),
-                "travel_time": float(result.travel_time[k]),
-                "distance": float(result.distance[k]),
-                "wait_time": float(result.wait_time[k]),
-                "robot_contacts": int(result.robot_contacts[k]),
-                "obstacle_contacts": int(result.obstacle_contacts[k]),
-                "timed_out": bool(result.timed_out[k]),
-                "factory": factory,
-            }
-        return out
+        episode = (
+            O.episode_summary(self._episode, self.horizon, self._reward_total) if done else None
+        )
+        return O.round_infos(
+            self.possible_agents,
+            metrics,
+            result,
+            self._per_agent,
+            [w.name for w in self.scenario.warehouses],
+            self.t,
+            self.physics.last_cached,
+            episode,
+        )
 
     # -- rendering hooks (factory3d.render) ------------------------------------------------------
     def _physics_event(self, kind: str, robots: list[int], sim_time: float) -> None:

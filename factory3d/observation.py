@@ -1,0 +1,131 @@
+"""What the factory shows its learner: each AMR's observation, the state, and the infos.
+
+Observation ``z^n`` of AMR n (all in [0, 1], one RY-encoded qubit each): its index in binary
+(``ceil(log2 N)`` bits), its load / c^A_max, every warehouse's load / c^W_max, the precision of
+its load, and the episode's progress t / T. State ``s`` (for the centralised critic): every
+AMR's load / c^A_max and last delay (``-u^d / DELAY_SCALE``, clipped to 1), every warehouse's
+load / c^W_max, the mean precision of the AMRs' loads, and t / T. The infos of a round carry
+the paper's Table IV metrics (``factory3d.env.TABLE4``), the physics facts, and, after the last round,
+the episode's totals and means.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "DELAY_SCALE",
+    "episode_summary",
+    "index_bits",
+    "observations",
+    "round_infos",
+    "state",
+]
+
+DELAY_SCALE = 8.0  # -u^d of 8 (e.g. a 5x trip with QC) maps to 1 in the state
+# Table IV metrics reported per episode as means over its rounds (the others are totals)
+_EPISODE_MEANS = ("amr_load", "warehouse_load", "precision")
+
+
+def index_bits(n: int, bits: int) -> np.ndarray:
+    """(n, bits) float32: agent k's index in binary, most significant bit first."""
+    return np.array(
+        [[(k >> (bits - 1 - b)) & 1 for b in range(bits)] for k in range(n)], dtype=np.float32
+    )
+
+
+def observations(
+    agents: list[str],
+    bits: np.ndarray,
+    amr_fill: np.ndarray,
+    warehouse_fill: np.ndarray,
+    precision: np.ndarray,
+    progress: float,
+) -> dict[str, np.ndarray]:
+    """Every agent's ``z^n`` (float32): index bits, own load / c^A_max, warehouse loads /
+    c^W_max, own load's precision, t / T."""
+    wh = warehouse_fill.astype(np.float32)
+    t = np.float32(progress)
+    return {
+        agent: np.concatenate(
+            [bits[k], [np.float32(amr_fill[k])], wh, [np.float32(precision[k]), t]]
+        ).astype(np.float32)
+        for k, agent in enumerate(agents)
+    }
+
+
+def state(
+    amr_fill: np.ndarray,
+    last_delay: np.ndarray,
+    warehouse_fill: np.ndarray,
+    mean_precision: float,
+    progress: float,
+) -> np.ndarray:
+    """The critic's ``s`` (float32): AMR loads, last delays ``min(-u^d / DELAY_SCALE, 1)``,
+    warehouse loads, mean precision, t / T."""
+    delay = np.minimum(-last_delay / DELAY_SCALE, 1.0)
+    return np.concatenate([amr_fill, delay, warehouse_fill, [mean_precision, progress]]).astype(
+        np.float32
+    )
+
+
+def episode_summary(totals: dict, horizon: int, reward_total: float) -> dict:
+    """The last round's ``infos["factory"]["episode"]``: Table IV loads and precision as means
+    over the ``horizon`` rounds, the rest as totals; the total reward; the physics-cache hit rate."""
+    ep = dict(totals)
+    for k in _EPISODE_MEANS:
+        ep[k] /= horizon
+    ep["total_reward"] = reward_total
+    ep["physics_cache_hit_rate"] = ep["physics_cached_rounds"] / horizon
+    return ep
+
+
+def round_infos(
+    agents: list[str],
+    metrics: dict,
+    result,
+    per_agent: dict,
+    warehouses: list[str],
+    round_index: int,
+    cached: bool,
+    episode: dict | None,
+) -> dict[str, dict]:
+    """Per agent: its own facts of the round (load, precision, errand, utilities, reward share,
+    travel) and, shared by all, ``"factory"``: the round's ``metrics``, its physics facts from
+    ``result`` (a ``RoundResult``) and, after the last round, ``episode``."""
+    factory = dict(metrics) | {
+        "round": round_index,
+        "sim_time": float(result.sim_time),
+        "timed_out": bool(result.timed_out.any()),
+        "timeout_cause": result.timeout_cause,
+        "robot_contacts": int(result.robot_contacts.sum() // 2),
+        "obstacle_contacts": int(result.obstacle_contacts.sum()),
+        "physics_cached": cached,
+    }
+    if episode is not None:
+        factory["episode"] = episode
+    pa = per_agent
+    return {
+        agent: {
+            "load": float(pa["load"][k]),
+            "precision": float(100 * pa["precision"][k]),
+            "delivered": float(pa["delivered"][k]),
+            "amr_overflow": float(pa["overflow"][k]),
+            "amr_underflow": float(pa["underflow"][k]),
+            "destination": warehouses[int(pa["destination"][k])],
+            "quantity": float(pa["quantity"][k]),
+            "qc": int(pa["qc"][k]),
+            "u_q": float(pa["u_q"][k]),
+            "u_d": float(pa["u_d"][k]),
+            "u_b": float(pa["u_b"][k]),
+            "reward_share": float(pa["reward_share"][k]),
+            "travel_time": float(result.travel_time[k]),
+            "distance": float(result.distance[k]),
+            "wait_time": float(result.wait_time[k]),
+            "robot_contacts": int(result.robot_contacts[k]),
+            "obstacle_contacts": int(result.obstacle_contacts[k]),
+            "timed_out": bool(result.timed_out[k]),
+            "factory": factory,
+        }
+        for k, agent in enumerate(agents)
+    }
