@@ -20,6 +20,7 @@ def test_paper_toml_states_table_ii_and_switches_every_option_off():
         "beta_critic": 35.0,
         "n_rotations": 54,
         "readout": "paper",
+        "wiring": "natural",
     }
     # the paper's values are also the code's defaults
     default = TrainConfig()
