@@ -32,23 +32,37 @@ from qmarl.layout import FactoryLayout
 SEEDS = 20
 
 
-def play(env, choose, seeds=SEEDS, gamma=0.99):
-    """Episodes of ``choose(obs (N, O), rng) -> actions``; per episode the total reward, the
-    discounted return at t = 0 and t = T/2, and the action counts."""
+def play(env, choose, seeds=SEEDS, gamma=0.99, offset=EVAL_SEED_OFFSET, rng_offset=0):
+    """Episodes of ``choose(obs (N, O), rng) -> actions`` (reset seed ``offset + e``, action
+    rng seeded ``rng_offset + e``); per episode the total reward, the discounted return at
+    t = 0 and t = T/2, and per round the observations, actions and each AMR's reward share."""
     out = []
     for e in range(seeds):
-        rng = np.random.default_rng(e)
-        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + e)
-        rewards, acts = [], []
+        rng = np.random.default_rng(rng_offset + e)
+        obs, _ = env.reset(seed=offset + e)
+        rewards, xs, acts, shares = [], [], [], []
         while env.agents:
             x = np.stack([obs[a] for a in env.possible_agents])
             a = np.asarray(choose(x, rng))
+            xs.append(x)
             acts.append(a)
-            obs, r, *_ = env.step({ag: int(a[k]) for k, ag in enumerate(env.possible_agents)})
+            obs, r, _, _, infos = env.step(
+                {ag: int(a[k]) for k, ag in enumerate(env.possible_agents)}
+            )
             rewards.append(r[env.possible_agents[0]])
+            shares.append([infos[ag]["reward_share"] for ag in env.possible_agents])
         r = np.asarray(rewards)
         disc = [sum(gamma**i * x for i, x in enumerate(r[t:])) for t in (0, len(r) // 2)]
-        out.append({"total": r.sum(), "G0": disc[0], "Gmid": disc[1], "actions": np.array(acts)})
+        out.append(
+            {
+                "total": r.sum(),
+                "G0": disc[0],
+                "Gmid": disc[1],
+                "obs": np.array(xs),
+                "actions": np.array(acts),
+                "shares": np.array(shares),
+            }
+        )
     return out
 
 
@@ -184,16 +198,10 @@ def cmd_herding(args) -> None:
 
 def _obs(env, choose, episodes: int, offset: int) -> np.ndarray:
     """Observations (rows of one AMR each) met while ``choose`` plays ``episodes`` episodes."""
-    xs = []
-    for e in range(episodes):
-        rng = np.random.default_rng(offset + e)
-        o, _ = env.reset(seed=offset + e)
-        while env.agents:
-            x = np.stack([o[a] for a in env.possible_agents])
-            xs.append(x)
-            a = np.asarray(choose(x, rng))
-            o, *_ = env.step({ag: int(a[k]) for k, ag in enumerate(env.possible_agents)})
-    return np.concatenate(xs).astype(np.float32)
+    res = play(env, choose, episodes, offset=offset, rng_offset=offset)
+    return np.concatenate([r["obs"].reshape(-1, r["obs"].shape[-1]) for r in res]).astype(
+        np.float32
+    )
 
 
 def cmd_factors(args) -> None:
@@ -291,21 +299,16 @@ def cmd_quantity(args) -> None:
     lay = FactoryLayout.from_sizes(*[env_sizes(env)[i] for i in (0, 1, 3)])
     m, levels, _ = lay.factors
     bins = np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.01])
-    rows = []  # (own load, level, own share)
-    for e in range(SEEDS):
-        rng = np.random.default_rng(e)
-        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + e)
-        while env.agents:
-            x = np.stack([obs[a] for a in env.possible_agents])
-            n = len(x)
-            p = rng.integers(0, levels, n)
-            a = lay.action(rng.integers(0, m, n), p, np.zeros(n, int))
-            obs, _, _, _, infos = env.step(
-                {ag: int(a[k]) for k, ag in enumerate(env.possible_agents)}
-            )
-            share = [infos[ag]["reward_share"] for ag in env.possible_agents]
-            rows += list(zip(x[:, lay.own_load], p, share, strict=True))
-    load, level, share = (np.array(c) for c in zip(*rows, strict=True))
+
+    def random_never_qc(x, rng):
+        n = len(x)
+        p = rng.integers(0, levels, n)
+        return lay.action(rng.integers(0, m, n), p, np.zeros(n, int))
+
+    res = play(env, random_never_qc)
+    load = np.concatenate([r["obs"][..., lay.own_load].ravel() for r in res])
+    level = np.concatenate([lay.split(r["actions"])[1].ravel() for r in res])
+    share = np.concatenate([r["shares"].ravel() for r in res])
     print(f"own reward share in the same round, random walk never QC, {SEEDS} episodes")
     print("  own load      n   smallest   largest   largest - smallest")
     for lo, hi in zip(bins[:-1], bins[1:], strict=True):
