@@ -60,8 +60,13 @@ class SafetyEnvelope:
         self.n, self.tick, self.dv = n, tick, dv_max
         self.ticks = int(math.ceil(TOP_SPEED / dv_max)) + 1  # plan horizon: until at rest
         self.half = (AMR_HALF[0] + MARGIN, AMR_HALF[1] + MARGIN)
-        self.step_index = np.arange(self.ticks)
+        self.sample_step = np.repeat(np.arange(self.ticks), SUBSTEPS)  # tick of each sample
         self.dt = tick / SUBSTEPS
+        self.brake_steps = np.arange(1, self.ticks) * dv_max  # speed lost after 1, 2, ... ticks
+        # footprints whose centres are further apart than this cannot overlap (twice the
+        # circumscribed radius, and a centimetre that no rounding error comes near)
+        self.contact = 2 * math.hypot(*self.half) + 0.01
+        self.offdiag = ~np.eye(n, dtype=bool)
         # robots further apart than this cannot meet within the horizon
         reach = TOP_SPEED * tick * self.ticks
         self.near = 2 * (reach + AMR_RADIUS + MARGIN * math.sqrt(2))
@@ -71,14 +76,12 @@ class SafetyEnvelope:
     def plans(self, z, yaw, v1, w1) -> tuple[np.ndarray, np.ndarray]:
         """Sampled positions and unit headings (each (N, S)) of driving ``(v1, w1)`` for one
         tick, then braking by ``dv_max`` per tick along the same curvature until at rest."""
-        speed = np.maximum(np.abs(v1)[:, None] - self.step_index * self.dv, 0.0)
+        speed = np.maximum(np.abs(v1)[:, None] - self.sample_step * self.dv, 0.0)
         speed *= np.sign(v1)[:, None]
-        speed[:, 0] = v1
+        speed[:, :SUBSTEPS] = v1[:, None]
         ratio = np.divide(speed, v1[:, None], out=np.zeros_like(speed), where=v1[:, None] != 0)
         omega = w1[:, None] * ratio
-        omega[:, 0] = w1
-        speed = np.repeat(speed, SUBSTEPS, axis=1)
-        omega = np.repeat(omega, SUBSTEPS, axis=1)
+        omega[:, :SUBSTEPS] = w1[:, None]
         theta = yaw[:, None] + np.cumsum(omega * self.dt, axis=1)
         heading = np.exp(1j * (theta - 0.5 * omega * self.dt))
         pos = z[:, None] + np.cumsum(speed * self.dt * heading, axis=1)
@@ -90,39 +93,65 @@ class SafetyEnvelope:
         ratio = np.divide(v, v_now, out=np.zeros_like(v), where=v_now != 0)
         return v, w_now * ratio
 
+    def path_length(self, speed: np.ndarray) -> np.ndarray:
+        """Length (m) of the plans that start at ``|speed|``: one tick at it, then braking."""
+        lost = np.maximum(speed[:, None] - self.brake_steps, 0.0)
+        return self.tick * (speed + lost.sum(axis=1))
+
+    def candidates(self, z, v, omega, v_now) -> np.ndarray:
+        """(N, N) bool: the pairs whose plans or fallbacks might overlap this tick, at least one
+        of them moving (None: no pair). Exact pruning: every sampled position of a plan lies
+        within its path length (:meth:`path_length`) of where the robot is now, and footprints
+        further apart than twice their circumscribed radius cannot overlap, so a pair further
+        apart than both reaches and ``contact`` has a positive gap at every sample: no
+        conflict."""
+        movers = (v != 0) | (omega != 0) | (v_now != 0)
+        if not _any(movers):
+            return None
+        rel = np.abs(z[None, :] - z[:, None])
+        fb = np.maximum(np.abs(v_now) - self.dv, 0.0)
+        reach = self.path_length(np.maximum(np.abs(v), fb))
+        close = (rel < self.near) & (rel <= reach[:, None] + reach[None, :] + self.contact)
+        close &= (movers[:, None] | movers[None, :]) & self.offdiag
+        return close if _any(close, axis=None) else None
+
     def filter(self, z, yaw, v, omega, v_now, order) -> tuple[np.ndarray, np.ndarray]:
         """Commands ``(v, omega)`` with every unsafe plan replaced by its fallback; sets
         ``vetoed_by`` (who braked for whom). ``order``: robot indices, highest priority first."""
         self.vetoed_by = np.zeros((self.n, self.n), dtype=bool)
-        rel = np.abs(z[None, :] - z[:, None])
-        movers = (v != 0) | (omega != 0) | (v_now != 0)
-        close = (rel < self.near) & (movers[:, None] | movers[None, :])
-        np.fill_diagonal(close, False)
-        if not _any(close, axis=None):
+        close = self.candidates(z, v, omega, v_now)
+        if close is None:
             self.w_cmd = omega
             return v, omega
         idx = np.flatnonzero(_any(close, axis=1))  # the robots that can meet someone
+        m = len(idx)
         v_fb, w_fb = self.fallback(v_now[idx], self.w_cmd[idx])
-        cp, ch = self.plans(z[idx], yaw[idx], v[idx], omega[idx])
-        bp, bh = self.plans(z[idx], yaw[idx], v_fb, w_fb)
-        pair = close[np.ix_(idx, idx)]
-        heading = np.exp(1j * yaw[idx])
-        gap = separation(z[idx, None], heading[:, None], z[None, idx], heading[None, :], self.half)
-        cc = self._conflicts(cp, ch, cp, ch, pair, gap)
-        cb = self._conflicts(cp, ch, bp, bh, pair, gap)
-        granted = self._decide(cc, cb, idx, order)
+        zi, yi = z[idx], yaw[idx]
+        # command plans (rows :m) and fallbacks (rows m:) in one prediction
+        pos, head = self.plans(
+            np.concatenate((zi, zi)),
+            np.concatenate((yi, yi)),
+            np.concatenate((v[idx], v_fb)),
+            np.concatenate((omega[idx], w_fb)),
+        )
+        # sample 0: where the robots are now (the gap that tracking errors may have closed)
+        pos = np.concatenate((np.concatenate((zi, zi))[:, None], pos), axis=1)
+        heading = np.exp(1j * yi)
+        head = np.concatenate((np.concatenate((heading, heading))[:, None], head), axis=1)
+        sep = separation(
+            pos[None, :m, :], head[None, :m, :], pos[:, None, :], head[:, None, :], self.half
+        )  # [j's plan or fallback, i's plan, sample]
+        gap = sep[:m, :, 0].T
+        worst = sep[:, :, 1:].min(axis=2).T  # [i, j (plans :m, fallbacks m:)]
+        conflict = (worst < np.tile(np.minimum(gap - 1e-3, 0.0), 2)) & np.tile(
+            close[np.ix_(idx, idx)], 2
+        )
+        granted = self._decide(conflict[:, :m], conflict[:, m:], idx, order)
         v, omega = v.copy(), omega.copy()
         brake = idx[~granted]
         v[brake], omega[brake] = v_fb[~granted], w_fb[~granted]
         self.w_cmd = omega
         return v, omega
-
-    def _conflicts(self, pa, ha, pb, hb, pair, gap) -> np.ndarray:
-        """(M, M) bool: plan a of i and plan b of j overlap at some sampled instant; for pairs
-        already overlapping now (``gap`` < 0, after a tracking error): overlap more."""
-        sep = separation(pa[:, None, :], ha[:, None, :], pb[None, :, :], hb[None, :, :], self.half)
-        worst = sep.min(axis=2)
-        return (worst < np.minimum(gap - 1e-3, 0.0)) & pair
 
     def _decide(self, cc, cb, idx, order) -> np.ndarray:
         """Grant plans in priority order; (M,) bool over ``idx``: plan granted."""
