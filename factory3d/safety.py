@@ -63,6 +63,7 @@ class SafetyEnvelope:
         self.sample_step = np.repeat(np.arange(self.ticks), SUBSTEPS)  # tick of each sample
         self.dt = tick / SUBSTEPS
         self.brake_steps = np.arange(1, self.ticks) * dv_max  # speed lost after 1, 2, ... ticks
+        self.brake_list = self.brake_steps.tolist()
         # footprints whose centres are further apart than this cannot overlap (twice the
         # circumscribed radius, and a centimetre that no rounding error comes near)
         self.contact = 2 * math.hypot(*self.half) + 0.01
@@ -72,6 +73,7 @@ class SafetyEnvelope:
         self.near = 2 * (reach + AMR_RADIUS + MARGIN * math.sqrt(2))
         self.w_cmd = np.zeros(n)  # last applied yaw rate
         self.vetoed_by = np.zeros((n, n), dtype=bool)  # [i, j]: i braked for j last tick
+        self.vetoed = False  # whether anybody braked last tick
 
     def plans(self, z, yaw, v1, w1) -> tuple[np.ndarray, np.ndarray]:
         """Sampled positions and unit headings (each (N, S)) of driving ``(v1, w1)`` for one
@@ -98,33 +100,62 @@ class SafetyEnvelope:
         lost = np.maximum(speed[:, None] - self.brake_steps, 0.0)
         return self.tick * (speed + lost.sum(axis=1))
 
-    def candidates(self, z, v, omega, v_now) -> np.ndarray:
-        """(N, N) bool: the pairs whose plans or fallbacks might overlap this tick, at least one
-        of them moving (None: no pair). Exact pruning: every sampled position of a plan lies
-        within its path length (:meth:`path_length`) of where the robot is now, and footprints
-        further apart than twice their circumscribed radius cannot overlap, so a pair further
-        apart than both reaches and ``contact`` has a positive gap at every sample: no
-        conflict."""
-        movers = (v != 0) | (omega != 0) | (v_now != 0)
-        if not _any(movers):
+    def candidates(self, z, v, omega, v_now) -> list[tuple[int, int]] | None:
+        """The pairs ``(i, j)``, ``i < j``, whose plans or fallbacks might overlap this tick, at
+        least one of them moving (None: no pair). Exact pruning: every sampled position of a
+        plan lies within its path length of where the robot is now (speeds only fall after
+        the first tick), and footprints whose centres are further apart than ``contact``
+        cannot overlap, so a pair further apart than both path lengths and ``contact`` has a
+        positive gap at every sample: no conflict. (Scalar Python: six robots cost less than
+        the NumPy calls; the bound leaves a centimetre, far more than any rounding.)"""
+        vl, wl, nl = v.tolist(), omega.tolist(), v_now.tolist()
+        movers = [a != 0 or b != 0 or c != 0 for a, b, c in zip(vl, wl, nl, strict=True)]
+        if not any(movers):
             return None
+        dv, steps, tick = self.dv, self.brake_list, self.tick
+        reach = []
+        for a, c in zip(vl, nl, strict=True):
+            speed = max(abs(a), abs(c) - dv, 0.0)
+            length = speed
+            for lost in steps:
+                if speed > lost:
+                    length += speed - lost
+            reach.append(tick * length)
+        if 2 * max(reach) + self.contact > self.near - 0.02:  # speeds beyond the horizon's
+            return self._candidates_far(z, v, omega, v_now)
+        zl, contact, n = z.tolist(), self.contact, self.n
+        pairs = []
+        for i in range(n):
+            zi, ri, mi = zl[i], reach[i] + contact, movers[i]
+            for j in range(i + 1, n):
+                if (mi or movers[j]) and abs(zl[j] - zi) <= ri + reach[j]:
+                    pairs.append((i, j))
+        return pairs or None
+
+    def _candidates_far(self, z, v, omega, v_now) -> list[tuple[int, int]] | None:
+        """:meth:`candidates` for speeds whose plans reach beyond ``near`` (the prefilter of
+        pairs, which then decides)."""
+        movers = (v != 0) | (omega != 0) | (v_now != 0)
         rel = np.abs(z[None, :] - z[:, None])
-        fb = np.maximum(np.abs(v_now) - self.dv, 0.0)
-        reach = self.path_length(np.maximum(np.abs(v), fb))
+        reach = self.path_length(np.maximum(np.abs(v), np.maximum(np.abs(v_now) - self.dv, 0.0)))
         close = (rel < self.near) & (rel <= reach[:, None] + reach[None, :] + self.contact)
-        close &= (movers[:, None] | movers[None, :]) & self.offdiag
-        return close if _any(close, axis=None) else None
+        close &= (movers[:, None] | movers[None, :]) & np.triu(self.offdiag)
+        return [(int(i), int(j)) for i, j in zip(*np.nonzero(close), strict=True)] or None
 
     def filter(self, z, yaw, v, omega, v_now, order) -> tuple[np.ndarray, np.ndarray]:
         """Commands ``(v, omega)`` with every unsafe plan replaced by its fallback; sets
-        ``vetoed_by`` (who braked for whom). ``order``: robot indices, highest priority first."""
-        self.vetoed_by = np.zeros((self.n, self.n), dtype=bool)
-        close = self.candidates(z, v, omega, v_now)
-        if close is None:
+        ``vetoed_by`` (who braked for whom) and ``vetoed`` (whether anybody braked).
+        ``order``: robot indices, highest priority first."""
+        if self.vetoed:
+            self.vetoed_by = np.zeros((self.n, self.n), dtype=bool)
+            self.vetoed = False
+        pairs = self.candidates(z, v, omega, v_now)
+        if pairs is None:
             self.w_cmd = omega
             return v, omega
-        idx = np.flatnonzero(_any(close, axis=1))  # the robots that can meet someone
+        idx = sorted({k for pair in pairs for k in pair})  # the robots that can meet someone
         m = len(idx)
+        row = {k: r for r, k in enumerate(idx)}
         v_fb, w_fb = self.fallback(v_now[idx], self.w_cmd[idx])
         zi, yi = z[idx], yaw[idx]
         # command plans (rows :m) and fallbacks (rows m:) in one prediction
@@ -134,6 +165,17 @@ class SafetyEnvelope:
             np.concatenate((v[idx], v_fb)),
             np.concatenate((omega[idx], w_fb)),
         )
+        # exact pruning again, per sample: plans whose centres stay further apart than
+        # ``contact`` at every sample cannot overlap (i's plan against j's plan and fallback,
+        # j's plan against i's fallback)
+        a, b = [], []
+        for i, j in pairs:
+            ri, rj = row[i], row[j]
+            a += (ri, ri, rj)
+            b += (rj, m + rj, m + ri)
+        if (np.abs(pos[b] - pos[a]).min(axis=1) > self.contact).all():
+            self.w_cmd = omega
+            return v, omega
         # sample 0: where the robots are now (the gap that tracking errors may have closed)
         pos = np.concatenate((np.concatenate((zi, zi))[:, None], pos), axis=1)
         heading = np.exp(1j * yi)
@@ -143,9 +185,11 @@ class SafetyEnvelope:
         )  # [j's plan or fallback, i's plan, sample]
         gap = sep[:m, :, 0].T
         worst = sep[:, :, 1:].min(axis=2).T  # [i, j (plans :m, fallbacks m:)]
-        conflict = (worst < np.tile(np.minimum(gap - 1e-3, 0.0), 2)) & np.tile(
-            close[np.ix_(idx, idx)], 2
-        )
+        close = np.zeros((m, m), dtype=bool)
+        for i, j in pairs:
+            close[row[i], row[j]] = close[row[j], row[i]] = True
+        conflict = (worst < np.tile(np.minimum(gap - 1e-3, 0.0), 2)) & np.tile(close, 2)
+        idx = np.array(idx)
         granted = self._decide(conflict[:, :m], conflict[:, m:], idx, order)
         v, omega = v.copy(), omega.copy()
         brake = idx[~granted]
@@ -168,5 +212,6 @@ class SafetyEnvelope:
             if _any(against):
                 granted[i] = False
                 self.vetoed_by[k, idx[against]] = True
+                self.vetoed = True
             decided[i] = True
         return granted
