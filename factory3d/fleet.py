@@ -85,7 +85,9 @@ class FleetRound:
     """One round of N robots: legs, progress, phases, docks and traffic (vectorised).
 
     Each robot's current leg is a row of ``path_xy`` (points as x + iy), ``path_s`` (arc
-    length) and ``path_v`` (speed limit), padded with its last point up to ``capacity``.
+    length) and ``path_v`` (speed limit), padded with its last point up to ``capacity``; the
+    rows are stored flat (row k from ``base[k] = k * capacity``), and progress (``prog``) and
+    each path's last point (``last``) are flat indices into them.
     """
 
     def __init__(self, runner: PhysicsRunner, errands: list[Errand]):
@@ -107,19 +109,30 @@ class FleetRound:
         self.docks = DockQueues(runner.shared, n)
         self.traffic = Traffic(n, runner.scenario.planner.grid, runner.tick)
         self.safety = SafetyEnvelope(n, runner.tick, ACCEL * runner.tick)
-        self.prog = np.zeros(n, dtype=int)  # index of each robot's progress point on its path
         self.v_cmd = np.zeros(n)
         self.capacity = 64
-        self.path_xy = np.zeros((n, self.capacity), dtype=complex)
-        self.path_s = np.zeros((n, self.capacity))
-        self.path_v = np.zeros((n, self.capacity))
-        self.last = np.zeros(n, dtype=int)  # index of each path's last point
+        self.base = self.rows * self.capacity
+        self.prog = self.base.copy()  # flat index of each robot's progress point on its path
+        self.last = self.base.copy()  # flat index of each path's last point
+        self.path_xy = np.zeros(n * self.capacity, dtype=complex)
+        self.path_s = np.zeros(n * self.capacity)
+        self.path_v = np.zeros(n * self.capacity)
         self.length = np.zeros(n)  # length of each robot's current path
         for k in range(n):
             if errands[k].stops:
                 self._start_leg(k)
             else:
                 self.phase[k] = DONE
+        self._phases_changed()
+
+    def _phases_changed(self) -> None:
+        """Masks of the phases, recomputed (as new arrays) whenever a robot changes phase."""
+        self.moving = self.phase == DRIVE
+        self.parked = ~self.moving  # dwelling, or done in its bay
+        self.done = self.phase == DONE
+        self.n_dwell = int(np.count_nonzero(self.phase == DWELL))
+        self.active = bool(self.n_dwell) or bool(_any(self.moving))
+        self.any_parked = bool(_any(self.parked))
 
     def _station(self, k: int) -> Station:
         return self.errands[k].stops[self.stop_idx[k]].station
@@ -129,21 +142,32 @@ class FleetRound:
         target = self._station(k)
         path, profile = self.runner.leg(self.here[k], target)
         if len(path) > self.capacity:
-            grow = len(path) - self.capacity + 64
-            self.path_xy = np.pad(self.path_xy, ((0, 0), (0, grow)), mode="edge")
-            self.path_s = np.pad(self.path_s, ((0, 0), (0, grow)), mode="edge")
-            self.path_v = np.pad(self.path_v, ((0, 0), (0, grow)))
-            self.capacity += grow
-        m = len(path)
+            self._grow(len(path) - self.capacity + 64)
+        m, cap = len(path), self.capacity
+        row = slice(k * cap, (k + 1) * cap)
         zpath = path[:, 0] + 1j * path[:, 1]
-        self.path_xy[k, :m], self.path_xy[k, m:] = zpath, zpath[-1]
+        xy, ps, pv = self.path_xy[row], self.path_s[row], self.path_v[row]
+        xy[:m], xy[m:] = zpath, zpath[-1]
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-        self.path_s[k, :m], self.path_s[k, m:] = s, s[-1]
-        self.path_v[k, :m], self.path_v[k, m:] = profile, 0.0
-        self.last[k] = m - 1
+        ps[:m], ps[m:] = s, s[-1]
+        pv[:m], pv[m:] = profile, 0.0
+        self.last[k] = k * cap + m - 1
         self.length[k] = s[-1]
-        self.prog[k] = 0
+        self.prog[k] = k * cap
         self.docks.head_for(k, target)
+
+    def _grow(self, grow: int) -> None:
+        """Make every path row ``grow`` points longer (padded with its last point)."""
+        n, cap = self.n, self.capacity
+        pad = ((0, 0), (0, grow))
+        self.path_xy = np.pad(self.path_xy.reshape(n, cap), pad, mode="edge").ravel()
+        self.path_s = np.pad(self.path_s.reshape(n, cap), pad, mode="edge").ravel()
+        self.path_v = np.pad(self.path_v.reshape(n, cap), pad).ravel()
+        self.capacity += grow
+        base = self.rows * self.capacity
+        self.prog += base - self.base
+        self.last += base - self.base
+        self.base = base
 
     def run(self, frame_callback) -> RoundResult:
         """Drive until every robot is done (or the time-out); ``frame_callback(sim_time)``
@@ -162,9 +186,9 @@ class FleetRound:
             ):
                 frame_callback(runner.sim_time)
                 next_frame += runner.frame_interval
-            moving = self.phase == DRIVE
-            if not _any(moving) and not _any(self.phase == DWELL):
+            if not self.active:
                 break
+            moving = self.moving
             if runner.sim_time - self.start_time > runner.timeout:
                 timed_out = True
                 break
@@ -186,12 +210,13 @@ class FleetRound:
     def _track(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Progress along the paths (the nearest point in a window ahead of the last one):
         ``(remaining path length, look-ahead point)`` per robot."""
-        rows = self.rows
-        win = np.minimum(self.prog[:, None] + self.window, self.last[:, None])
-        self.prog = win[rows, np.abs(self.path_xy[rows[:, None], win] - z[:, None]).argmin(axis=1)]
-        remaining = self.length - self.path_s[rows, self.prog]
+        prog, last = self.prog, self.last
+        win = np.minimum(prog[:, None] + self.window, last[:, None])
+        nearest = np.abs(self.path_xy.take(win) - z[:, None]).argmin(axis=1)
+        self.prog = prog = np.minimum(prog + nearest, last)  # = win[row, nearest]
+        remaining = self.length - self.path_s.take(prog)
         ahead = (0.5 + 0.5 * np.abs(self.v_cmd)) * (1 / self.spacing) + 1
-        look = self.path_xy[rows, np.minimum(self.prog + ahead.astype(int), self.last)]
+        look = self.path_xy.take(np.minimum(prog + ahead.astype(int), last))
         return remaining, look
 
     def _control(self, pose: np.ndarray, z: np.ndarray, moving: np.ndarray):
@@ -202,21 +227,24 @@ class FleetRound:
         remaining, look = self._track(z)
         hold = self.docks.hold(moving, remaining)
         stop_dist = remaining if hold is None else np.where(hold >= 0, remaining - hold, remaining)
-        v_des = stopping_speed(self.path_v[self.rows, self.prog], stop_dist, STOP_TOL, CREEP)
-        waiting = moving & ((hold >= 0) & (stop_dist < 0.3) if hold is not None else False)
+        v_des = stopping_speed(self.path_v.take(self.prog), stop_dist, STOP_TOL, CREEP)
+        waiting = moving & ((hold >= 0) & (stop_dist < 0.3)) if hold is not None else None
         v_des, held = self.traffic.limit(
-            z, h, v_des, self.v_cmd, moving, self.phase != DRIVE, runner.sim_time
+            z, h, v_des, self.v_cmd, moving, self.parked, runner.sim_time
         )
         if held is not None:
-            waiting |= moving & held
+            waiting = moving & held if waiting is None else waiting | (moving & held)
         v, omega = pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick)
         omega = self._align(pose, omega)
         if self.n > 1:
             order = self.traffic.priority(runner.sim_time)
             v, omega = self.safety.filter(z, pose[:, 2], v, omega, self.v_cmd, order)
             self.traffic.vetoes = self.safety.vetoed_by
-            waiting |= moving & _any(self.safety.vetoed_by, axis=1)
-        self.wait += waiting * runner.tick
+            if self.safety.vetoed:
+                braked = moving & _any(self.safety.vetoed_by, axis=1)
+                waiting = braked if waiting is None else waiting | braked
+        if waiting is not None:  # (adding 0 s to the others leaves them as they are)
+            self.wait += waiting * runner.tick
         self.v_cmd = v
         return remaining, v, omega
 
@@ -224,8 +252,8 @@ class FleetRound:
         """Robots dwelling at a station (or done, in their bay) turn in place to its heading
         (either way round: the footprint is symmetric), as a docking station aligns them, so
         they do not stick out into the lane; ``omega`` of the others is kept."""
-        dwelling = self.phase != DRIVE
-        if not _any(dwelling):
+        dwelling = self.parked
+        if not self.any_parked:
             return omega
         err = (self.dock_yaw - pose[:, 2] + np.pi / 2) % np.pi - np.pi / 2
         turn = np.clip(ALIGN_GAIN * err, -TURN_RATE, TURN_RATE)
@@ -234,9 +262,10 @@ class FleetRound:
     def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
         """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
         now = self.runner.sim_time
+        changed = False
         close = moving & self.docks.granted & (remaining < 0.25)
         if _any(close):
-            end = self.path_xy[self.rows, self.last]
+            end = self.path_xy.take(self.last)
             near = np.abs(z - end) < ARRIVE_NEAR
             at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
             for k in np.flatnonzero(at_end):
@@ -247,18 +276,24 @@ class FleetRound:
                 self.order.setdefault(stop.station.name, []).append(int(k))
                 self.docks.arrived(k)
                 self.v_cmd[k] = 0.0
-        done = (self.phase == DWELL) & (self.dwell_until <= now)
-        for k in np.flatnonzero(done) if _any(done) else ():
-            self.here[k] = self._station(k)
-            self.stop_idx[k] += 1
-            if self.stop_idx[k] >= len(self.errands[k].stops):
-                self.phase[k] = DONE
-                self.travel[k] = now - self.start_time
-            else:
-                self.phase[k] = DRIVE
-                self._start_leg(k)
+                changed = True
+        if changed:
+            self._phases_changed()
+        if self.n_dwell:
+            done = (self.phase == DWELL) & (self.dwell_until <= now)
+            if _any(done):
+                for k in np.flatnonzero(done):
+                    self.here[k] = self._station(k)
+                    self.stop_idx[k] += 1
+                    if self.stop_idx[k] >= len(self.errands[k].stops):
+                        self.phase[k] = DONE
+                        self.travel[k] = now - self.start_time
+                    else:
+                        self.phase[k] = DRIVE
+                        self._start_leg(k)
+                self._phases_changed()
         if self.docks.occupied:
-            self.docks.release(pose, self.here, self.phase != DWELL, self.phase == DONE)
+            self.docks.release(pose, self.here, self.phase != DWELL, self.done)
 
     def _count_contacts(self) -> None:
         """Count contact onsets: robot-robot pairs and robot-obstacle touches that are new."""

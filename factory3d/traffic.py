@@ -42,7 +42,8 @@ def yield_check(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     with right of way). ``offdiag`` and ``lower`` are the (N, N) masks ``i != j`` and ``j < i``.
     """
     rel = z[None, :] - z[:, None]  # rel[i, j] = z_j - z_i
-    near = offdiag & (np.abs(rel) < NEAR) & moving[:, None]
+    near = (np.abs(rel) < NEAR) & moving[:, None]
+    near &= offdiag
     if not _any(near, axis=None):
         return None, None, None
     hc = np.conj(h)[:, None]
@@ -51,26 +52,29 @@ def yield_check(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     # j's footprint seen from i: half extents along and across i's heading
     turn = h[None, :] * hc
     c, sn = np.abs(turn.real), np.abs(turn.imag)
-    along = AMR_HALF[0] * c + AMR_HALF[1] * sn
-    across = AMR_HALF[0] * sn + AMR_HALF[1] * c
-    half_width = AMR_HALF[1] + across + 0.06  # i's half width, j's extent, a margin
-    reach = AMR_HALF[0] + along + 0.3 + 1.2 * np.abs(v_now)[:, None]
-    touching = near & (fx > 0.2) & (fx < AMR_HALF[0] + along + 0.12) & (fy < half_width)
+    nose = AMR_HALF[0] + (AMR_HALF[0] * c + AMR_HALF[1] * sn)  # i's half length + j's along
+    half_width = AMR_HALF[1] + (AMR_HALF[0] * sn + AMR_HALF[1] * c) + 0.06  # i's, j's, margin
+    front = near & (fx > 0.2) & (fy < half_width)
+    touching = front & (fx < nose + 0.12)
     # robots standing at a station are kept clear by the planner's keep-out lanes: only an
     # imminent touch stops a robot passing them
     ahead = np.where(
-        docked[None, :], touching, near & (fx > 0.2) & (fx < reach) & (fy < half_width)
+        docked[None, :], touching, front & (fx < nose + 0.3 + 1.2 * np.abs(v_now)[:, None])
     )
     blocked = _any(ahead, axis=1)
-    mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
     speed_j = np.where(moving & ~blocked & (v_now > 0.05), v_now, 0.0)
+    # only a driving higher-priority robot near i can make i give way
+    yielding = near & lower & (speed_j > 0)[None, :]
+    if not _any(yielding, axis=None):
+        return blocked, ahead, _any(touching, axis=1)
+    mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
     dv = (h * speed_j)[None, :] - mine[:, None]
     t = np.minimum(
         np.maximum(-(rel * np.conj(dv)).real / np.maximum(np.abs(dv) ** 2, 1e-9), 0), HORIZON
     )
-    conflict = near & (np.abs(rel + dv * t) < SAFE_DISTANCE) & (speed_j > 0)[None, :]
+    conflict = yielding & (np.abs(rel + dv * t) < SAFE_DISTANCE)
     in_its_way = (fx.T > 0.0) & (fx.T < 2.5) & (fy.T < half_width.T)
-    waits_for = ahead | (conflict & lower & ~in_its_way)
+    waits_for = ahead | (conflict & ~in_its_way)
     return _any(waits_for, axis=1), waits_for, _any(touching, axis=1)
 
 
