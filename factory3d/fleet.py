@@ -239,7 +239,7 @@ class FleetRound:
         if self.n > 1:
             order = self.traffic.priority(runner.sim_time)
             v, omega = self.safety.filter(z, pose[:, 2], v, omega, self.v_cmd, order)
-            self.traffic.vetoes = self.safety.vetoed_by
+            self.traffic.vetoes, self.traffic.vetoed = self.safety.vetoed_by, self.safety.vetoed
             if self.safety.vetoed:
                 braked = moving & _any(self.safety.vetoed_by, axis=1)
                 waiting = braked if waiting is None else waiting | braked

@@ -101,11 +101,16 @@ class Traffic:
         self.backing = np.zeros(n)
         self.right_of_way = np.zeros(n)
         self.vetoes = np.zeros((n, n), dtype=bool)  # [i, j]: i's safety envelope met j's
+        self.vetoed = False  # whether ``vetoes`` has any entry
         self.stalled_until = np.zeros(n)  # sim time until which a robot is not asked to back
+        self.until = 0.0  # no robot backs off or has the right of way after this sim time
+        self.by_index = np.arange(n)
 
     def priority(self, now: float) -> np.ndarray:
         """Robot indices, highest priority first: those backing off or with the right of way,
         then by index."""
+        if now >= self.until:
+            return self.by_index
         special = (self.backing > now) | (self.right_of_way > now)
         return np.argsort(~special, kind="stable")
 
@@ -120,15 +125,19 @@ class Traffic:
         if stop is None:
             self.blocked_for[:] = 0.0
             return v_des, None
-        vetoed = _any(self.vetoes, axis=1)
-        if _any(vetoed):  # braked by the safety envelope last tick: blocked as well
+        blocked = stop  # (yielding stops only robots that drive)
+        if self.vetoed:  # braked by the safety envelope last tick: blocked as well
+            vetoed = _any(self.vetoes, axis=1)
             waits_for = waits_for | self.vetoes
             stalled = vetoed & (self.backing > now)  # a back-off that cannot be driven
             self.stalled_until = np.where(stalled, now + STALL_MEMORY, self.stalled_until)
             self.backing = np.where(stalled, now, self.backing)
-        self.blocked_for = np.where((stop | vetoed) & moving, self.blocked_for + self.tick, 0.0)
+            blocked = (stop | vetoed) & moving
+        self.blocked_for = np.where(blocked, self.blocked_for + self.tick, 0.0)
         if _any(self.blocked_for > BLOCKED_LONG):
             self._break_deadlocks(waits_for, z, h, moving, now)
+        if now >= self.until:  # nobody backs off or has the right of way
+            return np.where(stop, 0.0, v_des), stop
         passing = self.right_of_way > now
         stop = np.where(passing, touching, stop)
         back = self.backing > now
@@ -164,12 +173,14 @@ class Traffic:
                 if can_back[j]:
                     self.backing[j] = now + BACKOFF_TIME
                     self.blocked_for[j] = 0.0
+                    self.until = max(self.until, now + BACKOFF_TIME)
                     break
             else:  # nobody can reverse: the first of them drives on, stopping only at contact
                 j = members[0]
                 if self.blocked_for[j] > STUCK_LONG:
                     self.right_of_way[j] = now + BACKOFF_TIME
                     self.blocked_for[j] = 0.0
+                    self.until = max(self.until, now + BACKOFF_TIME)
 
     def room_behind(self, z: np.ndarray, h: np.ndarray) -> np.ndarray:
         """Robots that can reverse: no obstacle and no other robot just behind them."""
