@@ -60,7 +60,8 @@ class SafetyEnvelope:
         self.n, self.tick, self.dv = n, tick, dv_max
         self.ticks = int(math.ceil(TOP_SPEED / dv_max)) + 1  # plan horizon: until at rest
         self.half = (AMR_HALF[0] + MARGIN, AMR_HALF[1] + MARGIN)
-        self.sample_step = np.repeat(np.arange(self.ticks), SUBSTEPS)  # tick of each sample
+        # speed lost by braking at each sample
+        self.sample_loss = np.repeat(np.arange(self.ticks), SUBSTEPS) * dv_max
         self.dt = tick / SUBSTEPS
         self.brake_steps = np.arange(1, self.ticks) * dv_max  # speed lost after 1, 2, ... ticks
         self.brake_list = self.brake_steps.tolist()
@@ -78,14 +79,17 @@ class SafetyEnvelope:
     def plans(self, z, yaw, v1, w1) -> tuple[np.ndarray, np.ndarray]:
         """Sampled positions and unit headings (each (N, S)) of driving ``(v1, w1)`` for one
         tick, then braking by ``dv_max`` per tick along the same curvature until at rest."""
-        speed = np.maximum(np.abs(v1)[:, None] - self.sample_step * self.dv, 0.0)
-        speed *= np.sign(v1)[:, None]
-        speed[:, :SUBSTEPS] = v1[:, None]
-        ratio = np.divide(speed, v1[:, None], out=np.zeros_like(speed), where=v1[:, None] != 0)
-        omega = w1[:, None] * ratio
+        v = v1[:, None]
+        speed = np.maximum(np.abs(v) - self.sample_loss, 0.0)
+        speed *= np.sign(v)
+        speed[:, :SUBSTEPS] = v
+        # speed / v1, and 0 where v1 = 0 (there speed is 0 after the first tick, whose
+        # yaw rate is w1 itself)
+        omega = w1[:, None] * (speed / np.where(v != 0, v, 1.0))
         omega[:, :SUBSTEPS] = w1[:, None]
-        theta = yaw[:, None] + np.cumsum(omega * self.dt, axis=1)
-        heading = np.exp(1j * (theta - 0.5 * omega * self.dt))
+        turn = omega * self.dt
+        theta = yaw[:, None] + np.cumsum(turn, axis=1)
+        heading = np.exp(1j * (theta - 0.5 * turn))  # (0.5 omega) dt = 0.5 (omega dt) exactly
         pos = z[:, None] + np.cumsum(speed * self.dt * heading, axis=1)
         return pos, np.exp(1j * theta)
 
@@ -153,17 +157,16 @@ class SafetyEnvelope:
         if pairs is None:
             self.w_cmd = omega
             return v, omega
-        idx = sorted({k for pair in pairs for k in pair})  # the robots that can meet someone
-        m = len(idx)
-        row = {k: r for r, k in enumerate(idx)}
+        who = sorted({k for pair in pairs for k in pair})  # the robots that can meet someone
+        m = len(who)
+        row = {k: r for r, k in enumerate(who)}
+        idx = np.array(who)
         v_fb, w_fb = self.fallback(v_now[idx], self.w_cmd[idx])
-        zi, yi = z[idx], yaw[idx]
+        twice = np.concatenate((idx, idx))
+        zi, yi = z[twice], yaw[twice]
         # command plans (rows :m) and fallbacks (rows m:) in one prediction
         pos, head = self.plans(
-            np.concatenate((zi, zi)),
-            np.concatenate((yi, yi)),
-            np.concatenate((v[idx], v_fb)),
-            np.concatenate((omega[idx], w_fb)),
+            zi, yi, np.concatenate((v[idx], v_fb)), np.concatenate((omega[idx], w_fb))
         )
         # exact pruning again, per sample: plans whose centres stay further apart than
         # ``contact`` at every sample cannot overlap (i's plan against j's plan and fallback,
@@ -177,9 +180,8 @@ class SafetyEnvelope:
             self.w_cmd = omega
             return v, omega
         # sample 0: where the robots are now (the gap that tracking errors may have closed)
-        pos = np.concatenate((np.concatenate((zi, zi))[:, None], pos), axis=1)
-        heading = np.exp(1j * yi)
-        head = np.concatenate((np.concatenate((heading, heading))[:, None], head), axis=1)
+        pos = np.concatenate((zi[:, None], pos), axis=1)
+        head = np.concatenate((np.exp(1j * yi)[:, None], head), axis=1)
         sep = separation(
             pos[None, :m, :], head[None, :m, :], pos[:, None, :], head[:, None, :], self.half
         )  # [j's plan or fallback, i's plan, sample]
@@ -189,7 +191,6 @@ class SafetyEnvelope:
         for i, j in pairs:
             close[row[i], row[j]] = close[row[j], row[i]] = True
         conflict = (worst < np.tile(np.minimum(gap - 1e-3, 0.0), 2)) & np.tile(close, 2)
-        idx = np.array(idx)
         granted = self._decide(conflict[:, :m], conflict[:, m:], idx, order)
         v, omega = v.copy(), omega.copy()
         brake = idx[~granted]
