@@ -106,17 +106,49 @@ def pure_pursuit(
     rate is the pure-pursuit curvature ``2 y / (x^2 + y^2)`` of the point in the robot's frame
     times the speed, and a point far off the nose turns the robot in place. Robots that are
     not ``moving`` get zeros.
+
+    The point's frame and bearing are NumPy's (complex product, ``arctan2``); the rest is
+    scalar Python, cheaper for a handful of robots and the same IEEE operations: ``_max`` and
+    ``_min`` return what ``np.maximum`` and ``np.minimum`` return (the second argument on a
+    tie, as for 0.0 and -0.0), ``_sign`` what ``np.sign`` returns.
     """
     local = (look - z) * np.conj(h)
-    lx, ly = local.real, local.imag
-    turn = np.abs(np.arctan2(ly, lx)) > TURN_IN_PLACE
-    v_des = np.where(moving & ~(turn & (v_des > 0)), v_des, 0.0)
-    v = np.minimum(np.maximum(v_des, v_now - dv_max), v_now + dv_max)
-    curv = 2 * ly / np.maximum(lx * lx + ly * ly, 1e-6)
-    omega = np.where(
-        turn,
-        np.sign(ly) * TURN_RATE,
-        curv * np.maximum(np.abs(v), MIN_TURN_SPEED) * np.sign(v + 1e-9),
-    )
-    omega = np.where(moving, np.minimum(np.maximum(omega, -OMEGA_MAX), OMEGA_MAX), 0.0)
-    return v, omega
+    turns = (np.abs(np.arctan2(local.imag, local.real)) > TURN_IN_PLACE).tolist()
+    v_out, w_out = [], []
+    for p, turn, want, now, go in zip(
+        local.tolist(), turns, v_des.tolist(), v_now.tolist(), moving.tolist(), strict=True
+    ):
+        if not go or (turn and want > 0):
+            want = 0.0
+        v = _min(_max(want, now - dv_max), now + dv_max)
+        v_out.append(v)
+        if not go:
+            w_out.append(0.0)
+            continue
+        lx, ly = p.real, p.imag
+        if turn:
+            w = _sign(ly) * TURN_RATE
+        else:
+            curv = 2 * ly / _max(lx * lx + ly * ly, 1e-6)
+            w = curv * _max(abs(v), MIN_TURN_SPEED) * _sign(v + 1e-9)
+        w_out.append(_min(_max(w, -OMEGA_MAX), OMEGA_MAX))
+    return np.array(v_out), np.array(w_out)
+
+
+def _max(a: float, b: float) -> float:
+    """``np.maximum(a, b)`` of two floats (b on a tie; NaN propagates)."""
+    return a if a > b or a != a else b
+
+
+def _min(a: float, b: float) -> float:
+    """``np.minimum(a, b)`` of two floats (b on a tie; NaN propagates)."""
+    return a if a < b or a != a else b
+
+
+def _sign(x: float) -> float:
+    """``np.sign(x)`` of a float: -1.0, 0.0 or 1.0 (NaN stays NaN)."""
+    if x > 0:
+        return 1.0
+    if x < 0:
+        return -1.0
+    return x if x != x else 0.0

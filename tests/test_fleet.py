@@ -74,3 +74,44 @@ def test_envelope_brakes_the_robot_that_would_drive_into_another():
     assert v[0] == 0.5 and not env.vetoed_by.any()
     v, _ = env.filter(z, yaw, np.array([-0.25, 0.0]), still, still, [0, 1])
     assert v[0] == -0.25 and not env.vetoed_by.any()
+
+
+def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
+    """The vectorised NumPy formulation the scalar controller must reproduce bit for bit."""
+    from factory3d.kinematics import MIN_TURN_SPEED, OMEGA_MAX, TURN_IN_PLACE, TURN_RATE
+
+    local = (look - z) * np.conj(h)
+    lx, ly = local.real, local.imag
+    turn = np.abs(np.arctan2(ly, lx)) > TURN_IN_PLACE
+    v_des = np.where(moving & ~(turn & (v_des > 0)), v_des, 0.0)
+    v = np.minimum(np.maximum(v_des, v_now - dv_max), v_now + dv_max)
+    curv = 2 * ly / np.maximum(lx * lx + ly * ly, 1e-6)
+    omega = np.where(
+        turn,
+        np.sign(ly) * TURN_RATE,
+        curv * np.maximum(np.abs(v), MIN_TURN_SPEED) * np.sign(v + 1e-9),
+    )
+    omega = np.where(moving, np.minimum(np.maximum(omega, -OMEGA_MAX), OMEGA_MAX), 0.0)
+    return v, omega
+
+
+def test_scalar_pure_pursuit_is_bit_identical_to_the_vectorised_one():
+    from factory3d.kinematics import pure_pursuit
+
+    rng = np.random.default_rng(5)
+    edges = np.array([0.0, -0.0, 0.5, -0.5, 1.2, 1e-7, -1e-7])
+    for _ in range(3000):
+        n = int(rng.integers(1, 9))
+        z = rng.normal(size=n) * 5 + 1j * rng.normal(size=n) * 5
+        # look-ahead points near, far, behind, on the robot and straight ahead
+        off = rng.normal(size=n) * rng.choice([1e-4, 0.3, 2.0], size=n)
+        off = off + 1j * rng.normal(size=n) * rng.choice([0.0, 1e-4, 0.3, 2.0], size=n)
+        look = z + off
+        h = np.exp(1j * rng.uniform(-np.pi, np.pi, size=n))
+        v_des = np.where(rng.random(n) < 0.3, rng.choice(edges, n), rng.uniform(-0.3, 1.2, n))
+        v_now = np.where(rng.random(n) < 0.3, rng.choice(edges, n), rng.uniform(-0.3, 1.2, n))
+        moving = rng.random(n) < 0.8
+        got = pure_pursuit(look, z, h, v_des, v_now, moving, 0.5)
+        want = _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, 0.5)
+        for g, w in zip(got, want, strict=True):
+            assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
