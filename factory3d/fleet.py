@@ -23,7 +23,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from factory3d.docks import DockQueues
-from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.kinematics import (
+    ACCEL,
+    TURN_RATE,
+    pure_pursuit,
+    scalar_max,
+    scalar_min,
+    stopping_speed,
+)
 from factory3d.safety import SafetyEnvelope
 from factory3d.scenario import Station
 from factory3d.traffic import Traffic
@@ -132,7 +139,7 @@ class FleetRound:
         self.done = self.phase == DONE
         self.n_dwell = int(np.count_nonzero(self.phase == DWELL))
         self.active = bool(self.n_dwell) or bool(_any(self.moving))
-        self.any_parked = bool(_any(self.parked))
+        self.parked_list = np.flatnonzero(self.parked).tolist()
 
     def _station(self, k: int) -> Station:
         return self.errands[k].stops[self.stop_idx[k]].station
@@ -252,12 +259,17 @@ class FleetRound:
         """Robots dwelling at a station (or done, in their bay) turn in place to its heading
         (either way round: the footprint is symmetric), as a docking station aligns them, so
         they do not stick out into the lane; ``omega`` of the others is kept."""
-        dwelling = self.parked
-        if not self.any_parked:
+        if not self.parked_list:
             return omega
-        err = (self.dock_yaw - pose[:, 2] + np.pi / 2) % np.pi - np.pi / 2
-        turn = np.clip(ALIGN_GAIN * err, -TURN_RATE, TURN_RATE)
-        return np.where(dwelling & (np.abs(err) > ALIGN_TOL), turn, omega)
+        # scalar Python over the parked robots: the same IEEE operations as NumPy's
+        # (Python's float % is NumPy's remainder; scalar_min/scalar_max as np.minimum/np.maximum)
+        omega = omega.copy()
+        dock_yaw, yaw = self.dock_yaw.tolist(), pose[:, 2].tolist()
+        for k in self.parked_list:
+            err = (dock_yaw[k] - yaw[k] + np.pi / 2) % np.pi - np.pi / 2
+            if abs(err) > ALIGN_TOL:
+                omega[k] = scalar_min(scalar_max(ALIGN_GAIN * err, -TURN_RATE), TURN_RATE)
+        return omega
 
     def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
         """Arrivals (start dwelling), departures (next leg or done) and freed docks."""

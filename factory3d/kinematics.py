@@ -22,7 +22,11 @@ __all__ = [
     "free_flow_time",
     "pure_pursuit",
     "reference_time",
+    "scalar_max",
+    "scalar_min",
+    "scalar_sign",
     "speed_profile",
+    "stopping_speed",
 ]
 
 CRUISE = 1.2  # m/s, cruise speed (the AMR's top speed is 1.5 m/s)
@@ -86,8 +90,14 @@ def reference_time(scenario: Scenario, n_amrs: int | None = None) -> float:
 def stopping_speed(limit: np.ndarray, stop_dist: np.ndarray, stop_tol: float, creep: float):
     """The speed to drive now: the path's ``limit``, but braking at ``ACCEL`` so as to stand
     still ``stop_dist`` ahead, and at least ``creep`` until within ``stop_tol`` of it."""
-    v = np.minimum(limit, np.sqrt(np.maximum(2 * ACCEL * (stop_dist - 0.02), 0.0)))
-    return np.where(stop_dist < 0.02, 0.0, np.maximum(v, creep * (stop_dist > stop_tol)))
+    out = []
+    for cap, dist in zip(limit.tolist(), stop_dist.tolist(), strict=True):  # scalar: see scalar_max
+        if dist < 0.02:
+            out.append(0.0)
+            continue
+        v = scalar_min(cap, math.sqrt(scalar_max(2 * ACCEL * (dist - 0.02), 0.0)))
+        out.append(scalar_max(v, creep * (dist > stop_tol)))
+    return np.array(out)
 
 
 def pure_pursuit(
@@ -108,9 +118,9 @@ def pure_pursuit(
     not ``moving`` get zeros.
 
     The point's frame and bearing are NumPy's (complex product, ``arctan2``); the rest is
-    scalar Python, cheaper for a handful of robots and the same IEEE operations: ``_max`` and
-    ``_min`` return what ``np.maximum`` and ``np.minimum`` return (the second argument on a
-    tie, as for 0.0 and -0.0), ``_sign`` what ``np.sign`` returns.
+    scalar Python, cheaper for a handful of robots and the same IEEE operations: ``scalar_max`` and
+    ``scalar_min`` return what ``np.maximum`` and ``np.minimum`` return (the second argument on a
+    tie, as for 0.0 and -0.0), ``scalar_sign`` what ``np.sign`` returns.
     """
     local = (look - z) * np.conj(h)
     turns = (np.abs(np.arctan2(local.imag, local.real)) > TURN_IN_PLACE).tolist()
@@ -120,32 +130,32 @@ def pure_pursuit(
     ):
         if not go or (turn and want > 0):
             want = 0.0
-        v = _min(_max(want, now - dv_max), now + dv_max)
+        v = scalar_min(scalar_max(want, now - dv_max), now + dv_max)
         v_out.append(v)
         if not go:
             w_out.append(0.0)
             continue
         lx, ly = p.real, p.imag
         if turn:
-            w = _sign(ly) * TURN_RATE
+            w = scalar_sign(ly) * TURN_RATE
         else:
-            curv = 2 * ly / _max(lx * lx + ly * ly, 1e-6)
-            w = curv * _max(abs(v), MIN_TURN_SPEED) * _sign(v + 1e-9)
-        w_out.append(_min(_max(w, -OMEGA_MAX), OMEGA_MAX))
+            curv = 2 * ly / scalar_max(lx * lx + ly * ly, 1e-6)
+            w = curv * scalar_max(abs(v), MIN_TURN_SPEED) * scalar_sign(v + 1e-9)
+        w_out.append(scalar_min(scalar_max(w, -OMEGA_MAX), OMEGA_MAX))
     return np.array(v_out), np.array(w_out)
 
 
-def _max(a: float, b: float) -> float:
+def scalar_max(a: float, b: float) -> float:
     """``np.maximum(a, b)`` of two floats (b on a tie; NaN propagates)."""
     return a if a > b or a != a else b
 
 
-def _min(a: float, b: float) -> float:
+def scalar_min(a: float, b: float) -> float:
     """``np.minimum(a, b)`` of two floats (b on a tie; NaN propagates)."""
     return a if a < b or a != a else b
 
 
-def _sign(x: float) -> float:
+def scalar_sign(x: float) -> float:
     """``np.sign(x)`` of a float: -1.0, 0.0 or 1.0 (NaN stays NaN)."""
     if x > 0:
         return 1.0

@@ -115,3 +115,25 @@ def test_scalar_pure_pursuit_is_bit_identical_to_the_vectorised_one():
         want = _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, 0.5)
         for g, w in zip(got, want, strict=True):
             assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+
+
+def test_scalar_stopping_speed_and_alignment_are_bit_identical_to_numpy():
+    from factory3d.kinematics import ACCEL, scalar_max, scalar_min, stopping_speed
+
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        n = int(rng.integers(1, 9))
+        limit = rng.choice([0.0, 0.3, 1.2], n) * (rng.random(n) < 0.8) + rng.random(n) * 0.1
+        dist = np.concatenate([[0.02, 0.08, -0.0, 0.0], rng.uniform(-0.5, 8.0, n)])[-n:]
+        want_v = np.minimum(limit, np.sqrt(np.maximum(2 * ACCEL * (dist - 0.02), 0.0)))
+        want = np.where(dist < 0.02, 0.0, np.maximum(want_v, 0.12 * (dist > 0.08)))
+        assert stopping_speed(limit, dist, 0.08, 0.12).tobytes() == want.tobytes()
+        # the docking alignment's heading error and clip, as the fleet computes them per robot
+        dock, yaw = rng.uniform(-7, 7, n), rng.uniform(-7, 7, n)
+        dock[0] = yaw[0]  # no error at all
+        err = (dock - yaw + np.pi / 2) % np.pi - np.pi / 2
+        turn = np.clip(2.0 * err, -1.2, 1.2)
+        for k in range(n):
+            e = (dock.tolist()[k] - yaw.tolist()[k] + np.pi / 2) % np.pi - np.pi / 2
+            assert e == err[k] and np.signbit(e) == np.signbit(err[k])
+            assert scalar_min(scalar_max(2.0 * e, -1.2), 1.2) == turn[k]
