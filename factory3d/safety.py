@@ -75,6 +75,7 @@ class SafetyEnvelope:
         self.w_cmd = np.zeros(n)  # last applied yaw rate
         self.vetoed_by = np.zeros((n, n), dtype=bool)  # [i, j]: i braked for j last tick
         self.vetoed = False  # whether anybody braked last tick
+        self.layouts: dict = {}  # candidate pairs -> their index arrays (see _layout)
 
     def plans(self, z, yaw, v1, w1) -> tuple[np.ndarray, np.ndarray]:
         """Sampled positions and unit headings (each (N, S)) of driving ``(v1, w1)`` for one
@@ -157,25 +158,16 @@ class SafetyEnvelope:
         if pairs is None:
             self.w_cmd = omega
             return v, omega
-        who = sorted({k for pair in pairs for k in pair})  # the robots that can meet someone
-        m = len(who)
-        row = {k: r for r, k in enumerate(who)}
-        idx = np.array(who)
-        v_fb, w_fb = self.fallback(v_now[idx], self.w_cmd[idx])
-        twice = np.concatenate((idx, idx))
+        idx, twice, plans_of, a, b, close = self._layout(tuple(pairs))
+        m = len(idx)
+        v_fb, w_fb = self.fallback(v_now, self.w_cmd)
         zi, yi = z[twice], yaw[twice]
         # command plans (rows :m) and fallbacks (rows m:) in one prediction
         pos, head = self.plans(
-            zi, yi, np.concatenate((v[idx], v_fb)), np.concatenate((omega[idx], w_fb))
+            zi, yi, np.concatenate((v, v_fb))[plans_of], np.concatenate((omega, w_fb))[plans_of]
         )
         # exact pruning again, per sample: plans whose centres stay further apart than
-        # ``contact`` at every sample cannot overlap (i's plan against j's plan and fallback,
-        # j's plan against i's fallback)
-        a, b = [], []
-        for i, j in pairs:
-            ri, rj = row[i], row[j]
-            a += (ri, ri, rj)
-            b += (rj, m + rj, m + ri)
+        # ``contact`` at every sample cannot overlap
         if (np.abs(pos[b] - pos[a]).min(axis=1) > self.contact).all():
             self.w_cmd = omega
             return v, omega
@@ -187,16 +179,39 @@ class SafetyEnvelope:
         )  # [j's plan or fallback, i's plan, sample]
         gap = sep[:m, :, 0].T
         worst = sep[:, :, 1:].min(axis=2).T  # [i, j (plans :m, fallbacks m:)]
-        close = np.zeros((m, m), dtype=bool)
-        for i, j in pairs:
-            close[row[i], row[j]] = close[row[j], row[i]] = True
         conflict = (worst < np.tile(np.minimum(gap - 1e-3, 0.0), 2)) & np.tile(close, 2)
         granted = self._decide(conflict[:, :m], conflict[:, m:], idx, order)
         v, omega = v.copy(), omega.copy()
         brake = idx[~granted]
-        v[brake], omega[brake] = v_fb[~granted], w_fb[~granted]
+        v[brake], omega[brake] = v_fb[brake], w_fb[brake]
         self.w_cmd = omega
         return v, omega
+
+    def _layout(self, pairs: tuple[tuple[int, int], ...]):
+        """Index arrays of a set of candidate pairs (memoised: the same sets recur): the
+        robots ``idx``, each twice (plans, fallbacks), which command or fallback each plan
+        row starts with, the rows ``a``/``b`` whose samples the circle test compares (i's plan
+        against j's plan and fallback, j's plan against i's fallback) and the (M, M) pair
+        mask."""
+        hit = self.layouts.get(pairs)
+        if hit is not None:
+            return hit
+        who = sorted({k for pair in pairs for k in pair})
+        m, row = len(who), {k: r for r, k in enumerate(who)}
+        a, b = [], []
+        close = np.zeros((m, m), dtype=bool)
+        for i, j in pairs:
+            ri, rj = row[i], row[j]
+            a += (ri, ri, rj)
+            b += (rj, m + rj, m + ri)
+            close[ri, rj] = close[rj, ri] = True
+        idx = np.array(who)
+        hit = (idx, np.concatenate((idx, idx)), np.concatenate((idx, idx + self.n)))
+        hit += (np.array(a), np.array(b), close)
+        if len(self.layouts) >= 4096:
+            self.layouts.clear()
+        self.layouts[pairs] = hit
+        return hit
 
     def _decide(self, cc, cb, idx, order) -> np.ndarray:
         """Grant plans in priority order; (M,) bool over ``idx``: plan granted."""
