@@ -52,6 +52,36 @@ def separation(za, ha, zb, hb, half: tuple[float, float]) -> np.ndarray:
     return np.maximum(gap, np.maximum(np.abs(db.real) - along, np.abs(db.imag) - across))
 
 
+def segment_gap(p0: complex, p1: complex, q0: complex, q1: complex) -> float:
+    """Distance between the segments p0-p1 and q0-q1 (points allowed), in scalar Python."""
+    dp, dq = p1 - p0, q1 - q0
+    if not dq:
+        return _to_segment(q0, p0, dp)
+    if not dp:
+        return _to_segment(p0, q0, dq)
+    if (_cross(dp, q0 - p0) > 0) != (_cross(dp, q1 - p0) > 0) and (_cross(dq, p0 - q0) > 0) != (
+        _cross(dq, p1 - q0) > 0
+    ):
+        return 0.0  # they cross
+    return min(
+        _to_segment(q0, p0, dp),
+        _to_segment(q1, p0, dp),
+        _to_segment(p0, q0, dq),
+        _to_segment(p1, q0, dq),
+    )
+
+
+def _cross(a: complex, b: complex) -> float:
+    return a.real * b.imag - a.imag * b.real
+
+
+def _to_segment(x: complex, a: complex, d: complex) -> float:
+    """Distance from x to the segment from a to a + d."""
+    span = d.real * d.real + d.imag * d.imag
+    t = 0.0 if span == 0 else min(max(((x - a) * d.conjugate()).real / span, 0.0), 1.0)
+    return abs(x - a - d * t)
+
+
 class SafetyEnvelope:
     """The safety layer of N robots controlled every ``tick`` seconds with speed steps of at
     most ``dv_max`` per tick."""
@@ -105,14 +135,16 @@ class SafetyEnvelope:
         lost = np.maximum(speed[:, None] - self.brake_steps, 0.0)
         return self.tick * (speed + lost.sum(axis=1))
 
-    def candidates(self, z, v, omega, v_now) -> list[tuple[int, int]] | None:
+    def candidates(self, z, yaw, v, omega, v_now) -> list[tuple[int, int]] | None:
         """The pairs ``(i, j)``, ``i < j``, whose plans or fallbacks might overlap this tick, at
         least one of them moving (None: no pair). Exact pruning: every sampled position of a
         plan lies within its path length of where the robot is now (speeds only fall after
         the first tick), and footprints whose centres are further apart than ``contact``
         cannot overlap, so a pair further apart than both path lengths and ``contact`` has a
-        positive gap at every sample: no conflict. (Scalar Python: six robots cost less than
-        the NumPy calls; the bound leaves a centimetre, far more than any rounding.)"""
+        positive gap at every sample: no conflict. A pair left is pruned as well when the
+        capsules holding their samples (:meth:`_sweep`) keep ``contact`` apart. (Scalar Python:
+        six robots cost less than the NumPy calls; the bounds leave a centimetre, far more
+        than any rounding.)"""
         vl, wl, nl = v.tolist(), omega.tolist(), v_now.tolist()
         movers = [a != 0 or b != 0 or c != 0 for a, b, c in zip(vl, wl, nl, strict=True)]
         if not any(movers):
@@ -130,12 +162,52 @@ class SafetyEnvelope:
             return self._candidates_far(z, v, omega, v_now)
         zl, contact, n = z.tolist(), self.contact, self.n
         pairs = []
+        sweeps: dict[int, tuple | None] = {}
+        w_now = self.w_cmd.tolist()
         for i in range(n):
             zi, ri, mi = zl[i], reach[i] + contact, movers[i]
             for j in range(i + 1, n):
                 if (mi or movers[j]) and abs(zl[j] - zi) <= ri + reach[j]:
-                    pairs.append((i, j))
+                    for k in (i, j):
+                        if k not in sweeps:
+                            motion = (vl[k], wl[k], nl[k], w_now[k])
+                            sweeps[k] = self._sweep(zl[k], yaw[k], *motion)
+                    a, b = sweeps[i], sweeps[j]
+                    if (
+                        a is None
+                        or b is None
+                        or segment_gap(*a[:2], *b[:2]) <= (contact + a[2] + b[2])
+                    ):
+                        pairs.append((i, j))
         return pairs or None
+
+    def _sweep(self, zk, yaw, v, w, v_now, w_now) -> tuple[complex, complex, float] | None:
+        """A capsule ``(start, end, radius)`` holding every sample of robot k's plan (``v``,
+        ``w``) and fallback (braking from ``v_now``, its yaw rate ``w_now`` scaled down with
+        the speed), or None if it bends too much to say. Each is an arc of constant curvature
+        ``kappa`` and length ``L`` (:meth:`path_length`) from ``zk`` along the heading
+        (backwards when reversing); the heading turns by at most ``kappa L`` on it, so for
+        ``kappa L <= 1`` its samples lie within ``kappa L^2`` of the straight segment from
+        ``zk`` of length ``L``. Standing (speed 0): the point ``zk``."""
+        h = complex(math.cos(yaw), math.sin(yaw))
+        ahead = behind = radius = 0.0
+        for speed, start, turn in ((abs(v), v, w), (max(abs(v_now) - self.dv, 0.0), v_now, w_now)):
+            if speed == 0:
+                continue
+            length = speed
+            for lost in self.brake_list:
+                if speed > lost:
+                    length += speed - lost
+            length *= self.tick
+            bend = abs(turn / start) * length
+            if bend > 1.0:
+                return None
+            radius = max(radius, bend * length)
+            if start > 0:
+                ahead = max(ahead, length)
+            else:
+                behind = max(behind, length)
+        return zk - h * behind, zk + h * ahead, radius
 
     def _candidates_far(self, z, v, omega, v_now) -> list[tuple[int, int]] | None:
         """:meth:`candidates` for speeds whose plans reach beyond ``near`` (the prefilter of
@@ -154,7 +226,7 @@ class SafetyEnvelope:
         if self.vetoed:
             self.vetoed_by = np.zeros((self.n, self.n), dtype=bool)
             self.vetoed = False
-        pairs = self.candidates(z, v, omega, v_now)
+        pairs = self.candidates(z, yaw.tolist(), v, omega, v_now)
         if pairs is None:
             self.w_cmd = omega
             return v, omega

@@ -137,3 +137,82 @@ def test_scalar_stopping_speed_and_alignment_are_bit_identical_to_numpy():
             e = (dock.tolist()[k] - yaw.tolist()[k] + np.pi / 2) % np.pi - np.pi / 2
             assert e == err[k] and np.signbit(e) == np.signbit(err[k])
             assert scalar_min(scalar_max(2.0 * e, -1.2), 1.2) == turn[k]
+
+
+def _filter_unpruned(env, z, yaw, v, omega, v_now, order):
+    """The envelope without its pruning: every pair within ``near`` with a mover is checked
+    by the separating-axis test (the formulation before the pruning, for comparison)."""
+    n = env.n
+    vetoed = np.zeros((n, n), dtype=bool)
+    rel = np.abs(z[None, :] - z[:, None])
+    movers = (v != 0) | (omega != 0) | (v_now != 0)
+    close = (rel < env.near) & (movers[:, None] | movers[None, :]) & ~np.eye(n, dtype=bool)
+    if not close.any():
+        return v, omega, vetoed
+    idx = np.flatnonzero(close.any(axis=1))
+    v_fb, w_fb = env.fallback(v_now[idx], env.w_cmd[idx])
+    cp, ch = env.plans(z[idx], yaw[idx], v[idx], omega[idx])
+    bp, bh = env.plans(z[idx], yaw[idx], v_fb, w_fb)
+    pair = close[np.ix_(idx, idx)]
+    head = np.exp(1j * yaw[idx])
+    gap = separation(z[idx, None], head[:, None], z[None, idx], head[None, :], env.half)
+
+    def conflicts(pa, ha, pb, hb):
+        sep = separation(pa[:, None], ha[:, None], pb[None], hb[None], env.half)
+        return (sep.min(axis=2) < np.minimum(gap - 1e-3, 0.0)) & pair
+
+    cc, cb = conflicts(cp, ch, cp, ch), conflicts(cp, ch, bp, bh)
+    granted = np.ones(len(idx), dtype=bool)
+    decided = np.zeros(len(idx), dtype=bool)
+    for k in order:
+        if k not in idx:
+            continue
+        i = int(np.flatnonzero(idx == k)[0])
+        against = np.where(decided & granted, cc[i], cb[i])
+        if against.any():
+            granted[i] = False
+            vetoed[k, idx[against]] = True
+        decided[i] = True
+    v, omega = v.copy(), omega.copy()
+    v[idx[~granted]], omega[idx[~granted]] = v_fb[~granted], w_fb[~granted]
+    return v, omega, vetoed
+
+
+def test_envelope_pruning_changes_no_decision():
+    # crowded random scenes: robots side by side, nose to tail, crossing, turning in place,
+    # reversing, standing; the pruned envelope must give the unpruned one's bits
+    rng = np.random.default_rng(7)
+    braked = 0
+    for trial in range(1500):
+        n = int(rng.integers(2, 7))
+        env = SafetyEnvelope(n, tick=0.25, dv_max=0.5)
+        env.w_cmd = rng.choice([0.0, 0.4, -1.2], n) * (rng.random(n) < 0.5)
+        z = rng.uniform(0, 2.5 + n, n) + 1j * rng.uniform(0, 1.5 + n * rng.random(), n)
+        yaw = rng.uniform(-np.pi, np.pi, n)
+        v_now = rng.choice([0.0, 0.1, 0.5, 0.9, 1.2, -0.25], n) * (rng.random(n) < 0.7)
+        v = np.clip(v_now + rng.choice([-0.5, 0.0, 0.5], n), -0.25, 1.2) * (rng.random(n) < 0.8)
+        omega = rng.choice([0.0, 0.3, -0.8, 1.2, 2.0], n) * (rng.random(n) < 0.6)
+        order = rng.permutation(n)
+        ref = _filter_unpruned(env, z, yaw, v, omega, v_now, order)
+        got_v, got_w = env.filter(z, yaw, v, omega, v_now, order)
+        assert got_v.tobytes() == ref[0].tobytes() and got_w.tobytes() == ref[1].tobytes()
+        assert (env.vetoed_by == ref[2]).all(), trial
+        braked += bool(ref[2].any())
+    assert braked > 100  # the scenes do make robots brake
+
+
+def test_segment_gap_is_the_distance_between_segments():
+    from factory3d.safety import segment_gap
+
+    rng = np.random.default_rng(8)
+    t = np.linspace(0, 1, 401)
+    for _ in range(300):
+        p0, p1, q0, q1 = rng.normal(size=4) + 1j * rng.normal(size=4)
+        if rng.random() < 0.2:
+            q1 = q0  # a point
+        ps, qs = p0 + (p1 - p0) * t, q0 + (q1 - q0) * t
+        sampled = np.abs(ps[:, None] - qs[None, :]).min()
+        assert segment_gap(p0, p1, q0, q1) <= sampled + 1e-12
+        assert (
+            segment_gap(p0, p1, q0, q1) >= sampled - 2 * abs(p1 - p0) / 400 - 2 * abs(q1 - q0) / 400
+        )
