@@ -20,7 +20,6 @@ QUEUE_RADIUS = 7.0  # m of path before a shared station at which an AMR joins it
 QUEUE_SPACING = 1.4  # m between queued AMRs
 APPROACH_HOLD = 1.6  # m before a busy station where the first queued AMR waits
 CLEAR_DISTANCE = 1.2  # m from a station at which its last occupant has driven clear
-_any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
 class DockQueues:
@@ -35,6 +34,7 @@ class DockQueues:
         self.target = np.full(n, -1)  # index of the shared station a robot drives to, or -1
         self.granted = np.zeros(n, dtype=bool)
         self.needs_dock = np.zeros(n, dtype=bool)  # driving to a shared station not yet granted
+        self.seekers: list[int] = []  # the robots that need a dock, by index
         self.joined: dict[str, list[int]] = {}  # shared station -> robots in queue-join order
 
     def head_for(self, k: int, station: Station) -> None:
@@ -42,15 +42,17 @@ class DockQueues:
         self.target[k] = self.index.get(station.name, -1)
         self.granted[k] = self.target[k] < 0
         self.needs_dock[k] = not self.granted[k]
+        self.seekers = np.flatnonzero(self.needs_dock).tolist()
 
     def hold(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
         """Join FIFO queues near shared stations and grant docks; return each robot's hold
         distance before its path's end (-1: go on), or None when nobody has to hold."""
-        waiting = moving & self.needs_dock & (remaining <= QUEUE_RADIUS)
-        if not _any(waiting):
+        near = remaining.tolist()
+        waiting = [k for k in self.seekers if moving[k] and near[k] <= QUEUE_RADIUS]
+        if not waiting:
             return None
         hold = np.full(len(self.target), -1.0)
-        for k in np.flatnonzero(waiting):
+        for k in waiting:
             st = self.target[k]
             q = self.queues[st]
             if k not in q:
@@ -61,6 +63,7 @@ class DockQueues:
                 self.occupied.add(int(st))
                 self.granted[k] = True
                 self.needs_dock[k] = False
+                self.seekers.remove(k)
                 continue
             ahead = q.index(k) + (self.occupant[st] >= 0)
             station = self.stations[st]

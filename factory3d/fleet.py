@@ -137,6 +137,7 @@ class FleetRound:
         self.moving = self.phase == DRIVE
         self.parked = ~self.moving  # dwelling, or done in its bay
         self.done = self.phase == DONE
+        self.left = self.phase != DWELL
         self.n_dwell = int(np.count_nonzero(self.phase == DWELL))
         self.active = bool(self.n_dwell) or bool(_any(self.moving))
         self.parked_list = np.flatnonzero(self.parked).tolist()
@@ -305,7 +306,7 @@ class FleetRound:
                         self._start_leg(k)
                 self._phases_changed()
         if self.docks.occupied:
-            self.docks.release(pose, self.here, self.phase != DWELL, self.done)
+            self.docks.release(pose, self.here, self.left, self.done)
 
     def _count_contacts(self) -> None:
         """Count contact onsets: robot-robot pairs and robot-obstacle touches that are new."""
