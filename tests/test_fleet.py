@@ -1,4 +1,10 @@
-"""Fleets that never touch: random traffic, zero robot-robot contacts (the safety envelope)."""
+"""Fleets that never touch: random traffic, zero robot-robot contacts (the safety envelope);
+and the controller's behaviour pinned bit for bit on recorded rounds."""
+
+import hashlib
+import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,3 +222,61 @@ def test_segment_gap_is_the_distance_between_segments():
         assert (
             segment_gap(p0, p1, q0, q1) >= sampled - 2 * abs(p1 - p0) / 400 - 2 * abs(q1 - q0) / 400
         )
+
+
+RECORDED = Path(__file__).parent / "data" / "fleet_rounds.json"
+
+
+def _round_digest(runner, errands) -> list:
+    """``[SHA-256, ticks]`` of one round: every RoundResult field (arrays with dtype, shape
+    and bytes; other values by repr, exact for floats) and every control tick's ctrl."""
+    runner.control_log = []
+    res = runner.run_round(errands)
+    log, runner.control_log = runner.control_log, None
+    h = hashlib.sha256()
+    for name in res.__dataclass_fields__:
+        value = getattr(res, name)
+        h.update(name.encode())
+        if isinstance(value, np.ndarray):
+            h.update(f"{value.dtype}{value.shape}".encode() + value.tobytes())
+        else:
+            h.update(repr(value).encode())
+    for ctrl in log:
+        h.update(ctrl.tobytes())
+    return [h.hexdigest(), len(log)]
+
+
+def _recorded_rounds() -> list:
+    """The rounds the data file pins: default plan, planar drive, 6 AMRs; every AMR to the
+    first warehouse with QC (queues at every shared dock), then random traffic."""
+    sc = load_scenario("lcd_factory")
+    runner = PhysicsRunner(sc, drive="planar")
+    c = sc.constants
+    jam = [
+        Errand(
+            [
+                Stop(sc.qc, c["dwell_qc"]),
+                Stop(sc.defect, c["dwell_qc"]),
+                Stop(sc.warehouses[0], c["dwell_dock"]),
+                Stop(home, c["dwell_dock"]),
+            ]
+        )
+        for home in runner.homes
+    ]
+    rounds = [_round_digest(runner, jam)]
+    for i in range(5):
+        errands = random_errands(sc, runner, np.random.default_rng([13, i]))
+        rounds.append(_round_digest(runner, errands))
+    return rounds
+
+
+def test_recorded_rounds_are_bit_identical():
+    # recorded on the controller before its speed-ups (python tests/test_fleet.py --record),
+    # x86-64 with the pinned MuJoCo and NumPy: a faster controller must drive exactly the
+    # same controls to exactly the same results
+    want = json.loads(RECORDED.read_text())["rounds"]
+    assert _recorded_rounds() == want
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
+    RECORDED.write_text(json.dumps({"rounds": _recorded_rounds()}, indent=1) + "\n")
