@@ -4,9 +4,10 @@ For each floor plan, drive model and fleet size: simulated seconds per wall seco
 rounds (random errands, 30 % with quality control, fixed seed), rounds per second, and the raw
 ``mj_step`` rate of the same model over the same number of steps, measured in the same run.
 Routes are planned (and cached) in a warm-up pass first, so the timings are steady-state.
-The raw baseline replays the round's recorded controls open-loop (one ``mj_step(nstep)`` per
-control tick and nothing else), so it moves the same robots the same way. The overhead ratio
-is round wall time / raw replay wall time for the same simulated time.
+The raw baseline replays each round's recorded controls open-loop from the same docked start
+(one ``mj_step(nstep)`` per control tick and nothing else), so it moves the same robots the
+same way. The overhead ratio is round wall time / raw replay wall time for the same simulated
+time.
 
     python scripts/bench_env.py [--rounds 6] [--sizes 6,12,24] [--repeats 3]
 """
@@ -50,28 +51,33 @@ def measure(name: str, drive: str, n: int, rounds: int, repeats: int) -> dict | 
     for rep in range(repeats):
         rng = np.random.default_rng(rep)
         runner.reset()
-        runner.control_log = []
+        logs = []
         sim = steps = 0
         t0 = time.perf_counter()
         for _ in range(rounds):
+            runner.control_log = []
             res = runner.run_round(errands(sc, runner, rng))
+            logs.append(runner.control_log[:-1])  # the last is the stop after the round
             sim += res.sim_time
             steps += res.steps
             contacts += int(res.robot_contacts.sum())
             timeouts += int(res.timed_out.any())
         walls.append(time.perf_counter() - t0)
+        runner.control_log = None
         sims.append(sim)
-        steps_all.append(steps)
-        # raw: the same model replaying the recorded controls, nothing else per tick
-        log, runner.control_log = runner.control_log, None
-        runner.reset()
+        # raw: the same model replaying each round's recorded controls from the same docked
+        # start, nothing else per tick (so it drives the robots the rounds drove)
         model, data, nstep = runner.model, runner.data, runner.nstep
-        t0 = time.perf_counter()
-        for ctrl in log:
-            data.ctrl[:] = ctrl
-            mujoco.mj_step(model, data, nstep=nstep)
-        raws.append(time.perf_counter() - t0)
-        steps_all[-1] = len(log) * nstep
+        raw = 0.0
+        for log in logs:
+            runner.dock()
+            t0 = time.perf_counter()
+            for ctrl in log:
+                data.ctrl[:] = ctrl
+                mujoco.mj_step(model, data, nstep=nstep)
+            raw += time.perf_counter() - t0
+        raws.append(raw)
+        steps_all.append(sum(len(log) for log in logs) * nstep)
     ratio = statistics.median(w / r for w, r in zip(walls, raws, strict=True))
     return {
         "rtf": statistics.median(s / w for s, w in zip(sims, walls, strict=True)),
