@@ -16,6 +16,13 @@ robot's fallback, so a fallback never runs into a granted plan; and every plan e
 checking the last sample covers the time after the horizon. Pairs already closer than the
 margins (after a tracking error) may only move apart.
 
+Cost: most pairs are settled without predicting any plan, by exact pruning (a pruned pair
+provably has a positive gap at every sample, so the decisions are those of checking every
+pair): robots further apart than both plans' path lengths and twice the footprint's
+circumscribed radius, or whose swept capsules keep that far apart
+(:meth:`SafetyEnvelope.candidates`); the pairs left are predicted, and only those whose sampled
+centres come that close get the separating-axis test.
+
 Positions are complex numbers (x + iy), headings angles (rad).
 """
 
