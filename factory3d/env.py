@@ -322,6 +322,7 @@ class FactoryEnv(ParallelEnv):
             "u_d": u_d,
             "u_b": u_b,
             "reward_share": L.agent_rewards(u_q, u_d, u_b, u_w, cfg.w_d, cfg.w_b, cfg.w_W),
+            "reward_terms": L.agent_reward_terms(u_q, u_d, u_b, u_w, cfg.w_d, cfg.w_b, cfg.w_W),
             "destination": dest,
             "quantity": requested,
             "qc": qc,

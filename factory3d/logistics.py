@@ -13,6 +13,8 @@ import numpy as np
 __all__ = [
     "DEFAULT_PRECISIONS",
     "PrecisionSchedule",
+    "REWARD_TERMS",
+    "agent_reward_terms",
     "agent_rewards",
     "amr_balance_utility",
     "amr_intake",
@@ -27,6 +29,7 @@ __all__ = [
 ]
 
 DEFAULT_PRECISIONS = (0.619, 0.958, 0.971)  # Table II: precision of the defect detector
+REWARD_TERMS = ("quality", "delay", "balance", "warehouse")  # eq. 6's weighted terms, in order
 
 
 def clip_load(c, a, b, c_max):
@@ -112,6 +115,17 @@ def agent_rewards(u_q, u_d, u_b, u_w, w_d: float, w_b: float, w_w: float) -> np.
     """
     own = np.asarray(u_q, float) + w_d * np.asarray(u_d) + w_b * np.asarray(u_b)
     return own + w_w * float(np.sum(u_w)) / len(own)
+
+
+def agent_reward_terms(u_q, u_d, u_b, u_w, w_d: float, w_b: float, w_w: float) -> np.ndarray:
+    """Eq. 6's per-AMR share split into its weighted terms, (N, 4) in :data:`REWARD_TERMS`
+    order: ``(u^q_n, w_d u^d_n, w_b u^b_n, (w_W / N) sum_m u^W_m)``. Each row sums to the AMR's
+    :func:`agent_rewards` share (up to float round-off); a learner that knows which of its choices
+    moves which term can assign credit per term (``credit = "factors"`` in qmarl)."""
+    u_q = np.asarray(u_q, float)
+    n = len(u_q)
+    wh = np.full(n, w_w * float(np.sum(u_w)) / n)
+    return np.stack([u_q, w_d * np.asarray(u_d, float), w_b * np.asarray(u_b, float), wh], axis=1)
 
 
 class PrecisionSchedule:

@@ -5,13 +5,16 @@ Observation ``z^n`` of AMR n (all in [0, 1], one RY-encoded qubit each): its ind
 its load, and the episode's progress t / T. State ``s`` (for the centralised critic): every
 AMR's load / c^A_max and last delay (``-u^d / DELAY_SCALE``, clipped to 1), every warehouse's
 load / c^W_max, the mean precision of the AMRs' loads, and t / T. The infos of a round carry
-the paper's Table IV metrics (``factory3d.env.TABLE4``), the physics facts, and, after the last round,
-the episode's totals and means.
+the paper's Table IV metrics (``factory3d.env.TABLE4``), the physics facts, each AMR's share
+of the reward (``reward_share``) and its weighted terms (``reward_terms``, keys
+``factory3d.logistics.REWARD_TERMS``), and, after the last round, the episode's totals and means.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from factory3d.logistics import REWARD_TERMS
 
 __all__ = [
     "DELAY_SCALE",
@@ -119,6 +122,7 @@ def round_infos(
             "u_d": float(pa["u_d"][k]),
             "u_b": float(pa["u_b"][k]),
             "reward_share": float(pa["reward_share"][k]),
+            "reward_terms": dict(zip(REWARD_TERMS, map(float, pa["reward_terms"][k]), strict=True)),
             "travel_time": float(result.travel_time[k]),
             "distance": float(result.distance[k]),
             "wait_time": float(result.wait_time[k]),

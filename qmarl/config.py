@@ -27,7 +27,7 @@ __all__ = ["TrainConfig", "dump_toml", "load_config"]
 ENV_KEYS_IN_TRAIN = ("scenario", "drive", "n_amrs", "episode_rounds")
 MODEL_KEYS_IN_TRAIN = ("beta_actor", "beta_critic", "n_rotations")
 ADVANTAGES = ("td", "gae")
-CREDITS = ("shared", "shares")
+CREDITS = ("shared", "shares", "factors")
 
 
 @dataclass
@@ -68,9 +68,12 @@ class TrainConfig:
     gae_lambda: float = 0.95
     """lambda of GAE (advantage = gae); the critic regresses on the lambda-returns"""
     credit: str = "shared"
-    """advantage per agent: shared (the paper: one TD error for all agents) or shares (GAE on
+    """advantage per agent: shared (the paper: one TD error for all agents), shares (GAE on
     each agent's share of eq. 6 reported by the env, ``reward_share``, with the value split
-    per agent: the VDN heads ``v(z^n)``, else ``V(s) / N``); needs advantage = gae"""
+    per agent: the VDN heads ``v(z^n)``, else ``V(s) / N``) or factors (as shares, but each
+    action factor of each agent is credited with GAE on only the reward terms it moves,
+    ``qmarl.layout.FACTOR_CREDIT``, against a critic that predicts every term; needs a factored
+    actor, ``readout = "factored"``); shares and factors need advantage = gae"""
     epochs: int = 1
     """passes over each collected batch (the paper: 1)"""
     clip_ratio: float = 0.0
@@ -135,8 +138,8 @@ class TrainConfig:
             bad("advantage", f"must be one of {', '.join(ADVANTAGES)}, got {self.advantage!r}")
         if self.credit not in CREDITS:
             bad("credit", f"must be one of {', '.join(CREDITS)}, got {self.credit!r}")
-        if self.credit == "shares" and self.advantage != "gae":
-            bad("credit", "credit = shares needs advantage = gae")
+        if self.credit in ("shares", "factors") and self.advantage != "gae":
+            bad("credit", f"credit = {self.credit} needs advantage = gae")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             bad("device", f"must be cpu or cuda, got {self.device!r}")
         for key, lo in (

@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qmarl.advantage import gae, td_errors
+from qmarl.advantage import factor_advantages, factor_log_probs, gae, td_errors
 from qmarl.config import TrainConfig, dump_toml
 from qmarl.envpool import EnvPool
-from qmarl.errors import CheckpointError, QmarlError
+from qmarl.errors import CheckpointError, ConfigError, QmarlError
 from qmarl.io import atomic_write_text
+from qmarl.layout import REWARD_TERMS, FactoryLayout
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.nets import count_parameters
 from qmarl.rollout import Policy, Round, rollout
@@ -42,7 +43,13 @@ def build_models(cfg: TrainConfig, sizes):
     """Actor, critic and target critic of ``cfg.scheme`` for environment ``sizes`` (agents,
     observation size, state size, actions); the critic is None for schemes that do not learn."""
     scheme = get_scheme(cfg.scheme)
-    actor, critic = scheme.build(sizes, cfg.seed, cfg.grad, cfg.model.get(cfg.scheme, {}))
+    terms = len(REWARD_TERMS) if cfg.credit == "factors" else 1
+    actor, critic = scheme.build(sizes, cfg.seed, cfg.grad, cfg.model.get(cfg.scheme, {}), terms)
+    if cfg.credit == "factors" and critic is not None and getattr(actor, "factors", None) is None:
+        raise ConfigError(
+            f"key 'train.credit': credit = factors needs a factored actor; set "
+            f'[model.{cfg.scheme}] readout = "factored"'
+        )
     device = torch.device(cfg.device)
     actor = actor.to(device)
     critic = critic.to(device) if critic is not None else None
@@ -75,6 +82,8 @@ class Trainer:
             self.pool = pool
             actor, critic, target = build_models(cfg, pool.sizes)
             self.actor, self.critic, self.target = actor, critic, target
+            n, o, _, a = pool.sizes
+            self.layout = FactoryLayout.from_sizes(n, o, a) if cfg.credit == "factors" else None
             opt_a, opt_c = _optimizers(cfg, actor, critic)
             gen = torch.Generator().manual_seed(cfg.seed)
             policy = Policy(actor, cfg.device, gen)
@@ -156,10 +165,13 @@ class Trainer:
 
         ep = rollout(pool, policy, seeds, greedy=False, on_round=check, timing=self.timing)
         keys = ("obs", "states", "actions", "rewards", "shares", "next_obs", "next_states", "dones")
+        if cfg.credit == "factors":
+            keys += ("terms",)
         dev = torch.device(cfg.device)
         batch = {k: torch.as_tensor(ep.stacked(k), device=dev) for k in keys}
-        for k in ("obs", "states", "next_obs", "next_states", "rewards", "shares"):
-            batch[k] = batch[k].float()
+        for k in ("obs", "states", "next_obs", "next_states", "rewards", "shares", "terms"):
+            if k in batch:
+                batch[k] = batch[k].float()
         batch["dones"] = batch["dones"].float()
         return batch, ep.final_infos
 
@@ -180,7 +192,9 @@ class Trainer:
             for opt, lr in ((opt_a, cfg.actor_lr), (opt_c, cfg.critic_lr)):
                 for group in opt.param_groups if opt is not None else ():
                     group["lr"] = lr * frac
-        rewards = b["shares"] if cfg.credit == "shares" else b["rewards"]
+        rewards = {"shares": b.get("shares"), "factors": b.get("terms")}.get(
+            cfg.credit, b["rewards"]
+        )
         rewards = rewards * cfg.reward_scale if cfg.reward_scale != 1.0 else rewards
         returns = adv = old_logp = None
         if cfg.advantage == "gae":
@@ -213,7 +227,11 @@ class Trainer:
             )
             return (y**2).sum(dim=0).mean(), y.detach()
         t, k, n, o = b["obs"].shape
-        v = self.critic(b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o))
+        s, z = b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o)
+        if returns.dim() == 3:  # credit = factors: one value per reward term
+            v = self.critic.term_totals(s, z).reshape(t, k, -1)
+            return ((v - returns) ** 2).sum(dim=(0, 2)).mean(), factor_advantages(adv)
+        v = self.critic(s, z)
         return ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean(), adv
 
     def _actor_loss(self, b: dict, weight: torch.Tensor, old_logp):
@@ -223,11 +241,19 @@ class Trainer:
         entropy bonus."""
         cfg = self.cfg
         t, k, n, o = b["obs"].shape
+        factored = weight.dim() == 4  # credit = factors: (T, K, N, 3), one weight per factor
         if cfg.normalize_advantage and weight.numel() > 1:
-            weight = (weight - weight.mean()) / (weight.std() + 1e-8)
+            dims = tuple(range(weight.dim() - 1)) if factored else None
+            mean = weight.mean() if dims is None else weight.mean(dim=dims)
+            std = weight.std() if dims is None else weight.std(dim=dims)
+            weight = (weight - mean) / (std + 1e-8)
         log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
-        logp = log_pi.gather(1, b["actions"].reshape(-1, 1).long()).reshape(t, k, n)
-        w = weight if weight.dim() == 3 else weight[..., None]
+        actions = b["actions"].reshape(-1).long()
+        if factored:
+            logp = factor_log_probs(log_pi, actions, self.layout).reshape(t, k, n, -1)
+        else:
+            logp = log_pi.gather(1, actions[:, None]).reshape(t, k, n)
+        w = weight if weight.dim() >= 3 else weight[..., None]
         if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
             if old_logp is None:
                 old_logp = logp.detach()
@@ -236,6 +262,8 @@ class Trainer:
             surrogate = torch.minimum(ratio * w, clipped * w)
         else:
             surrogate = w * logp
+        if factored:
+            surrogate = surrogate.sum(dim=-1)
         actor_loss = -surrogate.sum(dim=(0, 2)).mean()
         entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
         if cfg.entropy_coef > 0:

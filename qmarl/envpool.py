@@ -13,6 +13,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from qmarl.layout import REWARD_TERMS
+
 __all__ = ["EnvPool", "env_sizes"]
 
 
@@ -46,6 +48,11 @@ def _step(env, actions):
     info["reward_shares"] = [
         float(infos[a].get("reward_share", rewards[a] / len(acts))) for a in env.possible_agents
     ]
+    # and, where reported, the share's weighted terms (quality, delay, balance, warehouse)
+    if all("reward_terms" in infos[a] for a in env.possible_agents):
+        info["reward_terms"] = [
+            [float(infos[a]["reward_terms"][t]) for t in REWARD_TERMS] for a in env.possible_agents
+        ]
     return (
         _obs_matrix(env, obs),
         np.asarray(env.state(), np.float32),

@@ -14,7 +14,25 @@ from dataclasses import dataclass
 
 from qmarl.errors import ConfigError
 
-__all__ = ["FactoryLayout"]
+__all__ = ["FACTOR_CREDIT", "REWARD_TERMS", "FactoryLayout"]
+
+# eq. 6's weighted terms of one AMR's reward share, as the env reports them in
+# ``infos[agent]["reward_terms"]`` (factory3d.logistics.REWARD_TERMS is the factory's copy;
+# tests/test_boundaries.py checks that both agree)
+REWARD_TERMS = ("quality", "delay", "balance", "warehouse")
+
+# Which reward terms each action factor (destination, quantity, QC) moves, directly or through
+# the loads it leaves (credit = "factors"): the destination sets the trip (eq. 3) and which
+# warehouse fills (eq. 5); the quantity sets the AMR's clipped load (eq. 4) and the warehouse's
+# inflow (eq. 5); QC changes the precision (eq. 2), the trip (detour and tau_qual, eq. 3) and,
+# by removing defects, the load and what is delivered (eqs. 4-5). Paths left out: the quantity's
+# effect on the mixed precision of a later load (eq. 2), whose expectation is unchanged when
+# every intake draws its precision from the same set.
+FACTOR_CREDIT = {
+    "destination": ("delay", "warehouse"),
+    "quantity": ("balance", "warehouse"),
+    "qc": ("quality", "delay", "balance", "warehouse"),
+}
 
 
 @dataclass(frozen=True)

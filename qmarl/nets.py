@@ -137,66 +137,122 @@ class QuantumActor(nn.Module):
         return self.beta * z[:, : self.n_actions]
 
 
-class QuantumCritic(nn.Module):
-    """Centralised quantum critic: V(s) = beta_c * <Z_0>(s), 2-variable dense encoding."""
+class _TermCritic(nn.Module):
+    """A critic that predicts the value of each of ``n_terms`` reward terms (1: the reward).
+
+    ``term_totals(s, z) -> (B, n_terms)``: the team's value of each term; ``forward`` sums them
+    into ``V(s)``. ``per_agent_terms(s, z) -> (B, N, n_terms)``: each agent's share of them,
+    ``V_j(s) / N`` for a centralised critic (a state-only baseline, so the policy gradient stays
+    unbiased), the heads ``v_j(z^n)`` for VDN (``credit = "shares"`` uses their sum,
+    ``credit = "factors"`` the terms, docs/learning.md).
+    """
+
+    n_terms: int = 1
+
+    def forward(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        return self.term_totals(state, obs).sum(dim=-1)
+
+    def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[1]
+        return (self.term_totals(state, obs) / n)[:, None].expand(-1, n, -1)
+
+
+class QuantumCritic(_TermCritic):
+    """Centralised quantum critic: V(s) = beta_c * <Z_0>(s), 2-variable dense encoding.
+
+    With ``n_terms > 1`` the value of reward term j is ``beta_c <Z_{r_j}>`` on readout qubits
+    spread evenly over the register (a readout, not a parameter), and V their sum.
+    """
 
     def __init__(
-        self, n_state: int, beta: float = 35.0, n_rotations: int = 54, seed: int = 1, **vqc
+        self,
+        n_state: int,
+        beta: float = 35.0,
+        n_rotations: int = 54,
+        seed: int = 1,
+        n_terms: int = 1,
+        **vqc,
     ):
         super().__init__()
-        self.beta = beta
+        self.beta, self.n_terms = beta, n_terms
         n_qubits = max(1, math.ceil(n_state / 2))
+        if n_terms > n_qubits:
+            raise ConfigError(f"a {n_qubits}-qubit critic cannot read {n_terms} reward terms")
+        qubits = [j * n_qubits // n_terms for j in range(n_terms)]
         self.vqc = VQC(
             n_qubits,
             n_state,
             "dense2",
             n_rotations=n_rotations,
-            readout=Readout("z", qubits=[0]),
+            readout=Readout("z", qubits=qubits),
             seed=seed,
             **vqc,
         )
 
-    def forward(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
-        return self.beta * self.vqc(state)[:, 0]
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        return self.beta * self.vqc(state)[:, : self.n_terms]
 
 
 class ClassicalActor(nn.Module):
-    """A linear-tanh policy network on one agent's observation."""
+    """A linear-tanh policy network on one agent's observation.
 
-    def __init__(self, n_obs: int, n_actions: int, hidden: list[int], seed: int = 0):
+    ``layout`` given: the factored head, one output per action-factor value summed per action
+    (``logit(i, p, q) = f_i + g_p + h_q``, the classical twin of the quantum factored readout);
+    else one output per action."""
+
+    def __init__(
+        self,
+        n_obs: int,
+        n_actions: int,
+        hidden: list[int],
+        seed: int = 0,
+        layout: FactoryLayout | None = None,
+    ):
         super().__init__()
-        self.net = _mlp([n_obs, *hidden, n_actions], seed)
+        factors = None if layout is None else factor_matrix(layout)
+        self.register_buffer("factors", factors)
+        out = n_actions if factors is None else factors.shape[0]
+        self.net = _mlp([n_obs, *hidden, out], seed)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
+        y = self.net(obs)
+        return y if self.factors is None else y @ self.factors.to(y.dtype)
 
 
-class MLPCritic(nn.Module):
-    """A classical centralised critic on the state (Comp1, hybrid A2C after Schenk et al.)."""
+class MLPCritic(_TermCritic):
+    """A classical centralised critic on the state (Comp1, hybrid A2C after Schenk et al.);
+    ``n_terms`` outputs, one per reward term."""
 
-    def __init__(self, n_state: int, hidden: list[int], seed: int = 1):
+    def __init__(self, n_state: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
         super().__init__()
-        self.net = _mlp([n_state, *hidden, 1], seed)
+        self.n_terms = n_terms
+        self.net = _mlp([n_state, *hidden, n_terms], seed)
 
-    def forward(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
-        return self.net(state)[:, 0]
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        return self.net(state)
 
 
-class VDNCritic(nn.Module):
-    """VDN value decomposition: V(s) = sum_n v(z^n), one shared head on each agent's observation."""
+class VDNCritic(_TermCritic):
+    """VDN value decomposition: V(s) = sum_n v(z^n), one shared head on each agent's observation
+    (``n_terms`` outputs, one per reward term)."""
 
-    def __init__(self, n_obs: int, hidden: list[int], seed: int = 1):
+    def __init__(self, n_obs: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
         super().__init__()
-        self.head = _mlp([n_obs, *hidden, 1], seed)
+        self.n_terms = n_terms
+        self.head = _mlp([n_obs, *hidden, n_terms], seed)
+
+    def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Each agent's ``v_j(z^n)``: (B, N, n_obs) -> (B, N, n_terms)."""
+        b, n, d = obs.shape
+        return self.head(obs.reshape(b * n, d)).reshape(b, n, self.n_terms)
 
     def per_agent(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Each agent's value ``v(z^n)``: (B, N, n_obs) -> (B, N)."""
-        b, n, d = obs.shape
-        return self.head(obs.reshape(b * n, d)).reshape(b, n)
+        return self.per_agent_terms(state, obs).sum(dim=-1)
 
-    def forward(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """``obs``: (B, N, n_obs) -> (B,)."""
-        return self.per_agent(state, obs).sum(dim=1)
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """``obs``: (B, N, n_obs) -> (B, n_terms)."""
+        return self.per_agent_terms(state, obs).sum(dim=1)
 
 
 class RandomActor(nn.Module):

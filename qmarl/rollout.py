@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from qmarl.envpool import EnvPool
+from qmarl.errors import QmarlError
 from qmarl.nets import RandomActor
 
 __all__ = ["Episode", "Policy", "Round", "choose_actions", "rollout"]
@@ -88,6 +89,18 @@ class Round:
     def shares(self) -> np.ndarray:
         """(K, N) each agent's share of the shared reward."""
         return np.array([info["reward_shares"] for info in self.infos])
+
+    @property
+    def terms(self) -> np.ndarray:
+        """(K, N, 4) each agent's share split into eq. 6's weighted terms (quality, delay,
+        balance, warehouse), where the environment reports them (``credit = "factors"``)."""
+        try:
+            return np.array([info["reward_terms"] for info in self.infos])
+        except KeyError:
+            raise QmarlError(
+                "credit = factors needs infos[agent]['reward_terms'] from the environment; "
+                "this environment does not report them"
+            ) from None
 
 
 @dataclass

@@ -24,6 +24,7 @@ from torch import nn
 from qmarl.errors import ConfigError
 from qmarl.layout import FactoryLayout
 from qmarl.nets import (
+    READOUTS,
     ClassicalActor,
     MLPCritic,
     QuantumActor,
@@ -73,11 +74,20 @@ class Scheme:
         return known | options
 
     def build(
-        self, sizes: Sizes, seed: int, grad: str = "backprop", options: dict | None = None
+        self,
+        sizes: Sizes,
+        seed: int,
+        grad: str = "backprop",
+        options: dict | None = None,
+        value_terms: int = 1,
     ) -> tuple[nn.Module, nn.Module | None]:
-        """``(actor, critic)``; the critic is None for the schemes that do not learn."""
+        """``(actor, critic)``; the critic is None for the schemes that do not learn. The critic
+        predicts ``value_terms`` reward terms (1: the reward; ``credit = "factors"``: eq. 6's four
+        weighted terms)."""
         opts = self.resolve(options or {})
         extra = {"grad": grad} if self.quantum else {}
+        if self.learns:
+            extra["value_terms"] = value_terms
         return self.builder(tuple(sizes), seed, **extra, **opts)
 
 
@@ -95,6 +105,7 @@ def _proposed(
     sizes: Sizes,
     seed: int,
     grad: str = "backprop",
+    value_terms: int = 1,
     *,
     beta_actor: float = 3.0,
     beta_critic: float = 35.0,
@@ -103,13 +114,15 @@ def _proposed(
     wiring: str = "natural",
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    return actor, QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, grad=grad)
+    critic = QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, value_terms, grad=grad)
+    return actor, critic
 
 
 def _comp1(
     sizes: Sizes,
     seed: int,
     grad: str = "backprop",
+    value_terms: int = 1,
     *,
     beta_actor: float = 3.0,
     n_rotations: int = 54,
@@ -118,22 +131,40 @@ def _comp1(
     critic_hidden: int = 3,
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    return actor, MLPCritic(sizes[2], [critic_hidden], seed=seed + 1)
+    return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)
 
 
-def _comp2(sizes: Sizes, seed: int, *, actor_hidden: int = 4, critic_hidden: int = 3):
+def _classical_layout(sizes: Sizes, readout: str) -> FactoryLayout | None:
+    """The factored head's layout (``readout = "factored"``), None for one output per action."""
+    if readout not in READOUTS:
+        raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {readout!r}")
+    n, o, _, a = sizes
+    return FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+
+
+def _comp2(
+    sizes: Sizes,
+    seed: int,
+    value_terms: int = 1,
+    *,
+    actor_hidden: int = 4,
+    critic_hidden: int = 3,
+    readout: str = "paper",
+):
     _, o, _, a = sizes
     return (
-        ClassicalActor(o, a, [actor_hidden], seed=seed),
-        VDNCritic(o, [critic_hidden], seed=seed + 1),
+        ClassicalActor(o, a, [actor_hidden], seed, _classical_layout(sizes, readout)),
+        VDNCritic(o, [critic_hidden], seed + 1, value_terms),
     )
 
 
-def _comp3(sizes: Sizes, seed: int, *, hidden: int = 136):
+def _comp3(
+    sizes: Sizes, seed: int, value_terms: int = 1, *, hidden: int = 136, readout: str = "paper"
+):
     _, o, _, a = sizes
     return (
-        ClassicalActor(o, a, [hidden, hidden], seed=seed),
-        VDNCritic(o, [hidden, hidden], seed=seed + 1),
+        ClassicalActor(o, a, [hidden, hidden], seed, _classical_layout(sizes, readout)),
+        VDNCritic(o, [hidden, hidden], seed + 1, value_terms),
     )
 
 

@@ -8,6 +8,7 @@
     python scripts/diagnose_learning.py lightcone   # which inputs each readout qubit can see
     python scripts/diagnose_learning.py capacity    # can each actor represent the rule at all?
     python scripts/diagnose_learning.py quantity [RUN_DIR ...]  # the quantity's delayed credit
+    python scripts/diagnose_learning.py terms       # each factor's signal in each reward term
 
 Every number is a mean over held-out evaluation seeds; the physics comes from the exact round
 cache when it is warm (``qmarl physics warm``), so each subcommand takes seconds to minutes.
@@ -27,7 +28,7 @@ from qmarl.config import TrainConfig
 from qmarl.ctde import Policy, build_models
 from qmarl.envpool import env_sizes
 from qmarl.evaluate import EVAL_SEED_OFFSET, load_policy
-from qmarl.layout import FactoryLayout
+from qmarl.layout import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
 
 SEEDS = 20
 
@@ -40,7 +41,7 @@ def play(env, choose, seeds=SEEDS, gamma=0.99, offset=EVAL_SEED_OFFSET, rng_offs
     for e in range(seeds):
         rng = np.random.default_rng(rng_offset + e)
         obs, _ = env.reset(seed=offset + e)
-        rewards, xs, acts, shares = [], [], [], []
+        rewards, xs, acts, shares, terms = [], [], [], [], []
         while env.agents:
             x = np.stack([obs[a] for a in env.possible_agents])
             a = np.asarray(choose(x, rng))
@@ -51,6 +52,7 @@ def play(env, choose, seeds=SEEDS, gamma=0.99, offset=EVAL_SEED_OFFSET, rng_offs
             )
             rewards.append(r[env.possible_agents[0]])
             shares.append([infos[ag]["reward_share"] for ag in env.possible_agents])
+            terms.append([list(infos[ag]["reward_terms"].values()) for ag in env.possible_agents])
         r = np.asarray(rewards)
         disc = [sum(gamma**i * x for i, x in enumerate(r[t:])) for t in (0, len(r) // 2)]
         out.append(
@@ -61,6 +63,7 @@ def play(env, choose, seeds=SEEDS, gamma=0.99, offset=EVAL_SEED_OFFSET, rng_offs
                 "obs": np.array(xs),
                 "actions": np.array(acts),
                 "shares": np.array(shares),
+                "terms": np.array(terms),
             }
         )
     return out
@@ -335,6 +338,66 @@ def cmd_quantity(args) -> None:
         print(f"  {run}: P(largest quantity) by own-load bin (as above): {by_bin}")
 
 
+def cmd_terms(args) -> None:
+    """How much of an AMR's discounted return-to-go each reward term carries, and how much of
+    it each action factor moves (random walk, never QC, 40 episodes): the signal a factor's
+    policy gradient sees, and the noise the terms it does not move add to it."""
+    env = _env()
+    lay = FactoryLayout.from_sizes(*[env_sizes(env)[i] for i in (0, 1, 3)])
+    m, levels, _ = lay.factors
+    names = list(REWARD_TERMS)
+
+    def random_never_qc(x, rng):
+        n = len(x)
+        return lay.action(rng.integers(0, m, n), rng.integers(0, levels, n), np.zeros(n, int))
+
+    res = play(env, random_never_qc, seeds=40)
+    rtg = []
+    for r in res:  # (T, N, J) discounted return-to-go of every term
+        g, run = np.zeros_like(r["terms"]), np.zeros_like(r["terms"][0])
+        for t in range(len(g) - 1, -1, -1):
+            run = r["terms"][t] + 0.99 * run
+            g[t] = run
+        rtg.append(g)
+    g = np.concatenate(rtg).reshape(-1, len(names))
+    per_round = np.concatenate([r["terms"] for r in res]).reshape(-1, len(names))
+    load = np.concatenate([r["obs"][..., lay.own_load].ravel() for r in res])
+    dest, level, _ = (
+        np.concatenate(f).ravel() for f in zip(*[lay.split(r["actions"]) for r in res], strict=True)
+    )
+    print("per AMR and round, std of each weighted term and of its discounted return-to-go")
+    print("  term        round   return-to-go")
+    for j, name in enumerate(names):
+        print(f"  {name:10s} {per_round[:, j].std():6.3f}   {g[:, j].std():6.2f}")
+    print(f"  {'share':10s} {per_round.sum(1).std():6.3f}   {g.sum(1).std():6.2f}")
+
+    def effect(mask_a, mask_b, cols):
+        x, y = g[mask_a][:, cols].sum(1), g[mask_b][:, cols].sum(1)
+        se = np.sqrt(x.var() / len(x) + y.var() / len(y))
+        return x.mean() - y.mean(), se
+
+    for factor, choice, bins in (
+        ("quantity (largest - smallest)", level == levels - 1, [0.0, 0.2, 0.4, 0.6, 1.01]),
+        ("destination (W2 - W1)", dest == 1, [0.0, 1.01]),
+    ):
+        key = "quantity" if factor.startswith("quantity") else "destination"
+        credited = [names.index(t) for t in FACTOR_CREDIT[key]]
+        print(f"{factor}: effect on the return-to-go +- its standard error, by own load")
+        print(
+            "  own load      n   per term (" + ", ".join(names) + ")   whole share   credited terms"
+        )
+        for lo, hi in zip(bins[:-1], bins[1:], strict=True):
+            k = (load >= lo) & (load < hi)
+            per = [effect(k & choice, k & ~choice, [j])[0] for j in range(len(names))]
+            tot, tot_se = effect(k & choice, k & ~choice, list(range(len(names))))
+            cr, cr_se = effect(k & choice, k & ~choice, credited)
+            print(
+                f"  [{lo:.1f}, {min(hi, 1):.1f})  {k.sum():5d}   "
+                + " ".join(f"{v:+6.2f}" for v in per)
+                + f"   {tot:+6.2f} +- {tot_se:4.2f}   {cr:+6.2f} +- {cr_se:4.2f}"
+            )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -344,6 +407,7 @@ def main(argv=None) -> int:
     sub.add_parser("factors").set_defaults(fn=cmd_factors)
     sub.add_parser("lightcone").set_defaults(fn=cmd_lightcone)
     sub.add_parser("capacity").set_defaults(fn=cmd_capacity)
+    sub.add_parser("terms").set_defaults(fn=cmd_terms)
     q = sub.add_parser("quantity")
     q.add_argument("runs", nargs="*")
     q.set_defaults(fn=cmd_quantity)

@@ -18,6 +18,24 @@ def test_table_iv_keys_are_the_same_list_in_both_packages():
     assert tuple(factory3d.TABLE4) == TABLE4_KEYS == tuple(TABLE4_LABELS)
 
 
+def test_reward_terms_are_the_same_list_in_both_packages_and_sum_to_the_share():
+    from factory3d.logistics import REWARD_TERMS as FACTORY_TERMS
+    from qmarl.layout import REWARD_TERMS
+
+    assert FACTORY_TERMS == REWARD_TERMS
+    env = factory3d.make_env("lcd_factory", seed=3, episode_rounds=2)
+    env.reset(seed=3)
+    _, rewards, _, _, infos = env.step({a: 5 for a in env.agents})
+    shares = [infos[a]["reward_share"] for a in env.possible_agents]
+    terms = [sum(infos[a]["reward_terms"].values()) for a in env.possible_agents]
+    first = env.possible_agents[0]
+    assert tuple(infos[first]["reward_terms"]) == REWARD_TERMS
+    np.testing.assert_allclose(terms, shares, atol=1e-9)
+    assert abs(sum(shares) - rewards[first]) < 1e-9
+    # the delay term is w_d u^d: every trip costs time
+    assert all(infos[a]["reward_terms"]["delay"] < 0 for a in env.possible_agents)
+
+
 def test_env_infos_carry_every_key_the_learner_reads():
     env = factory3d.make_env("lcd_factory", seed=3, episode_rounds=2)
     env.reset(seed=3)
