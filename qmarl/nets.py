@@ -10,6 +10,9 @@ three action factors (destination, quantity, QC) one qubit, ``logit(i, p, q) = b
 <Z_{M+p}> + <Z_{M+|P|+q}>)``, so the policy is a product of three small softmaxes (same
 parameters, a better readout). Classical networks are linear layers with tanh; the
 classical schemes' critics are VDN-style: one small value head per agent observation, summed.
+Every critic can predict the value of each of eq. 6's weighted reward terms instead of the
+reward alone (``n_terms``, for ``credit = "factors"``), and every learning actor has a
+factored form (quantum: the factored readout; classical: a factored head).
 """
 
 from __future__ import annotations
@@ -142,19 +145,33 @@ class _TermCritic(nn.Module):
 
     ``term_totals(s, z) -> (B, n_terms)``: the team's value of each term; ``forward`` sums them
     into ``V(s)``. ``per_agent_terms(s, z) -> (B, N, n_terms)``: each agent's share of them,
-    ``V_j(s) / N`` for a centralised critic (a state-only baseline, so the policy gradient stays
-    unbiased), the heads ``v_j(z^n)`` for VDN (``credit = "shares"`` uses their sum,
-    ``credit = "factors"`` the terms, docs/learning.md).
+    ``V_j(s) / N`` for a centralised critic with the team's view (a state-only baseline, so the
+    policy gradient stays unbiased), ``V_j(s^n)`` with the agents' view (``agent_index``: agent
+    n's state ``s^n`` is ``s`` with n's own entries first, MAPPO's agent-specific global state,
+    Yu et al. 2022), the heads ``v_j(z^n)`` for VDN (``credit = "shares"`` uses their sum,
+    ``credit = "factors"`` the terms, docs/learning.md). Subclasses with a network on the state
+    implement ``_terms(s) -> (B, n_terms)``.
     """
 
     n_terms: int = 1
 
+    def _view(self, agent_index) -> None:
+        self.register_buffer("agent_index", agent_index)
+
     def forward(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
         return self.term_totals(state, obs).sum(dim=-1)
 
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        if self.agent_index is None:
+            return self._terms(state)
+        return self.per_agent_terms(state, obs).sum(dim=1)
+
     def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        n = obs.shape[1]
-        return (self.term_totals(state, obs) / n)[:, None].expand(-1, n, -1)
+        if self.agent_index is None:
+            n = obs.shape[1]
+            return (self._terms(state) / n)[:, None].expand(-1, n, -1)
+        b, (n, s) = state.shape[0], self.agent_index.shape
+        return self._terms(state[:, self.agent_index].reshape(b * n, s)).reshape(b, n, -1)
 
 
 class QuantumCritic(_TermCritic):
@@ -171,10 +188,12 @@ class QuantumCritic(_TermCritic):
         n_rotations: int = 54,
         seed: int = 1,
         n_terms: int = 1,
+        agent_index: torch.Tensor | None = None,
         **vqc,
     ):
         super().__init__()
         self.beta, self.n_terms = beta, n_terms
+        self._view(agent_index)
         n_qubits = max(1, math.ceil(n_state / 2))
         if n_terms > n_qubits:
             raise ConfigError(f"a {n_qubits}-qubit critic cannot read {n_terms} reward terms")
@@ -189,7 +208,7 @@ class QuantumCritic(_TermCritic):
             **vqc,
         )
 
-    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+    def _terms(self, state: torch.Tensor) -> torch.Tensor:
         return self.beta * self.vqc(state)[:, : self.n_terms]
 
 
@@ -223,12 +242,20 @@ class MLPCritic(_TermCritic):
     """A classical centralised critic on the state (Comp1, hybrid A2C after Schenk et al.);
     ``n_terms`` outputs, one per reward term."""
 
-    def __init__(self, n_state: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
+    def __init__(
+        self,
+        n_state: int,
+        hidden: list[int],
+        seed: int = 1,
+        n_terms: int = 1,
+        agent_index: torch.Tensor | None = None,
+    ):
         super().__init__()
         self.n_terms = n_terms
+        self._view(agent_index)
         self.net = _mlp([n_state, *hidden, n_terms], seed)
 
-    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+    def _terms(self, state: torch.Tensor) -> torch.Tensor:
         return self.net(state)
 
 
@@ -239,6 +266,7 @@ class VDNCritic(_TermCritic):
     def __init__(self, n_obs: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
         super().__init__()
         self.n_terms = n_terms
+        self._view(None)
         self.head = _mlp([n_obs, *hidden, n_terms], seed)
 
     def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,10 @@
 | comp4 | random walk | none | 0 |
 | rule | hand-written heuristic (:class:`qmarl.nets.RuleActor`) | none | 0 |
 
+Those are the paper's networks (``configs/paper.toml``). The tuned configs (``credit =
+"factors"``, factored heads, comp1 ``critic_hidden = 2``) give proposed 54 + 54 = 108 (the
+critic reads four qubits), comp1 54 + 46 = 100, comp2 66 + 43 = 109, comp3 20,678 + 20,404.
+
 Each scheme is one builder function; its keyword-only arguments are the scheme's model
 options (the ``[model.<scheme>]`` table of a config), with the paper's values as defaults.
 """
@@ -19,6 +23,7 @@ import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import torch
 from torch import nn
 
 from qmarl.errors import ConfigError
@@ -112,9 +117,13 @@ def _proposed(
     n_rotations: int = 54,
     readout: str = "paper",
     wiring: str = "natural",
+    critic_view: str = "team",
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    critic = QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, value_terms, grad=grad)
+    index = _agent_index(sizes, critic_view)
+    critic = QuantumCritic(
+        sizes[2], beta_critic, n_rotations, seed + 1, value_terms, index, grad=grad
+    )
     return actor, critic
 
 
@@ -129,9 +138,26 @@ def _comp1(
     readout: str = "paper",
     wiring: str = "natural",
     critic_hidden: int = 3,
+    critic_view: str = "team",
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)
+    index = _agent_index(sizes, critic_view)
+    return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms, index)
+
+
+CRITIC_VIEWS = ("team", "agent")
+
+
+def _agent_index(sizes: Sizes, view: str) -> torch.Tensor | None:
+    """A centralised critic's view: ``team`` (one ``V(s)``, split ``V(s) / N`` per agent, the
+    paper) or ``agent`` (``V(s^n)`` on each agent's view of the state,
+    :meth:`FactoryLayout.agent_state_index`); the index of the agents' views, or None."""
+    if view not in CRITIC_VIEWS:
+        raise ConfigError(f"critic_view must be one of {', '.join(CRITIC_VIEWS)}, got {view!r}")
+    if view == "team":
+        return None
+    n, o, s, a = sizes
+    return torch.tensor(FactoryLayout.from_sizes(n, o, a).agent_state_index(s))
 
 
 def _classical_layout(sizes: Sizes, readout: str) -> FactoryLayout | None:
