@@ -8,7 +8,6 @@
   Control Using Generalized Advantage Estimation", arXiv:1506.02438, section 3): the TD
   residual ``delta_t`` on the online critic and ``A_t = sum_l (gamma lambda)^l delta_{t+l}``,
   computed backwards; the critic regresses on the lambda-returns ``A_t + V(s_t)``.
-* ``factor_advantages``, ``factor_log_probs``: per-factor credit (``credit = "factors"``).
 
 Both bootstrap with 0 after the episode's last round (``done_t = 1``).
 """
@@ -55,7 +54,7 @@ def gae(critic, b: dict, rewards: torch.Tensor, gamma: float, lam: float):
 
     ``delta_t = r_t + gamma V(s_{t+1}) (1 - done_t) - V(s_t)``,
     ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``; returns ``(A, A + V)``, the second
-    being the lambda-returns the critic regresses on (per agent for shares and terms).
+    being the lambda-returns the critic regresses on (summed over agents for shares and terms).
     """
     t, k = rewards.shape[:2]
     obs = b["obs"].shape[2:]
@@ -76,7 +75,8 @@ def gae(critic, b: dict, rewards: torch.Tensor, gamma: float, lam: float):
     for i in range(t - 1, -1, -1):
         running = delta[i] + gamma * lam * not_done[i] * running
         adv[i] = running
-    return adv, adv + v
+    returns = adv + v
+    return adv, returns.sum(dim=2) if rewards.dim() >= 3 else returns
 
 
 def factor_advantages(term_adv: torch.Tensor) -> torch.Tensor:

@@ -228,18 +228,9 @@ class Trainer:
             return (y**2).sum(dim=0).mean(), y.detach()
         t, k, n, o = b["obs"].shape
         s, z = b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o)
-        weight = factor_advantages(adv) if adv.dim() == 4 else adv
-        if returns.dim() >= 3 and self.critic.agent_index is not None:
-            # the agents' view: V(s^n) regresses on agent n's own lambda-returns
-            v = self.critic.per_agent_terms(s, z).reshape(t, k, n, -1)
-            v = v if returns.dim() == 4 else v.sum(dim=-1)
-            sq = (v - returns) ** 2
-            return sq.sum(dim=tuple(d for d in range(sq.dim()) if d != 1)).mean(), weight
-        if returns.dim() >= 3:  # per-agent returns: the team's value regresses on their sum
-            returns = returns.sum(dim=2)
         if returns.dim() == 3:  # credit = factors: one value per reward term
             v = self.critic.term_totals(s, z).reshape(t, k, -1)
-            return ((v - returns) ** 2).sum(dim=(0, 2)).mean(), weight
+            return ((v - returns) ** 2).sum(dim=(0, 2)).mean(), factor_advantages(adv)
         v = self.critic(s, z)
         return ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean(), adv
 

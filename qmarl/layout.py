@@ -87,17 +87,6 @@ class FactoryLayout:
         wh = list(range(self.warehouses.start, self.warehouses.stop))
         return [wh + list(range(self.bits)), [self.own_load], [self.precision]]
 
-    def agent_state_index(self, n_state: int) -> list[list[int]]:
-        """For each agent n, the entries of the state ``s`` (AMR loads, last delays, then the
-        warehouses, precision and t / T) in agent n's view: the per-AMR blocks rolled so that
-        n's own load and last delay come first, the shared entries unchanged."""
-        n = self.n_agents
-        shared = list(range(2 * n, n_state))
-        return [
-            [(k + j) % n for j in range(n)] + [n + (k + j) % n for j in range(n)] + shared
-            for k in range(n)
-        ]
-
     def lightcone_order(self, n_qubits: int, radius: int, readout: list[list[int]]) -> list[int]:
         """A wiring of the observation onto the qubits: ``order[q]`` is the entry encoded on
         qubit ``q``, chosen so that every action factor's readout qubits (``readout[f]``) have

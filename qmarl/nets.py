@@ -145,33 +145,19 @@ class _TermCritic(nn.Module):
 
     ``term_totals(s, z) -> (B, n_terms)``: the team's value of each term; ``forward`` sums them
     into ``V(s)``. ``per_agent_terms(s, z) -> (B, N, n_terms)``: each agent's share of them,
-    ``V_j(s) / N`` for a centralised critic with the team's view (a state-only baseline, so the
-    policy gradient stays unbiased), ``V_j(s^n)`` with the agents' view (``agent_index``: agent
-    n's state ``s^n`` is ``s`` with n's own entries first, MAPPO's agent-specific global state,
-    Yu et al. 2022), the heads ``v_j(z^n)`` for VDN (``credit = "shares"`` uses their sum,
-    ``credit = "factors"`` the terms, docs/learning.md). Subclasses with a network on the state
-    implement ``_terms(s) -> (B, n_terms)``.
+    ``V_j(s) / N`` for a centralised critic (a state-only baseline, so the policy gradient stays
+    unbiased), the heads ``v_j(z^n)`` for VDN (``credit = "shares"`` uses their sum,
+    ``credit = "factors"`` the terms, docs/learning.md).
     """
 
     n_terms: int = 1
 
-    def _view(self, agent_index) -> None:
-        self.register_buffer("agent_index", agent_index)
-
     def forward(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
         return self.term_totals(state, obs).sum(dim=-1)
 
-    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
-        if self.agent_index is None:
-            return self._terms(state)
-        return self.per_agent_terms(state, obs).sum(dim=1)
-
     def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        if self.agent_index is None:
-            n = obs.shape[1]
-            return (self._terms(state) / n)[:, None].expand(-1, n, -1)
-        b, (n, s) = state.shape[0], self.agent_index.shape
-        return self._terms(state[:, self.agent_index].reshape(b * n, s)).reshape(b, n, -1)
+        n = obs.shape[1]
+        return (self.term_totals(state, obs) / n)[:, None].expand(-1, n, -1)
 
 
 class QuantumCritic(_TermCritic):
@@ -188,12 +174,10 @@ class QuantumCritic(_TermCritic):
         n_rotations: int = 54,
         seed: int = 1,
         n_terms: int = 1,
-        agent_index: torch.Tensor | None = None,
         **vqc,
     ):
         super().__init__()
         self.beta, self.n_terms = beta, n_terms
-        self._view(agent_index)
         n_qubits = max(1, math.ceil(n_state / 2))
         if n_terms > n_qubits:
             raise ConfigError(f"a {n_qubits}-qubit critic cannot read {n_terms} reward terms")
@@ -208,7 +192,7 @@ class QuantumCritic(_TermCritic):
             **vqc,
         )
 
-    def _terms(self, state: torch.Tensor) -> torch.Tensor:
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
         return self.beta * self.vqc(state)[:, : self.n_terms]
 
 
@@ -242,20 +226,12 @@ class MLPCritic(_TermCritic):
     """A classical centralised critic on the state (Comp1, hybrid A2C after Schenk et al.);
     ``n_terms`` outputs, one per reward term."""
 
-    def __init__(
-        self,
-        n_state: int,
-        hidden: list[int],
-        seed: int = 1,
-        n_terms: int = 1,
-        agent_index: torch.Tensor | None = None,
-    ):
+    def __init__(self, n_state: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
         super().__init__()
         self.n_terms = n_terms
-        self._view(agent_index)
         self.net = _mlp([n_state, *hidden, n_terms], seed)
 
-    def _terms(self, state: torch.Tensor) -> torch.Tensor:
+    def term_totals(self, state: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
         return self.net(state)
 
 
@@ -266,7 +242,6 @@ class VDNCritic(_TermCritic):
     def __init__(self, n_obs: int, hidden: list[int], seed: int = 1, n_terms: int = 1):
         super().__init__()
         self.n_terms = n_terms
-        self._view(None)
         self.head = _mlp([n_obs, *hidden, n_terms], seed)
 
     def per_agent_terms(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:

@@ -23,7 +23,6 @@ import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
 from torch import nn
 
 from qmarl.errors import ConfigError
@@ -117,13 +116,9 @@ def _proposed(
     n_rotations: int = 54,
     readout: str = "paper",
     wiring: str = "natural",
-    critic_view: str = "team",
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    index = _agent_index(sizes, critic_view)
-    critic = QuantumCritic(
-        sizes[2], beta_critic, n_rotations, seed + 1, value_terms, index, grad=grad
-    )
+    critic = QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, value_terms, grad=grad)
     return actor, critic
 
 
@@ -138,26 +133,9 @@ def _comp1(
     readout: str = "paper",
     wiring: str = "natural",
     critic_hidden: int = 3,
-    critic_view: str = "team",
 ):
     actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    index = _agent_index(sizes, critic_view)
-    return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms, index)
-
-
-CRITIC_VIEWS = ("team", "agent")
-
-
-def _agent_index(sizes: Sizes, view: str) -> torch.Tensor | None:
-    """A centralised critic's view: ``team`` (one ``V(s)``, split ``V(s) / N`` per agent, the
-    paper) or ``agent`` (``V(s^n)`` on each agent's view of the state,
-    :meth:`FactoryLayout.agent_state_index`); the index of the agents' views, or None."""
-    if view not in CRITIC_VIEWS:
-        raise ConfigError(f"critic_view must be one of {', '.join(CRITIC_VIEWS)}, got {view!r}")
-    if view == "team":
-        return None
-    n, o, s, a = sizes
-    return torch.tensor(FactoryLayout.from_sizes(n, o, a).agent_state_index(s))
+    return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)
 
 
 def _classical_layout(sizes: Sizes, readout: str) -> FactoryLayout | None:

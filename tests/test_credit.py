@@ -81,7 +81,7 @@ def test_per_term_gae_sums_to_gae_on_the_shares(scheme):
     b, terms = _batch()
     adv_terms, ret_terms = gae(critic, b, terms, 0.99, 0.95)
     adv, ret = gae(critic, b, terms.sum(dim=-1), 0.99, 0.95)
-    assert adv_terms.shape == ret_terms.shape == terms.shape
+    assert adv_terms.shape == terms.shape and ret_terms.shape == (5, 2, 4)
     torch.testing.assert_close(adv_terms.sum(dim=-1), adv, atol=1e-5, rtol=0)
     torch.testing.assert_close(ret_terms.sum(dim=-1), ret, atol=1e-5, rtol=0)
 
@@ -117,43 +117,3 @@ def test_factors_credit_trains_on_the_factory():
         assert len(rows) == 2 and all(torch.isfinite(torch.tensor(r["critic_loss"])) for r in rows)
         weights[credit] = torch.cat([p.detach().flatten() for p in trainer.actor.parameters()])
     assert not torch.allclose(weights["shares"], weights["factors"])
-
-
-def test_the_agents_view_puts_each_agents_own_entries_first():
-    """critic_view = "agent": V(s^n) on agent n's view of the state (its own load and last delay
-    first), same parameters; the team's value is the sum over the agents' views."""
-    index = LAYOUT.agent_state_index(16)
-    s = torch.arange(16.0)[None]
-    for n, row in enumerate(index):
-        view = s[0, row]
-        assert view[0] == n and view[6] == 6 + n  # own load, own last delay
-        assert sorted(row) == list(range(16)) and row[12:] == [12, 13, 14, 15]
-    cfg = _factors_cfg("proposed")
-    cfg.model["proposed"]["critic_view"] = "agent"
-    _, critic, _ = build_models(cfg, SIZES)
-    assert count_parameters(critic) == 54
-    state = torch.rand(2, 16, generator=torch.Generator().manual_seed(6))
-    obs = torch.rand(2, 6, 8)
-    per = critic.per_agent_terms(state, obs)
-    assert per.shape == (2, 6, 4)
-    torch.testing.assert_close(per[:, 3], critic._terms(state[:, index[3]]))
-    torch.testing.assert_close(critic.term_totals(state, obs), per.sum(dim=1))
-    assert not torch.allclose(per[:, 0], per[:, 1])  # the agents' values differ
-    cfg.model["proposed"]["critic_view"] = "everyone"
-    with pytest.raises(ConfigError, match="critic_view"):
-        build_models(cfg, SIZES)
-
-
-@pytest.mark.parametrize("scheme", ["proposed", "comp1"])
-def test_the_agents_view_trains_on_the_factory(scheme):
-    import factory3d
-
-    env_fn = functools.partial(factory3d.make_env, "lcd_factory", episode_rounds=3)
-    cfg = _factors_cfg(scheme, episodes=2, seed=4, epochs=2, clip_ratio=0.2)
-    cfg.model[scheme]["critic_view"] = "agent"
-    trainer = Trainer(cfg, env_fn, log=lambda *a: None, progress=False)
-    before = [p.detach().clone() for p in build_models(cfg, SIZES)[1].parameters()]
-    rows = trainer.train()
-    assert len(rows) == 2 and all(torch.isfinite(torch.tensor(r["critic_loss"])) for r in rows)
-    after = [p.detach() for p in trainer.critic.parameters()]
-    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
