@@ -23,11 +23,15 @@ import hashlib
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 import factory3d
 from factory3d import Errand, PhysicsRunner, Stop
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_fleet import random_errands  # noqa: E402  (the benchmark's random traffic)
 
 DEFAULT_CONFIGS = (
     "lcd_factory:planar:6:16,lcd_factory:wheels:6:8,lcd_factory:planar:4:3,"
@@ -35,20 +39,6 @@ DEFAULT_CONFIGS = (
     "lcd_factory_xl:planar:24:2"
 )
 JAMS = 1  # hand-made rounds per configuration: every AMR to the first warehouse with QC
-
-
-def random_errands(sc, runner: PhysicsRunner, rng: np.random.Generator) -> list[Errand]:
-    """One random joint errand: per AMR a warehouse, QC with probability 1/2, then home."""
-    c = sc.constants
-    out = []
-    for k in range(runner.n):
-        w = sc.warehouses[int(rng.integers(len(sc.warehouses)))]
-        qc = [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
-        stops = qc if rng.random() < 0.5 else []
-        out.append(
-            Errand([*stops, Stop(w, c["dwell_dock"]), Stop(runner.homes[k], c["dwell_dock"])])
-        )
-    return out
 
 
 def jam_errands(sc, runner: PhysicsRunner) -> list[Errand]:
