@@ -9,6 +9,7 @@
     python scripts/diagnose_learning.py capacity    # can each actor represent the rule at all?
     python scripts/diagnose_learning.py quantity [RUN_DIR ...]  # the quantity's delayed credit
     python scripts/diagnose_learning.py terms       # each factor's signal in each reward term
+    python scripts/diagnose_learning.py robustness RUN_DIR [RUN_DIR ...]  # Fig. 5 over seeds
 
 Every number is a mean over held-out evaluation seeds; the physics comes from the exact round
 cache when it is warm (``qmarl physics warm``), so each subcommand takes seconds to minutes.
@@ -398,6 +399,30 @@ def cmd_terms(args) -> None:
             )
 
 
+def cmd_robustness(args) -> None:
+    """Fig. 5 on trained runs (e.g. one per seed): per phase of the precision schedule (random
+    set, 61.9 %, 95.8 %, 97.1 %), the delivered precision and the QC rate, each a mean with its
+    95 % CI over the runs, each run 10 greedy plays of the 60-round schedule."""
+    import factory3d as f3d
+    from qmarl.reproduce import FIG5_PHASE_ROUNDS, confidence_interval
+    from qmarl.reproduce.orchestrate import FIG5_ROUNDS
+    from qmarl.reproduce.report import fig5_summary
+    from qmarl.reproduce.tasks import robustness_run
+
+    opts = {"precision_schedule": f3d.PrecisionSchedule.robustness(FIG5_PHASE_ROUNDS)}
+    res = [
+        fig5_summary(robustness_run(run, 10, FIG5_ROUNDS, env_factory, opts), FIG5_PHASE_ROUNDS)
+        for run in args.runs
+    ]
+    for key, fmt in (
+        ("phase_precision", "{:.1f} +- {:.1f}"),
+        ("phase_qc_rate", "{:.2f} +- {:.2f}"),
+    ):
+        cols = np.array([r[key] for r in res])
+        cells = [fmt.format(*confidence_interval(list(cols[:, j]))) for j in range(cols.shape[1])]
+        print(f"  {key:16s} " + ", ".join(cells))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -411,6 +436,9 @@ def main(argv=None) -> int:
     q = sub.add_parser("quantity")
     q.add_argument("runs", nargs="*")
     q.set_defaults(fn=cmd_quantity)
+    r = sub.add_parser("robustness")
+    r.add_argument("runs", nargs="+")
+    r.set_defaults(fn=cmd_robustness)
     h = sub.add_parser("herding")
     h.add_argument("runs", nargs="+")
     h.set_defaults(fn=cmd_herding)
