@@ -24,29 +24,13 @@ import time
 import numpy as np
 
 import factory3d
-from factory3d import Errand, PhysicsRunner, Stop
+from factory3d import PhysicsRunner
+from factory3d.errands import random_errands
 
 DEFAULT_CONFIGS = (
     "lcd_factory:planar:6,lcd_factory:wheels:6,lcd_factory_xl:planar:6,"
     "lcd_factory_xl:planar:12,lcd_factory_xl:planar:24:100"
 )
-
-
-def random_errands(sc, runner: PhysicsRunner, rng: np.random.Generator) -> list[Errand]:
-    """One random joint errand: per AMR a warehouse, QC with probability 1/2, then home."""
-    c = sc.constants
-    out = []
-    for k in range(runner.n):
-        w = sc.warehouses[int(rng.integers(len(sc.warehouses)))]
-        stops = (
-            [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
-            if rng.random() < 0.5
-            else []
-        )
-        out.append(
-            Errand([*stops, Stop(w, c["dwell_dock"]), Stop(runner.homes[k], c["dwell_dock"])])
-        )
-    return out
 
 
 def _run_share(job: tuple[str, str, int, list[int], int]) -> list[dict]:

@@ -23,15 +23,12 @@ import hashlib
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
 import factory3d
-from factory3d import Errand, PhysicsRunner, Stop
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_fleet import random_errands  # noqa: E402  (the benchmark's random traffic)
+from factory3d import Errand, PhysicsRunner
+from factory3d.errands import jam_errands, random_errands
 
 DEFAULT_CONFIGS = (
     "lcd_factory:planar:6:16,lcd_factory:wheels:6:8,lcd_factory:planar:4:3,"
@@ -39,22 +36,6 @@ DEFAULT_CONFIGS = (
     "lcd_factory_xl:planar:24:2"
 )
 JAMS = 1  # hand-made rounds per configuration: every AMR to the first warehouse with QC
-
-
-def jam_errands(sc, runner: PhysicsRunner) -> list[Errand]:
-    """Every AMR to the first warehouse with quality control: queues at every shared dock."""
-    c = sc.constants
-    return [
-        Errand(
-            [
-                Stop(sc.qc, c["dwell_qc"]),
-                Stop(sc.defect, c["dwell_qc"]),
-                Stop(sc.warehouses[0], c["dwell_dock"]),
-                Stop(home, c["dwell_dock"]),
-            ]
-        )
-        for home in runner.homes
-    ]
 
 
 def exact(value) -> object:

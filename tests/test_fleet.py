@@ -9,22 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from factory3d import Errand, PhysicsRunner, Stop, load_scenario
+from factory3d import PhysicsRunner, load_scenario
+from factory3d.errands import jam_errands, random_errands
 from factory3d.safety import SafetyEnvelope, separation
-
-
-def random_errands(sc, runner, rng):
-    """A random policy's joint errand: a uniform warehouse each, QC with probability 1/2."""
-    c = sc.constants
-    out = []
-    for k in range(runner.n):
-        w = sc.warehouses[int(rng.integers(len(sc.warehouses)))]
-        qc = [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
-        stops = qc if rng.random() < 0.5 else []
-        out.append(
-            Errand([*stops, Stop(w, c["dwell_dock"]), Stop(runner.homes[k], c["dwell_dock"])])
-        )
-    return out
 
 
 def contacts_and_timeouts(name, drive, n, rounds):
@@ -251,18 +238,7 @@ def _recorded_rounds() -> list:
     first warehouse with QC (queues at every shared dock), then random traffic."""
     sc = load_scenario("lcd_factory")
     runner = PhysicsRunner(sc, drive="planar")
-    c = sc.constants
-    jam = [
-        Errand(
-            [
-                Stop(sc.qc, c["dwell_qc"]),
-                Stop(sc.defect, c["dwell_qc"]),
-                Stop(sc.warehouses[0], c["dwell_dock"]),
-                Stop(home, c["dwell_dock"]),
-            ]
-        )
-        for home in runner.homes
-    ]
+    jam = jam_errands(sc, runner)
     rounds = [_round_digest(runner, jam)]
     for i in range(5):
         errands = random_errands(sc, runner, np.random.default_rng([13, i]))
