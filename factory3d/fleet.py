@@ -23,14 +23,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from factory3d.docks import DockQueues
-from factory3d.kinematics import (
-    ACCEL,
-    TURN_RATE,
-    pure_pursuit,
-    scalar_max,
-    scalar_min,
-    stopping_speed,
-)
+from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.numerics import cabs, kernel, np_max, np_min
 from factory3d.safety import SafetyEnvelope
 from factory3d.scenario import Station
 from factory3d.traffic import Traffic
@@ -88,6 +82,39 @@ def has_events(result: RoundResult) -> bool:
     return bool(result.robot_contacts.any() or result.timed_out.any())
 
 
+@kernel
+def _track(z, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, remaining, look, limit):
+    """Progress along the paths: each robot's progress point ``prog`` (flat indices, updated)
+    moves to the nearest path point in a window of ``LOOK_WINDOW`` ahead (the first nearest,
+    as ``argmin``); per robot the remaining path length, the look-ahead point (``per_m``
+    points per metre, further ahead the faster it drives) and the speed limit there."""
+    for k in range(z.size):
+        p, end = prog[k], last[k]
+        best, step = np.inf, 0
+        for w in range(LOOK_WINDOW):
+            d = path_xy[min(p + w, end)] - z[k]
+            dist = cabs(d.real, d.imag)
+            if dist < best:
+                best, step = dist, w
+        p = prog[k] = min(p + step, end)
+        remaining[k] = length[k] - path_s[p]
+        ahead = (0.5 + 0.5 * abs(v_cmd[k])) * per_m + 1
+        look[k] = path_xy[min(p + int(ahead), end)]
+        limit[k] = path_v[p]
+
+
+@kernel
+def _align(parked, dock_yaw, yaw, omega) -> None:
+    """Robots dwelling at a station (or done, in their bay) turn in place to its heading
+    (either way round: the footprint is symmetric), as a docking station aligns them, so
+    they do not stick out into the lane; ``omega`` of the others is kept."""
+    for k in range(yaw.size):
+        if parked[k]:
+            err = (dock_yaw[k] - yaw[k] + np.pi / 2) % np.pi - np.pi / 2
+            if abs(err) > ALIGN_TOL:
+                omega[k] = np_min(np_max(ALIGN_GAIN * err, -TURN_RATE), TURN_RATE)
+
+
 class FleetRound:
     """One round of N robots: legs, progress, phases, docks and traffic (vectorised).
 
@@ -101,7 +128,6 @@ class FleetRound:
         self.runner, self.errands = runner, errands
         n = self.n = runner.n
         self.rows = np.arange(n)
-        self.window = np.arange(LOOK_WINDOW)
         self.spacing = runner.scenario.planner.spacing
         self.start_time = runner.sim_time
         self.travel, self.dist, self.wait = np.zeros(n), np.zeros(n), np.zeros(n)
@@ -215,38 +241,32 @@ class FleetRound:
         runner.actuate(np.zeros(n), np.zeros(n), pose[:, 2])
         return self._result(timed_out)
 
-    def _track(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Progress along the paths (the nearest point in a window ahead of the last one):
-        ``(remaining path length, look-ahead point)`` per robot."""
-        prog, last = self.prog, self.last
-        win = np.minimum(prog[:, None] + self.window, last[:, None])
-        nearest = np.abs(self.path_xy.take(win) - z[:, None]).argmin(axis=1)
-        self.prog = prog = np.minimum(prog + nearest, last)  # = win[row, nearest]
-        remaining = self.length - self.path_s.take(prog)
-        ahead = (0.5 + 0.5 * np.abs(self.v_cmd)) * (1 / self.spacing) + 1
-        look = self.path_xy.take(np.minimum(prog + ahead.astype(int), last))
-        return remaining, look
-
     def _control(self, pose: np.ndarray, z: np.ndarray, moving: np.ndarray):
         """One control tick: ``(remaining, v, omega)`` per robot. Speeds follow the path's
         profile, brake to the leg's end or the queue's hold point, and yield to others."""
-        runner = self.runner
-        h = np.exp(1j * pose[:, 2])
-        remaining, look = self._track(z)
+        runner, n = self.runner, self.n
+        yaw = pose[:, 2]
+        h = np.exp(1j * yaw)
+        remaining, look, limit = np.empty(n), np.empty(n, dtype=complex), np.empty(n)
+        _track(z, self.prog, self.last, self.path_xy, self.path_s, self.path_v, self.length,
+               self.v_cmd, 1 / self.spacing, remaining, look, limit)  # fmt: skip
         hold = self.docks.hold(moving, remaining)
         stop_dist = remaining if hold is None else np.where(hold >= 0, remaining - hold, remaining)
-        v_des = stopping_speed(self.path_v.take(self.prog), stop_dist, STOP_TOL, CREEP)
+        v_des = np.empty(n)
+        stopping_speed(limit, stop_dist, STOP_TOL, CREEP, v_des)
         waiting = moving & ((hold >= 0) & (stop_dist < 0.3)) if hold is not None else None
         v_des, held = self.traffic.limit(
             z, h, v_des, self.v_cmd, moving, self.parked, runner.sim_time
         )
         if held is not None:
             waiting = moving & held if waiting is None else waiting | (moving & held)
-        v, omega = pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick)
-        omega = self._align(pose, omega)
-        if self.n > 1:
+        v, omega = np.empty(n), np.empty(n)
+        pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick, v, omega)
+        if self.parked_list:
+            _align(self.parked, self.dock_yaw, yaw, omega)
+        if n > 1:
             order = self.traffic.priority(runner.sim_time)
-            v, omega = self.safety.filter(z, pose[:, 2], v, omega, self.v_cmd, order)
+            v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, order)
             self.traffic.vetoes, self.traffic.vetoed = self.safety.vetoed_by, self.safety.vetoed
             if self.safety.vetoed:
                 braked = moving & _any(self.safety.vetoed_by, axis=1)
@@ -255,22 +275,6 @@ class FleetRound:
             self.wait += waiting * runner.tick
         self.v_cmd = v
         return remaining, v, omega
-
-    def _align(self, pose: np.ndarray, omega: np.ndarray) -> np.ndarray:
-        """Robots dwelling at a station (or done, in their bay) turn in place to its heading
-        (either way round: the footprint is symmetric), as a docking station aligns them, so
-        they do not stick out into the lane; ``omega`` of the others is kept."""
-        if not self.parked_list:
-            return omega
-        # scalar Python over the parked robots: the same IEEE operations as NumPy's
-        # (Python's float % is NumPy's remainder; scalar_min/scalar_max as np.minimum/np.maximum)
-        omega = omega.copy()
-        dock_yaw, yaw = self.dock_yaw.tolist(), pose[:, 2].tolist()
-        for k in self.parked_list:
-            err = (dock_yaw[k] - yaw[k] + np.pi / 2) % np.pi - np.pi / 2
-            if abs(err) > ALIGN_TOL:
-                omega[k] = scalar_min(scalar_max(ALIGN_GAIN * err, -TURN_RATE), TURN_RATE)
-        return omega
 
     def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
         """Arrivals (start dwelling), departures (next leg or done) and freed docks."""

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from factory3d.numerics import cmul_im, cmul_re, kernel, np_max, np_min, np_sign
 from factory3d.scenario import Scenario
 
 __all__ = [
@@ -22,9 +23,6 @@ __all__ = [
     "free_flow_time",
     "pure_pursuit",
     "reference_time",
-    "scalar_max",
-    "scalar_min",
-    "scalar_sign",
     "speed_profile",
     "stopping_speed",
 ]
@@ -87,78 +85,49 @@ def reference_time(scenario: Scenario, n_amrs: int | None = None) -> float:
     return float(np.mean(times))
 
 
-def stopping_speed(limit: np.ndarray, stop_dist: np.ndarray, stop_tol: float, creep: float):
-    """The speed to drive now: the path's ``limit``, but braking at ``ACCEL`` so as to stand
-    still ``stop_dist`` ahead, and at least ``creep`` until within ``stop_tol`` of it."""
-    out = []
-    for cap, dist in zip(limit.tolist(), stop_dist.tolist(), strict=True):  # scalar: see scalar_max
+@kernel
+def stopping_speed(limit, stop_dist, stop_tol: float, creep: float, out) -> None:
+    """The speed to drive now, into ``out``: the path's ``limit``, but braking at ``ACCEL``
+    so as to stand still ``stop_dist`` ahead, and at least ``creep`` until within
+    ``stop_tol`` of it (:mod:`factory3d.numerics`: NumPy's min/max)."""
+    for k in range(limit.size):
+        dist = stop_dist[k]
         if dist < 0.02:
-            out.append(0.0)
+            out[k] = 0.0
             continue
-        v = scalar_min(cap, math.sqrt(scalar_max(2 * ACCEL * (dist - 0.02), 0.0)))
-        out.append(scalar_max(v, creep * (dist > stop_tol)))
-    return np.array(out)
+        v = np_min(limit[k], math.sqrt(np_max(2 * ACCEL * (dist - 0.02), 0.0)))
+        out[k] = np_max(v, creep * (dist > stop_tol))
 
 
-def pure_pursuit(
-    look: np.ndarray,
-    z: np.ndarray,
-    h: np.ndarray,
-    v_des: np.ndarray,
-    v_now: np.ndarray,
-    moving: np.ndarray,
-    dv_max: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Unicycle commands ``(v, omega)`` steering every robot towards its look-ahead point.
+@kernel
+def pure_pursuit(look, z, h, v_des, v_now, moving, dv_max: float, v_out, w_out) -> None:
+    """Unicycle commands ``(v, omega)`` steering every robot towards its look-ahead point,
+    written into ``v_out`` and ``w_out``.
 
     Positions ``z`` and ``look`` are complex numbers (x + iy), headings ``h = e^{i yaw}``.
     The speed ``v_des`` is reached within ``dv_max`` of the current command ``v_now``; the yaw
     rate is the pure-pursuit curvature ``2 y / (x^2 + y^2)`` of the point in the robot's frame
     times the speed, and a point far off the nose turns the robot in place. Robots that are
-    not ``moving`` get zeros.
-
-    The point's frame and bearing are NumPy's (complex product, ``arctan2``); the rest is
-    scalar Python, cheaper for a handful of robots and the same IEEE operations: ``scalar_max`` and
-    ``scalar_min`` return what ``np.maximum`` and ``np.minimum`` return (the second argument on a
-    tie, as for 0.0 and -0.0), ``scalar_sign`` what ``np.sign`` returns.
+    not ``moving`` get zeros. The point's frame is NumPy's complex product
+    (:mod:`factory3d.numerics`), so the commands are those of the vectorised NumPy
+    formulation bit for bit.
     """
-    local = (look - z) * np.conj(h)
-    turns = (np.abs(np.arctan2(local.imag, local.real)) > TURN_IN_PLACE).tolist()
-    v_out, w_out = [], []
-    for p, turn, want, now, go in zip(
-        local.tolist(), turns, v_des.tolist(), v_now.tolist(), moving.tolist(), strict=True
-    ):
+    for k in range(z.size):
+        dx, dy = look[k].real - z[k].real, look[k].imag - z[k].imag
+        hx, hy = h[k].real, -h[k].imag  # conj(h)
+        lx, ly = cmul_re(dx, dy, hx, hy), cmul_im(dx, dy, hx, hy)
+        turn = abs(math.atan2(ly, lx)) > TURN_IN_PLACE
+        go, want, now = moving[k], v_des[k], v_now[k]
         if not go or (turn and want > 0):
             want = 0.0
-        v = scalar_min(scalar_max(want, now - dv_max), now + dv_max)
-        v_out.append(v)
+        v = np_min(np_max(want, now - dv_max), now + dv_max)
+        v_out[k] = v
         if not go:
-            w_out.append(0.0)
+            w_out[k] = 0.0
             continue
-        lx, ly = p.real, p.imag
         if turn:
-            w = scalar_sign(ly) * TURN_RATE
+            w = np_sign(ly) * TURN_RATE
         else:
-            curv = 2 * ly / scalar_max(lx * lx + ly * ly, 1e-6)
-            w = curv * scalar_max(abs(v), MIN_TURN_SPEED) * scalar_sign(v + 1e-9)
-        w_out.append(scalar_min(scalar_max(w, -OMEGA_MAX), OMEGA_MAX))
-    return np.array(v_out), np.array(w_out)
-
-
-def scalar_max(a: float, b: float) -> float:
-    """``np.maximum(a, b)`` of two floats (b on a tie; NaN propagates)."""
-    return a if a > b or a != a else b
-
-
-def scalar_min(a: float, b: float) -> float:
-    """``np.minimum(a, b)`` of two floats (b on a tie; NaN propagates)."""
-    return a if a < b or a != a else b
-
-
-def scalar_sign(x: float) -> float:
-    """``np.sign(x)`` of a float: -1.0, 0.0 or 1.0 (NaN stays NaN)."""
-    if x > 0:
-        return 1.0
-    if x < 0:
-        return -1.0
-    return x if x != x else 0.0
+            curv = 2 * ly / np_max(lx * lx + ly * ly, 1e-6)
+            w = curv * np_max(abs(v), MIN_TURN_SPEED) * np_sign(v + 1e-9)
+        w_out[k] = np_min(np_max(w, -OMEGA_MAX), OMEGA_MAX)

@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
+import numba
 import numpy as np
 
 __all__ = [
@@ -64,6 +65,7 @@ _SOURCES = (
     "safety.py",
     "docks.py",
     "kinematics.py",
+    "numerics.py",
     "drives.py",
     "planner.py",
     "scenario.py",
@@ -119,7 +121,7 @@ def model_digest(model: mujoco.MjModel, drive: str) -> str:
     here = Path(__file__).resolve().parent
     for name in _SOURCES:
         h.update(name.encode() + b"\0" + (here / name).read_bytes())
-    facts = [APP, SCHEMA, version, mujoco.__version__, np.__version__, drive]
+    facts = [APP, SCHEMA, version, mujoco.__version__, np.__version__, numba.__version__, drive]
     h.update(json.dumps(facts).encode())
     return h.hexdigest()
 

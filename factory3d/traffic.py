@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
 from factory3d.planner import OccupancyGrid
 from factory3d.scenario import AMR_HALF
 
@@ -30,8 +31,10 @@ STUCK_LONG = 3.0  # s blocked in a cycle nobody can back out of before right of 
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
-def yield_check(z, h, v_intent, v_now, moving, offdiag, lower, docked):
-    """Who must stop: ``(stop, waits_for, touching)``, or Nones when nobody is near.
+@kernel
+def yield_check(z, h, v_intent, v_now, moving, docked, stop, waits_for, touching) -> bool:
+    """Who must stop, into ``stop`` (N,), ``waits_for`` (N, N) and ``touching`` (N,); False
+    (and the outputs untouched) when nobody is near anybody.
 
     (1) Never drive into a robot in the corridor ahead. (2) Give way to a higher-priority
     (lower-index) robot whose constant-velocity track comes closer than ``SAFE_DISTANCE``
@@ -39,43 +42,109 @@ def yield_check(z, h, v_intent, v_now, moving, offdiag, lower, docked):
     stands still has no track to yield to; robot i's track uses the speed it wants, j's what it
     drives. ``waits_for[i, j]``: i is stopped because of j (cycles of it are resolved by
     :class:`Traffic`); ``touching``: robots with another one right at their nose (a stop even
-    with right of way). ``offdiag`` and ``lower`` are the (N, N) masks ``i != j`` and ``j < i``.
+    with right of way). Robots standing at a station (``docked``) are kept clear by the
+    planner's keep-out lanes: only an imminent touch stops a robot passing them.
     """
-    rel = z[None, :] - z[:, None]  # rel[i, j] = z_j - z_i
-    near = (np.abs(rel) < NEAR) & moving[:, None]
-    near &= offdiag
-    if not _any(near, axis=None):
-        return None, None, None
-    hc = np.conj(h)[:, None]
-    loc = rel * hc  # j in i's frame: forward (real), left (imag)
-    fx, fy = loc.real, np.abs(loc.imag)
-    # j's footprint seen from i: half extents along and across i's heading
-    turn = h[None, :] * hc
-    c, sn = np.abs(turn.real), np.abs(turn.imag)
-    nose = AMR_HALF[0] + (AMR_HALF[0] * c + AMR_HALF[1] * sn)  # i's half length + j's along
-    half_width = AMR_HALF[1] + (AMR_HALF[0] * sn + AMR_HALF[1] * c) + 0.06  # i's, j's, margin
-    front = near & (fx > 0.2) & (fy < half_width)
-    touching = front & (fx < nose + 0.12)
-    # robots standing at a station are kept clear by the planner's keep-out lanes: only an
-    # imminent touch stops a robot passing them
-    ahead = np.where(
-        docked[None, :], touching, front & (fx < nose + 0.3 + 1.2 * np.abs(v_now)[:, None])
-    )
-    blocked = _any(ahead, axis=1)
-    speed_j = np.where(moving & ~blocked & (v_now > 0.05), v_now, 0.0)
+    n = z.size
+    near = np.zeros((n, n), dtype=np.bool_)
+    anyone = False
+    for i in range(n):
+        if moving[i]:
+            for j in range(n):
+                d = z[j] - z[i]
+                if j != i and cabs(d.real, d.imag) < NEAR:
+                    near[i, j] = anyone = True
+    if not anyone:
+        return False
+    # fx[i, j], fy[i, j]: j in i's frame, forward and |left|; j's footprint seen from i
+    fx, fy = np.empty((n, n)), np.empty((n, n))
+    half_width = np.empty((n, n))
+    ahead = waits_for
+    for i in range(n):
+        hc = h[i].conjugate()
+        touching[i] = stop[i] = False
+        for j in range(n):
+            loc = cmul(z[j] - z[i], hc)
+            fx[i, j], fy[i, j] = loc.real, abs(loc.imag)
+            turn = cmul(h[j], hc)
+            c, sn = abs(turn.real), abs(turn.imag)
+            nose = AMR_HALF[0] + (AMR_HALF[0] * c + AMR_HALF[1] * sn)  # i's half length + j's
+            half_width[i, j] = AMR_HALF[1] + (AMR_HALF[0] * sn + AMR_HALF[1] * c) + 0.06
+            front = near[i, j] and fx[i, j] > 0.2 and fy[i, j] < half_width[i, j]
+            touch = front and fx[i, j] < nose + 0.12
+            touching[i] |= touch
+            if docked[j]:
+                ahead[i, j] = touch
+            else:
+                ahead[i, j] = front and fx[i, j] < nose + 0.3 + 1.2 * abs(v_now[i])
+            stop[i] |= ahead[i, j]
     # only a driving higher-priority robot near i can make i give way
-    yielding = near & lower & (speed_j > 0)[None, :]
-    if not _any(yielding, axis=None):
-        return blocked, ahead, _any(touching, axis=1)
-    mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
-    dv = (h * speed_j)[None, :] - mine[:, None]
-    t = np.minimum(
-        np.maximum(-(rel * np.conj(dv)).real / np.maximum(np.abs(dv) ** 2, 1e-9), 0), HORIZON
-    )
-    conflict = yielding & (np.abs(rel + dv * t) < SAFE_DISTANCE)
-    in_its_way = (fx.T > 0.0) & (fx.T < 2.5) & (fy.T < half_width.T)
-    waits_for = ahead | (conflict & ~in_its_way)
-    return _any(waits_for, axis=1), waits_for, _any(touching, axis=1)
+    speed = np.zeros(n)
+    for j in range(n):
+        if moving[j] and not stop[j] and v_now[j] > 0.05:
+            speed[j] = v_now[j]
+    for i in range(n):
+        mine = cmul(h[i], complex(np_max(v_intent[i], 0.0) if moving[i] else 0.0, 0.0))
+        for j in range(i):
+            if not (near[i, j] and speed[j] > 0):
+                continue
+            rel = z[j] - z[i]
+            dv = cmul(h[j], complex(speed[j], 0.0)) - mine
+            dd = cabs(dv.real, dv.imag)
+            t = np_min(
+                np_max(-cmul(rel, dv.conjugate()).real / np_max(dd * dd, 1e-9), 0.0), HORIZON
+            )  # noqa: E501
+            miss = rel + cmul(dv, complex(t, 0.0))
+            in_its_way = fx[j, i] > 0.0 and fx[j, i] < 2.5 and fy[j, i] < half_width[j, i]
+            if cabs(miss.real, miss.imag) < SAFE_DISTANCE and not in_its_way:
+                waits_for[i, j] = stop[i] = True
+    return True
+
+
+@kernel
+def _limit(
+    z,
+    h,
+    v_des,
+    v_now,
+    moving,
+    docked,
+    vetoes,
+    vetoed,
+    backing,
+    stalled_until,
+    blocked_for,
+    now,
+    tick,
+    stop,
+    waits_for,
+    touching,
+    v_out,
+) -> int:  # noqa: E501
+    """:meth:`Traffic.limit` up to the deadlock search: 0 if nobody is near anybody, else 1,
+    or 2 if a robot has been blocked longer than ``BLOCKED_LONG``. Updates ``blocked_for``,
+    ``backing`` and ``stalled_until`` in place; ``v_out``: ``v_des`` with the stopped at 0."""
+    n = z.size
+    if not yield_check(z, h, v_des, v_now, moving, docked, stop, waits_for, touching):
+        blocked_for[:] = 0.0
+        return 0
+    status = 1
+    for i in range(n):
+        blocked = stop[i]  # (yielding stops only robots that drive)
+        if vetoed:  # braked by the safety envelope last tick: blocked as well
+            braked = False
+            for j in range(n):
+                if vetoes[i, j]:
+                    waits_for[i, j] = braked = True
+            if braked and backing[i] > now:  # a back-off that cannot be driven
+                stalled_until[i] = now + STALL_MEMORY
+                backing[i] = now
+            blocked = (blocked or braked) and moving[i]
+        blocked_for[i] = blocked_for[i] + tick if blocked else 0.0
+        if blocked_for[i] > BLOCKED_LONG:
+            status = 2
+        v_out[i] = 0.0 if stop[i] else v_des[i]
+    return status
 
 
 def waits_closure(waits_for: np.ndarray) -> np.ndarray:
@@ -95,8 +164,6 @@ class Traffic:
 
     def __init__(self, n: int, grid: OccupancyGrid, tick: float):
         self.n, self.grid, self.tick = n, grid, tick
-        self.offdiag = ~np.eye(n, dtype=bool)
-        self.lower = np.tri(n, n, -1, dtype=bool)  # lower[i, j]: j < i, so j outranks i
         self.blocked_for = np.zeros(n)
         self.backing = np.zeros(n)
         self.right_of_way = np.zeros(n)
@@ -105,6 +172,9 @@ class Traffic:
         self.stalled_until = np.zeros(n)  # sim time until which a robot is not asked to back
         self.until = 0.0  # no robot backs off or has the right of way after this sim time
         self.by_index = np.arange(n)
+        # the yield check's outputs, overwritten every tick
+        self.stop, self.touching = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        self.waits_for, self.v_out = np.zeros((n, n), dtype=bool), np.zeros(n)
 
     def priority(self, now: float) -> np.ndarray:
         """Robot indices, highest priority first: those backing off or with the right of way,
@@ -116,30 +186,24 @@ class Traffic:
 
     def limit(self, z, h, v_des, v_now, moving, docked, now: float):
         """``(v_des, held)``: the desired speeds after yielding (0 to stop, negative to back
-        off) and which robots yielding stopped or reversed (None: nobody is near anyone)."""
+        off) and which robots yielding stopped or reversed (None: nobody is near anyone).
+        ``held`` is overwritten by the next tick."""
         if self.n == 1:
             return v_des, None
-        stop, waits_for, touching = yield_check(
-            z, h, v_des, v_now, moving, self.offdiag, self.lower, docked
-        )
-        if stop is None:
-            self.blocked_for[:] = 0.0
+        stop, waits_for, v_out = self.stop, self.waits_for, self.v_out
+        status = _limit(
+            z, h, v_des, v_now, moving, docked, self.vetoes, self.vetoed, self.backing,
+            self.stalled_until, self.blocked_for, now, self.tick, stop, waits_for, self.touching,
+            v_out,
+        )  # fmt: skip
+        if status == 0:
             return v_des, None
-        blocked = stop  # (yielding stops only robots that drive)
-        if self.vetoed:  # braked by the safety envelope last tick: blocked as well
-            vetoed = _any(self.vetoes, axis=1)
-            waits_for = waits_for | self.vetoes
-            stalled = vetoed & (self.backing > now)  # a back-off that cannot be driven
-            self.stalled_until = np.where(stalled, now + STALL_MEMORY, self.stalled_until)
-            self.backing = np.where(stalled, now, self.backing)
-            blocked = (stop | vetoed) & moving
-        self.blocked_for = np.where(blocked, self.blocked_for + self.tick, 0.0)
-        if _any(self.blocked_for > BLOCKED_LONG):
+        if status == 2:
             self._break_deadlocks(waits_for, z, h, moving, now)
         if now >= self.until:  # nobody backs off or has the right of way
-            return np.where(stop, 0.0, v_des), stop
+            return v_out, stop
         passing = self.right_of_way > now
-        stop = np.where(passing, touching, stop)
+        stop = np.where(passing, self.touching, stop)
         back = self.backing > now
         if _any(back):
             back &= self.room_behind(z, h)

@@ -11,7 +11,7 @@ import pytest
 
 from factory3d import PhysicsRunner, load_scenario
 from factory3d.errands import jam_errands, random_errands
-from factory3d.safety import SafetyEnvelope, separation
+from factory3d.safety import SafetyEnvelope, footprint_gap
 
 
 def contacts_and_timeouts(name, drive, n, rounds):
@@ -46,13 +46,13 @@ def test_random_traffic_never_touches(name, drive, n, rounds):
     assert contacts == 0
 
 
-def test_separation_is_the_gap_between_footprints():
+def test_footprint_gap_is_the_gap_between_footprints():
     half = (0.45, 0.3)
-    east, north = np.exp(0j), np.exp(0.5j * np.pi)
-    assert separation(0j, east, 1.0 + 0j, east, half) == pytest.approx(0.1)  # nose to tail
-    assert separation(0j, east, 0.7j, east, half) == pytest.approx(0.1)  # side by side
-    assert separation(0j, east, 0.8 + 0j, north, half) == pytest.approx(0.05)  # T-bone
-    assert separation(0j, east, 0.5 + 0j, east, half) < 0  # overlapping
+    east, north = 1 + 0j, complex(np.cos(0.5 * np.pi), 1.0)
+    assert footprint_gap(0j, east, 1.0 + 0j, east, *half) == pytest.approx(0.1)  # nose to tail
+    assert footprint_gap(0j, east, 0.7j, east, *half) == pytest.approx(0.1)  # side by side
+    assert footprint_gap(0j, east, 0.8 + 0j, north, *half) == pytest.approx(0.05)  # T-bone
+    assert footprint_gap(0j, east, 0.5 + 0j, east, *half) < 0  # overlapping
 
 
 def test_envelope_brakes_the_robot_that_would_drive_into_another():
@@ -69,8 +69,36 @@ def test_envelope_brakes_the_robot_that_would_drive_into_another():
     assert v[0] == -0.25 and not env.vetoed_by.any()
 
 
+# -- the compiled kernels against the vectorised NumPy formulation they replaced ------------
+# (bit for bit: recorded rounds and the physics-round cache depend on it)
+
+
+def test_compiled_arithmetic_is_numpys():
+    from factory3d.numerics import cabs, cmul, kernel
+
+    @kernel
+    def apply(a, b, prod, mag, cos, sin):
+        for k in range(a.size):
+            prod[k] = cmul(a[k], b[k])
+            mag[k] = cabs(a[k].real, a[k].imag)
+            cos[k], sin[k] = np.cos(b[k].real), np.sin(b[k].real)
+
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 6, 7, 64, 4000):  # NumPy's short and long (SIMD) loops
+        scale = rng.choice([1e-6, 1.0, 1e3], n)
+        a = rng.normal(size=n) * scale + 1j * rng.normal(size=n)
+        a[: min(n, 3)] = [0j, -0.0 + 1j, 1.0][: min(n, 3)]
+        b = rng.uniform(-9, 9, n) + 1j * rng.normal(size=n)
+        prod, mag, cos, sin = np.empty(n, complex), np.empty(n), np.empty(n), np.empty(n)
+        apply(a, b, prod, mag, cos, sin)
+        assert prod.tobytes() == (a * b).tobytes()
+        assert mag.tobytes() == np.abs(a).tobytes()
+        e = np.exp(1j * b.real)
+        assert cos.tobytes() == np.cos(b.real).tobytes() == e.real.tobytes()
+        assert sin.tobytes() == np.sin(b.real).tobytes() == e.imag.tobytes()
+
+
 def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
-    """The vectorised NumPy formulation the scalar controller must reproduce bit for bit."""
     from factory3d.kinematics import MIN_TURN_SPEED, OMEGA_MAX, TURN_IN_PLACE, TURN_RATE
 
     local = (look - z) * np.conj(h)
@@ -88,7 +116,7 @@ def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
     return v, omega
 
 
-def test_scalar_pure_pursuit_is_bit_identical_to_the_vectorised_one():
+def test_pure_pursuit_is_bit_identical_to_numpy():
     from factory3d.kinematics import pure_pursuit
 
     rng = np.random.default_rng(5)
@@ -104,14 +132,16 @@ def test_scalar_pure_pursuit_is_bit_identical_to_the_vectorised_one():
         v_des = np.where(rng.random(n) < 0.3, rng.choice(edges, n), rng.uniform(-0.3, 1.2, n))
         v_now = np.where(rng.random(n) < 0.3, rng.choice(edges, n), rng.uniform(-0.3, 1.2, n))
         moving = rng.random(n) < 0.8
-        got = pure_pursuit(look, z, h, v_des, v_now, moving, 0.5)
+        got = np.empty(n), np.empty(n)
+        pure_pursuit(look, z, h, v_des, v_now, moving, 0.5, *got)
         want = _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, 0.5)
         for g, w in zip(got, want, strict=True):
-            assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+            assert g.tobytes() == w.tobytes()
 
 
-def test_scalar_stopping_speed_and_alignment_are_bit_identical_to_numpy():
-    from factory3d.kinematics import ACCEL, scalar_max, scalar_min, stopping_speed
+def test_stopping_speed_and_alignment_are_bit_identical_to_numpy():
+    from factory3d.fleet import _align
+    from factory3d.kinematics import ACCEL, stopping_speed
 
     rng = np.random.default_rng(6)
     for _ in range(2000):
@@ -120,21 +150,110 @@ def test_scalar_stopping_speed_and_alignment_are_bit_identical_to_numpy():
         dist = np.concatenate([[0.02, 0.08, -0.0, 0.0], rng.uniform(-0.5, 8.0, n)])[-n:]
         want_v = np.minimum(limit, np.sqrt(np.maximum(2 * ACCEL * (dist - 0.02), 0.0)))
         want = np.where(dist < 0.02, 0.0, np.maximum(want_v, 0.12 * (dist > 0.08)))
-        assert stopping_speed(limit, dist, 0.08, 0.12).tobytes() == want.tobytes()
-        # the docking alignment's heading error and clip, as the fleet computes them per robot
+        got = np.empty(n)
+        stopping_speed(limit, dist, 0.08, 0.12, got)
+        assert got.tobytes() == want.tobytes()
+        # the docking alignment: parked robots turn to the station's heading (mod pi)
         dock, yaw = rng.uniform(-7, 7, n), rng.uniform(-7, 7, n)
         dock[0] = yaw[0]  # no error at all
+        parked, omega = rng.random(n) < 0.7, rng.normal(size=n)
         err = (dock - yaw + np.pi / 2) % np.pi - np.pi / 2
         turn = np.clip(2.0 * err, -1.2, 1.2)
-        for k in range(n):
-            e = (dock.tolist()[k] - yaw.tolist()[k] + np.pi / 2) % np.pi - np.pi / 2
-            assert e == err[k] and np.signbit(e) == np.signbit(err[k])
-            assert scalar_min(scalar_max(2.0 * e, -1.2), 1.2) == turn[k]
+        want = np.where(parked & (np.abs(err) > 0.02), turn, omega)
+        _align(parked, dock, yaw, omega)
+        assert omega.tobytes() == want.tobytes()
 
 
-def _filter_unpruned(env, z, yaw, v, omega, v_now, order):
-    """The envelope without its pruning: every pair within ``near`` with a mover is checked
-    by the separating-axis test (the formulation before the pruning, for comparison)."""
+def _yield_check_numpy(z, h, v_intent, v_now, moving, docked):
+    from factory3d.scenario import AMR_HALF
+    from factory3d.traffic import HORIZON, NEAR, SAFE_DISTANCE
+
+    n = len(z)
+    rel = z[None, :] - z[:, None]
+    near = (np.abs(rel) < NEAR) & moving[:, None] & ~np.eye(n, dtype=bool)
+    if not near.any():
+        return None
+    hc = np.conj(h)[:, None]
+    loc = rel * hc
+    fx, fy = loc.real, np.abs(loc.imag)
+    turn = h[None, :] * hc
+    c, sn = np.abs(turn.real), np.abs(turn.imag)
+    nose = AMR_HALF[0] + (AMR_HALF[0] * c + AMR_HALF[1] * sn)
+    half_width = AMR_HALF[1] + (AMR_HALF[0] * sn + AMR_HALF[1] * c) + 0.06
+    front = near & (fx > 0.2) & (fy < half_width)
+    touching = front & (fx < nose + 0.12)
+    ahead = np.where(
+        docked[None, :], touching, front & (fx < nose + 0.3 + 1.2 * np.abs(v_now)[:, None])
+    )
+    blocked = ahead.any(axis=1)
+    speed_j = np.where(moving & ~blocked & (v_now > 0.05), v_now, 0.0)
+    yielding = near & np.tri(n, n, -1, dtype=bool) & (speed_j > 0)[None, :]
+    mine = h * np.where(moving, np.maximum(v_intent, 0.0), 0.0)
+    dv = (h * speed_j)[None, :] - mine[:, None]
+    t = np.minimum(
+        np.maximum(-(rel * np.conj(dv)).real / np.maximum(np.abs(dv) ** 2, 1e-9), 0), HORIZON
+    )
+    conflict = yielding & (np.abs(rel + dv * t) < SAFE_DISTANCE)
+    in_its_way = (fx.T > 0.0) & (fx.T < 2.5) & (fy.T < half_width.T)
+    waits_for = ahead | (conflict & ~in_its_way)
+    return waits_for.any(axis=1), waits_for, touching.any(axis=1)
+
+
+def test_yield_check_is_numpys():
+    from factory3d.traffic import yield_check
+
+    rng = np.random.default_rng(9)
+    stops = waits = 0
+    for trial in range(3000):
+        n = int(rng.integers(2, 9))
+        z = rng.uniform(0, 1.5 + n, n) + 1j * rng.uniform(0, 1 + n * rng.random(), n)
+        h = np.exp(1j * rng.choice([0.0, np.pi / 2, rng.uniform(-np.pi, np.pi)], n))
+        v_now = rng.choice([0.0, 0.04, 0.3, 1.2], n) * (rng.random(n) < 0.8)
+        v_intent = rng.choice([-0.25, 0.0, 0.5, 1.2], n)
+        moving, docked = rng.random(n) < 0.8, rng.random(n) < 0.2
+        want = _yield_check_numpy(z, h, v_intent, v_now, moving, docked)
+        got = np.zeros(n, bool), np.zeros((n, n), bool), np.zeros(n, bool)
+        near = yield_check(z, h, v_intent, v_now, moving, docked, *got)
+        assert near == (want is not None), trial
+        if near:
+            for g, w in zip(got, want, strict=True):
+                assert (g == w).all(), trial
+            stops += int(want[0].sum())
+            waits += int((want[1] & ~want[1].T).sum())
+    assert stops > 1000 and waits > 500  # the scenes do make robots stop and give way
+
+
+def _separation_numpy(za, ha, zb, hb, half):
+    a0, a1 = half
+    d, c = zb - za, hb * np.conj(ha)
+    cos, sin = np.abs(c.real), np.abs(c.imag)
+    along, across = a0 + a0 * cos + a1 * sin, a1 + a0 * sin + a1 * cos
+    da, db = d * np.conj(ha), d * np.conj(hb)
+    gap = np.maximum(np.abs(da.real) - along, np.abs(da.imag) - across)
+    return np.maximum(gap, np.maximum(np.abs(db.real) - along, np.abs(db.imag) - across))
+
+
+def _plans_numpy(env, z, yaw, v1, w1):
+    from factory3d.safety import SUBSTEPS
+
+    dt = env.tick / SUBSTEPS
+    loss = np.repeat(np.arange(env.ticks), SUBSTEPS) * env.dv
+    v = v1[:, None]
+    speed = np.maximum(np.abs(v) - loss, 0.0)
+    speed *= np.sign(v)
+    speed[:, :SUBSTEPS] = v
+    omega = w1[:, None] * (speed / np.where(v != 0, v, 1.0))
+    omega[:, :SUBSTEPS] = w1[:, None]
+    turn = omega * dt
+    theta = yaw[:, None] + np.cumsum(turn, axis=1)
+    heading = np.exp(1j * (theta - 0.5 * turn))
+    pos = z[:, None] + np.cumsum(speed * dt * heading, axis=1)
+    return pos, np.exp(1j * theta)
+
+
+def _filter_numpy(env, z, yaw, v, omega, v_now, order):
+    """The envelope without pruning and in NumPy: every pair within ``near`` with a mover is
+    checked by the separating-axis test at every sample."""
     n = env.n
     vetoed = np.zeros((n, n), dtype=bool)
     rel = np.abs(z[None, :] - z[:, None])
@@ -143,15 +262,17 @@ def _filter_unpruned(env, z, yaw, v, omega, v_now, order):
     if not close.any():
         return v, omega, vetoed
     idx = np.flatnonzero(close.any(axis=1))
-    v_fb, w_fb = env.fallback(v_now[idx], env.w_cmd[idx])
-    cp, ch = env.plans(z[idx], yaw[idx], v[idx], omega[idx])
-    bp, bh = env.plans(z[idx], yaw[idx], v_fb, w_fb)
+    vn = v_now[idx]
+    v_fb = np.sign(vn) * np.maximum(np.abs(vn) - env.dv, 0.0)
+    w_fb = env.w_cmd[idx] * np.divide(v_fb, vn, out=np.zeros_like(vn), where=vn != 0)
+    cp, ch = _plans_numpy(env, z[idx], yaw[idx], v[idx], omega[idx])
+    bp, bh = _plans_numpy(env, z[idx], yaw[idx], v_fb, w_fb)
     pair = close[np.ix_(idx, idx)]
     head = np.exp(1j * yaw[idx])
-    gap = separation(z[idx, None], head[:, None], z[None, idx], head[None, :], env.half)
+    gap = _separation_numpy(z[idx, None], head[:, None], z[None, idx], head[None, :], env.half)
 
     def conflicts(pa, ha, pb, hb):
-        sep = separation(pa[:, None], ha[:, None], pb[None], hb[None], env.half)
+        sep = _separation_numpy(pa[:, None], ha[:, None], pb[None], hb[None], env.half)
         return (sep.min(axis=2) < np.minimum(gap - 1e-3, 0.0)) & pair
 
     cc, cb = conflicts(cp, ch, cp, ch), conflicts(cp, ch, bp, bh)
@@ -171,9 +292,9 @@ def _filter_unpruned(env, z, yaw, v, omega, v_now, order):
     return v, omega, vetoed
 
 
-def test_envelope_pruning_changes_no_decision():
+def test_envelope_is_the_unpruned_numpy_envelope():
     # crowded random scenes: robots side by side, nose to tail, crossing, turning in place,
-    # reversing, standing; the pruned envelope must give the unpruned one's bits
+    # reversing, standing; the compiled, pruned envelope must give the NumPy one's bits
     rng = np.random.default_rng(7)
     braked = 0
     for trial in range(1500):
@@ -186,29 +307,12 @@ def test_envelope_pruning_changes_no_decision():
         v = np.clip(v_now + rng.choice([-0.5, 0.0, 0.5], n), -0.25, 1.2) * (rng.random(n) < 0.8)
         omega = rng.choice([0.0, 0.3, -0.8, 1.2, 2.0], n) * (rng.random(n) < 0.6)
         order = rng.permutation(n)
-        ref = _filter_unpruned(env, z, yaw, v, omega, v_now, order)
+        ref = _filter_numpy(env, z, yaw, v, omega, v_now, order)
         got_v, got_w = env.filter(z, yaw, v, omega, v_now, order)
         assert got_v.tobytes() == ref[0].tobytes() and got_w.tobytes() == ref[1].tobytes()
         assert (env.vetoed_by == ref[2]).all(), trial
         braked += bool(ref[2].any())
     assert braked > 100  # the scenes do make robots brake
-
-
-def test_segment_gap_is_the_distance_between_segments():
-    from factory3d.safety import segment_gap
-
-    rng = np.random.default_rng(8)
-    t = np.linspace(0, 1, 401)
-    for _ in range(300):
-        p0, p1, q0, q1 = rng.normal(size=4) + 1j * rng.normal(size=4)
-        if rng.random() < 0.2:
-            q1 = q0  # a point
-        ps, qs = p0 + (p1 - p0) * t, q0 + (q1 - q0) * t
-        sampled = np.abs(ps[:, None] - qs[None, :]).min()
-        assert segment_gap(p0, p1, q0, q1) <= sampled + 1e-12
-        assert (
-            segment_gap(p0, p1, q0, q1) >= sampled - 2 * abs(p1 - p0) / 400 - 2 * abs(q1 - q0) / 400
-        )
 
 
 RECORDED = Path(__file__).parent / "data" / "fleet_rounds.json"

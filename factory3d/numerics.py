@@ -1,0 +1,105 @@
+"""Compiled arithmetic for the fleet controller's kernels, equal to NumPy's bit for bit.
+
+The control tick (:mod:`factory3d.fleet`, :mod:`factory3d.traffic`, :mod:`factory3d.safety`,
+:mod:`factory3d.kinematics`) runs as a few Numba kernels instead of dozens of small NumPy
+calls. A round must come out exactly as the NumPy formulation computed it (recorded rounds and
+the physics-round cache depend on it), so the kernels use NumPy's own formulas where a value
+reaches the controls:
+
+* :func:`fma` -- a fused multiply-add (one rounding), as NumPy's complex loops use it;
+* :func:`cmul` (and its parts :func:`cmul_re` / :func:`cmul_im`) -- NumPy's complex product
+  ``(a + ib)(c + id)``: ``fma(a, c, -(b d)) + i fma(a, d, b c)``; a real factor is the
+  complex ``x + 0i``, as NumPy casts it;
+* :func:`cabs` -- NumPy's ``abs`` of a complex number: ``L sqrt(fma(r, r, 1))`` with ``L`` the
+  larger and ``r`` the ratio of the smaller to the larger magnitude of its parts;
+* :func:`np_max` / :func:`np_min` / :func:`np_sign` -- ``np.maximum``, ``np.minimum`` and
+  ``np.sign`` of floats (the second argument on a tie, as for 0.0 and -0.0; NaN propagates).
+
+``math.cos``/``math.sin``/``math.sqrt`` compile to the C library's functions, which NumPy's
+``cos``, ``sin`` and ``exp(1j x)`` return on the machines we measured
+(``tests/test_fleet.py`` checks all of these against NumPy on random inputs). Numba does not
+contract ``a * b + c`` into an FMA unless asked (no ``fastmath``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+from numba import types
+from numba.extending import intrinsic
+
+__all__ = ["cabs", "cmul", "cmul_im", "cmul_re", "fma", "kernel", "np_max", "np_min", "np_sign"]
+
+
+def kernel(fn):
+    """Compile ``fn`` as a controller kernel: no Python objects, strict IEEE arithmetic, the
+    machine code cached beside the module (so a process compiles each kernel once)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@kernel
+def fma(a: float, b: float, c: float) -> float:
+    """``a * b + c`` rounded once."""
+    return _fma(a, b, c)
+
+
+@kernel
+def cmul_re(a: float, b: float, c: float, d: float) -> float:
+    """Real part of NumPy's ``(a + ib) * (c + id)``."""
+    return _fma(a, c, -(b * d))
+
+
+@kernel
+def cmul_im(a: float, b: float, c: float, d: float) -> float:
+    """Imaginary part of NumPy's ``(a + ib) * (c + id)``."""
+    return _fma(a, d, b * c)
+
+
+@kernel
+def cmul(a: complex, b: complex) -> complex:
+    """NumPy's ``a * b`` of two complex numbers."""
+    return complex(_fma(a.real, b.real, -(a.imag * b.imag)), _fma(a.real, b.imag, a.imag * b.real))
+
+
+@kernel
+def cabs(re: float, im: float) -> float:
+    """NumPy's ``abs(re + i im)`` (finite inputs)."""
+    x, y = abs(re), abs(im)
+    big, small = (x, y) if x >= y else (y, x)
+    if big == 0.0:
+        return 0.0
+    r = small / big
+    return big * math.sqrt(_fma(r, r, 1.0))
+
+
+@kernel
+def np_max(a: float, b: float) -> float:
+    """``np.maximum(a, b)`` of two floats (b on a tie; NaN propagates)."""
+    return a if a > b or a != a else b
+
+
+@kernel
+def np_min(a: float, b: float) -> float:
+    """``np.minimum(a, b)`` of two floats (b on a tie; NaN propagates)."""
+    return a if a < b or a != a else b
+
+
+@kernel
+def np_sign(x: float) -> float:
+    """``np.sign(x)`` of a float: -1.0, 0.0 or 1.0 (NaN stays NaN)."""
+    if x > 0:
+        return 1.0
+    if x < 0:
+        return -1.0
+    return x if x != x else 0.0
