@@ -47,8 +47,10 @@ class DockQueues:
     def hold(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
         """Join FIFO queues near shared stations and grant docks; return each robot's hold
         distance before its path's end (-1: go on), or None when nobody has to hold."""
-        near = remaining.tolist()
-        waiting = [k for k in self.seekers if moving[k] and near[k] <= QUEUE_RADIUS]
+        if not self.seekers:
+            return None
+        near, go = remaining.tolist(), moving.tolist()
+        waiting = [k for k in self.seekers if go[k] and near[k] <= QUEUE_RADIUS]
         if not waiting:
             return None
         hold = np.full(len(self.target), -1.0)

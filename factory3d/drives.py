@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from factory3d.errors import ScenarioError
+from factory3d.numerics import kernel
 
 __all__ = ["DRIVES", "Drive", "PlanarDrive", "WheelsDrive", "drive_model"]
 
@@ -96,10 +97,7 @@ class PlanarDrive(Drive):
 
     def actuate(self, ctrl, fm, v, omega, yaw) -> None:
         """World-frame base velocities of a unicycle: (v cos yaw, v sin yaw, omega)."""
-        a = fm.ctrl_adr
-        ctrl[a] = v * np.cos(yaw)
-        ctrl[a + 1] = v * np.sin(yaw)
-        ctrl[a + 2] = omega
+        _planar_controls(ctrl, fm.ctrl_adr, v, omega, yaw)
 
 
 class WheelsDrive(Drive):
@@ -127,10 +125,7 @@ class WheelsDrive(Drive):
 
     def actuate(self, ctrl, fm, v, omega, yaw) -> None:
         """Differential drive: left/right wheel speeds from (v, omega)."""
-        a = fm.ctrl_adr
-        r, half = fm.wheel_radius, fm.wheel_base / 2
-        ctrl[a] = (v - omega * half) / r
-        ctrl[a + 1] = (v + omega * half) / r
+        _wheel_controls(ctrl, fm.ctrl_adr, v, omega, fm.wheel_radius, fm.wheel_base / 2)
 
     def off_floor(self, qpos, pose_idx) -> np.ndarray:
         z = qpos[pose_idx[:, 0] + 2]
@@ -139,6 +134,21 @@ class WheelsDrive(Drive):
     def uprightness(self, qpos, quat_idx) -> np.ndarray:
         quat = qpos[quat_idx]
         return 1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2)
+
+
+@kernel
+def _planar_controls(ctrl, adr, v, omega, yaw) -> None:
+    for k in range(adr.size):
+        ctrl[adr[k]] = v[k] * math.cos(yaw[k])
+        ctrl[adr[k] + 1] = v[k] * math.sin(yaw[k])
+        ctrl[adr[k] + 2] = omega[k]
+
+
+@kernel
+def _wheel_controls(ctrl, adr, v, omega, radius: float, half: float) -> None:
+    for k in range(adr.size):
+        ctrl[adr[k]] = (v[k] - omega[k] * half) / radius
+        ctrl[adr[k] + 1] = (v[k] + omega[k] * half) / radius
 
 
 DRIVES: dict[str, Drive] = {d.name: d for d in (WheelsDrive(), PlanarDrive())}

@@ -17,6 +17,7 @@ comes out. :class:`FleetRound` holds one round's state, vectorised over the robo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -24,7 +25,7 @@ import numpy as np
 
 from factory3d.docks import DockQueues
 from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
-from factory3d.numerics import cabs, kernel, np_max, np_min
+from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
 from factory3d.safety import SafetyEnvelope
 from factory3d.scenario import Station
 from factory3d.traffic import Traffic
@@ -36,6 +37,7 @@ __all__ = ["Errand", "FleetRound", "RoundResult", "Stop", "has_events"]
 
 STOP_TOL = 0.08  # m, arrival tolerance at a station (of the remaining path)
 ARRIVE_NEAR = 0.12  # m from a station within which a robot that has slowed down has arrived
+ARRIVE_CHECK = 0.25  # m of path left from which arrival is checked
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 HEALTH_EVERY = 5  # control ticks between full health checks
 LOOK_WINDOW = 12  # path points ahead of the last progress point searched for the nearest
@@ -83,12 +85,17 @@ def has_events(result: RoundResult) -> bool:
 
 
 @kernel
-def _track(z, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, remaining, look, limit):
+def _track(z, yaw, moving, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h):  # noqa: E501
     """Progress along the paths: each robot's progress point ``prog`` (flat indices, updated)
     moves to the nearest path point in a window of ``LOOK_WINDOW`` ahead (the first nearest,
-    as ``argmin``); per robot the remaining path length, the look-ahead point (``per_m``
-    points per metre, further ahead the faster it drives) and the speed limit there."""
+    as ``argmin``). Writes per robot its heading ``h = e^{i yaw}``, the look-ahead point
+    (``per_m`` points per metre, further ahead the faster it drives) and the rows of ``out``:
+    the remaining path length, the speed limit at the progress point and the speed that
+    stops at the path's end (:func:`~factory3d.kinematics.stopping_speed`). Returns whether a
+    moving robot is within ``ARRIVE_CHECK`` of its path's end."""
+    close = False
     for k in range(z.size):
+        h[k] = complex(math.cos(yaw[k]), math.sin(yaw[k]))
         p, end = prog[k], last[k]
         best, step = np.inf, 0
         for w in range(LOOK_WINDOW):
@@ -97,19 +104,42 @@ def _track(z, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, remaini
             if dist < best:
                 best, step = dist, w
         p = prog[k] = min(p + step, end)
-        remaining[k] = length[k] - path_s[p]
+        out[0, k] = length[k] - path_s[p]
+        out[1, k] = path_v[p]
         ahead = (0.5 + 0.5 * abs(v_cmd[k])) * per_m + 1
         look[k] = path_xy[min(p + int(ahead), end)]
-        limit[k] = path_v[p]
+        close |= moving[k] and out[0, k] < ARRIVE_CHECK
+    stopping_speed(out[1], out[0], STOP_TOL, CREEP, out[2])
+    return close
 
 
 @kernel
-def _align(parked, dock_yaw, yaw, omega) -> None:
-    """Robots dwelling at a station (or done, in their bay) turn in place to its heading
-    (either way round: the footprint is symmetric), as a docking station aligns them, so
-    they do not stick out into the lane; ``omega`` of the others is kept."""
+def _advance(pose, z, dist) -> None:
+    """The robots' positions ``z = x + iy`` after a tick (as NumPy's ``x + 1j * y``), and the
+    distance each drove on it added to ``dist``."""
+    for k in range(z.size):
+        y = cmul(1j, complex(pose[k, 1], 0.0))
+        was, z[k] = z[k], complex(pose[k, 0] + y.real, y.imag)
+        d = z[k] - was
+        dist[k] += cabs(d.real, d.imag)
+
+
+@kernel
+def _steer(look, z, h, v_des, v_now, moving, dv_max, dock_yaw, yaw, v, omega) -> None:
+    """The commands ``(v, omega)``: pure pursuit of the look-ahead points for the moving
+    robots (:func:`~factory3d.kinematics.pure_pursuit`), the docking alignment
+    (:func:`_align`) for the others."""
+    pure_pursuit(look, z, h, v_des, v_now, moving, dv_max, v, omega)
+    _align(moving, dock_yaw, yaw, omega)
+
+
+@kernel
+def _align(moving, dock_yaw, yaw, omega) -> None:
+    """Robots dwelling at a station (or done, in their bay: not ``moving``) turn in place to
+    its heading (either way round: the footprint is symmetric), as a docking station aligns
+    them, so they do not stick out into the lane; ``omega`` of the others is kept."""
     for k in range(yaw.size):
-        if parked[k]:
+        if not moving[k]:
             err = (dock_yaw[k] - yaw[k] + np.pi / 2) % np.pi - np.pi / 2
             if abs(err) > ALIGN_TOL:
                 omega[k] = np_min(np_max(ALIGN_GAIN * err, -TURN_RATE), TURN_RATE)
@@ -164,9 +194,11 @@ class FleetRound:
         self.parked = ~self.moving  # dwelling, or done in its bay
         self.done = self.phase == DONE
         self.left = self.phase != DWELL
-        self.n_dwell = int(np.count_nonzero(self.phase == DWELL))
+        dwelling = self.phase == DWELL
+        self.n_dwell = int(np.count_nonzero(dwelling))
+        # the earliest end of a dwell (a robot departs once sim time reaches it)
+        self.next_departure = self.dwell_until[dwelling].min() if self.n_dwell else np.inf
         self.active = bool(self.n_dwell) or bool(_any(self.moving))
-        self.parked_list = np.flatnonzero(self.parked).tolist()
 
     def _station(self, k: int) -> Station:
         return self.errands[k].stops[self.stop_idx[k]].station
@@ -210,6 +242,7 @@ class FleetRound:
         next_frame = runner.sim_time
         pose = runner.poses()
         z = pose[:, 0] + 1j * pose[:, 1]
+        self.z = z  # updated in place every tick
         timed_out = False
         ticks = 0
         while True:
@@ -226,7 +259,7 @@ class FleetRound:
             if runner.sim_time - self.start_time > runner.timeout:
                 timed_out = True
                 break
-            remaining, v, omega = self._control(pose, z, moving)
+            remaining, near_end, v, omega = self._control(pose, z, moving)
             runner.actuate(v, omega, pose[:, 2])
             runner.step()
             ticks += 1
@@ -235,35 +268,37 @@ class FleetRound:
             if runner.data.ncon:
                 self._count_contacts()
             pose = runner.poses()
-            z_was, z = z, pose[:, 0] + 1j * pose[:, 1]
-            self.dist += np.abs(z - z_was)
-            self._arrive(moving, remaining, pose, z)
+            _advance(pose, z, self.dist)
+            self._arrive(moving, remaining, near_end, pose, z)
         runner.actuate(np.zeros(n), np.zeros(n), pose[:, 2])
         return self._result(timed_out)
 
     def _control(self, pose: np.ndarray, z: np.ndarray, moving: np.ndarray):
-        """One control tick: ``(remaining, v, omega)`` per robot. Speeds follow the path's
-        profile, brake to the leg's end or the queue's hold point, and yield to others."""
+        """One control tick: ``(remaining, close, v, omega)``: per robot the remaining path
+        length and the commands, and whether a moving robot is near its path's end. Speeds
+        follow the path's profile, brake to the leg's end or the queue's hold point, and yield
+        to others."""
         runner, n = self.runner, self.n
         yaw = pose[:, 2]
-        h = np.exp(1j * yaw)
-        remaining, look, limit = np.empty(n), np.empty(n, dtype=complex), np.empty(n)
-        _track(z, self.prog, self.last, self.path_xy, self.path_s, self.path_v, self.length,
-               self.v_cmd, 1 / self.spacing, remaining, look, limit)  # fmt: skip
+        out, look, h = np.empty((3, n)), np.empty(n, dtype=complex), np.empty(n, dtype=complex)
+        near_end = _track(z, yaw, moving, self.prog, self.last, self.path_xy, self.path_s,
+                          self.path_v, self.length, self.v_cmd, 1 / self.spacing, out, look, h)  # fmt: skip
+        remaining, v_des = out[0], out[2]
         hold = self.docks.hold(moving, remaining)
-        stop_dist = remaining if hold is None else np.where(hold >= 0, remaining - hold, remaining)
-        v_des = np.empty(n)
-        stopping_speed(limit, stop_dist, STOP_TOL, CREEP, v_des)
-        waiting = moving & ((hold >= 0) & (stop_dist < 0.3)) if hold is not None else None
+        waiting = None
+        if hold is not None:  # brake to the hold point instead
+            stop_dist = np.where(hold >= 0, remaining - hold, remaining)
+            stopping_speed(out[1], stop_dist, STOP_TOL, CREEP, v_des)
+            waiting = moving & ((hold >= 0) & (stop_dist < 0.3))
         v_des, held = self.traffic.limit(
             z, h, v_des, self.v_cmd, moving, self.parked, runner.sim_time
         )
         if held is not None:
             waiting = moving & held if waiting is None else waiting | (moving & held)
         v, omega = np.empty(n), np.empty(n)
-        pure_pursuit(look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick, v, omega)
-        if self.parked_list:
-            _align(self.parked, self.dock_yaw, yaw, omega)
+        _steer(
+            look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick, self.dock_yaw, yaw, v, omega
+        )  # noqa: E501
         if n > 1:
             order = self.traffic.priority(runner.sim_time)
             v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, order)
@@ -274,14 +309,15 @@ class FleetRound:
         if waiting is not None:  # (adding 0 s to the others leaves them as they are)
             self.wait += waiting * runner.tick
         self.v_cmd = v
-        return remaining, v, omega
+        return remaining, near_end, v, omega
 
-    def _arrive(self, moving, remaining, pose: np.ndarray, z: np.ndarray) -> None:
-        """Arrivals (start dwelling), departures (next leg or done) and freed docks."""
+    def _arrive(self, moving, remaining, near_end: bool, pose: np.ndarray, z: np.ndarray):
+        """Arrivals (start dwelling), departures (next leg or done) and freed docks;
+        ``near_end``: whether a moving robot is within ``ARRIVE_CHECK`` of its path's end."""
         now = self.runner.sim_time
         changed = False
-        close = moving & self.docks.granted & (remaining < 0.25)
-        if _any(close):
+        close = moving & self.docks.granted & (remaining < ARRIVE_CHECK) if near_end else None
+        if close is not None and _any(close):
             end = self.path_xy.take(self.last)
             near = np.abs(z - end) < ARRIVE_NEAR
             at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
@@ -296,19 +332,18 @@ class FleetRound:
                 changed = True
         if changed:
             self._phases_changed()
-        if self.n_dwell:
+        if self.n_dwell and self.next_departure <= now:
             done = (self.phase == DWELL) & (self.dwell_until <= now)
-            if _any(done):
-                for k in np.flatnonzero(done):
-                    self.here[k] = self._station(k)
-                    self.stop_idx[k] += 1
-                    if self.stop_idx[k] >= len(self.errands[k].stops):
-                        self.phase[k] = DONE
-                        self.travel[k] = now - self.start_time
-                    else:
-                        self.phase[k] = DRIVE
-                        self._start_leg(k)
-                self._phases_changed()
+            for k in np.flatnonzero(done):
+                self.here[k] = self._station(k)
+                self.stop_idx[k] += 1
+                if self.stop_idx[k] >= len(self.errands[k].stops):
+                    self.phase[k] = DONE
+                    self.travel[k] = now - self.start_time
+                else:
+                    self.phase[k] = DRIVE
+                    self._start_leg(k)
+            self._phases_changed()
         if self.docks.occupied:
             self.docks.release(pose, self.here, self.left, self.done)
 

@@ -26,6 +26,7 @@ from factory3d.drives import drive_model
 from factory3d.errors import PhysicsError
 from factory3d.fleet import Errand, FleetRound, RoundResult, Stop, has_events
 from factory3d.kinematics import CRUISE, free_flow_time, reference_time, speed_profile
+from factory3d.numerics import kernel
 from factory3d.roundcache import RoundCache, errand_key, model_digest
 from factory3d.scenario import Scenario, Station
 
@@ -41,6 +42,19 @@ __all__ = [
 ]
 
 FLOOR_MARGIN = 0.5  # m beyond the floor plan's bounds at which a robot has left the floor
+
+
+@kernel
+def _finite_on_floor(qpos, pose_idx, x0: float, y0: float, x1: float, y1: float) -> bool:
+    """Whether the state has no NaN and every robot's (x, y) lies within the bounds."""
+    for v in qpos:
+        if not math.isfinite(v):
+            return False
+    for k in range(pose_idx.shape[0]):
+        x, y = qpos[pose_idx[k, 0]], qpos[pose_idx[k, 1]]
+        if x < x0 or x > x1 or y < y0 or y > y1:
+            return False
+    return True
 
 
 class PhysicsRunner:
@@ -132,6 +146,18 @@ class PhysicsRunner:
         Rounds call it every ``HEALTH_EVERY`` control ticks, so a fault is reported within
         about a second of simulated time of its onset.
         """
+        qpos = self.data.qpos
+        if _finite_on_floor(qpos, self._pose_idx, *self._floor):
+            height = self.motion.off_floor(qpos, self._pose_idx)
+            up = self.motion.uprightness(qpos, self._quat_idx)
+            if (height is None or not height.any()) and (
+                up is None or up.min() >= self.motion.TIP_LIMIT
+            ):
+                return
+        self._report_fault()
+
+    def _report_fault(self) -> None:
+        """Raise the :class:`PhysicsError` naming the first fault of the state."""
         qpos = self.data.qpos
         if not np.isfinite(qpos).all():
             q = qpos[self._pose_idx]

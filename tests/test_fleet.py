@@ -160,7 +160,7 @@ def test_stopping_speed_and_alignment_are_bit_identical_to_numpy():
         err = (dock - yaw + np.pi / 2) % np.pi - np.pi / 2
         turn = np.clip(2.0 * err, -1.2, 1.2)
         want = np.where(parked & (np.abs(err) > 0.02), turn, omega)
-        _align(parked, dock, yaw, omega)
+        _align(~parked, dock, yaw, omega)
         assert omega.tobytes() == want.tobytes()
 
 
