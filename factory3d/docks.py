@@ -36,6 +36,7 @@ class DockQueues:
         self.needs_dock = np.zeros(n, dtype=bool)  # driving to a shared station not yet granted
         self.seekers: list[int] = []  # the robots that need a dock, by index
         self.joined: dict[str, list[int]] = {}  # shared station -> robots in queue-join order
+        self._hold = np.zeros(n)  # what hold() returns, overwritten by the next call
 
     def head_for(self, k: int, station: Station) -> None:
         """Robot ``k`` starts a leg to ``station``: it needs a grant if the station is shared."""
@@ -46,14 +47,16 @@ class DockQueues:
 
     def hold(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
         """Join FIFO queues near shared stations and grant docks; return each robot's hold
-        distance before its path's end (-1: go on), or None when nobody has to hold."""
+        distance before its path's end (-1: go on), or None when nobody has to hold (the
+        array is overwritten by the next call)."""
         if not self.seekers:
             return None
         near, go = remaining.tolist(), moving.tolist()
         waiting = [k for k in self.seekers if go[k] and near[k] <= QUEUE_RADIUS]
         if not waiting:
             return None
-        hold = np.full(len(self.target), -1.0)
+        hold = self._hold
+        hold.fill(-1.0)
         for k in waiting:
             st = self.target[k]
             q = self.queues[st]
@@ -82,10 +85,13 @@ class DockQueues:
         """Free every station whose occupant has driven ``CLEAR_DISTANCE`` clear of it
         (``left[k]``: robot k has finished its dwell there) or finished its errand."""
         for st in list(self.occupied):
-            k = self.occupant[st]
+            k = int(self.occupant[st])
             station = self.stations[st]
-            gone = here[k].name == station.name and left[k]
-            if done[k] or (gone and math.dist(pose[k, :2], station.pos) > CLEAR_DISTANCE):
+            if done[k] or (
+                left[k]
+                and here[k].name == station.name
+                and math.dist(pose[k, :2], station.pos) > CLEAR_DISTANCE
+            ):
                 self.occupant[st] = -1
                 self.occupied.discard(st)
 

@@ -85,7 +85,7 @@ def has_events(result: RoundResult) -> bool:
 
 
 @kernel
-def _track(z, yaw, moving, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h):  # noqa: E501
+def _track(z, yaw, moving, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h):
     """Progress along the paths: each robot's progress point ``prog`` (flat indices, updated)
     moves to the nearest path point in a window of ``LOOK_WINDOW`` ahead (the first nearest,
     as ``argmin``). Writes per robot its heading ``h = e^{i yaw}``, the look-ahead point
@@ -206,15 +206,13 @@ class FleetRound:
     def _start_leg(self, k: int) -> None:
         """Load robot k's path from where it is to its next stop into row k."""
         target = self._station(k)
-        path, profile = self.runner.leg(self.here[k], target)
-        if len(path) > self.capacity:
-            self._grow(len(path) - self.capacity + 64)
-        m, cap = len(path), self.capacity
+        zpath, s, profile = self.runner.leg(self.here[k], target)
+        if len(zpath) > self.capacity:
+            self._grow(len(zpath) - self.capacity + 64)
+        m, cap = len(zpath), self.capacity
         row = slice(k * cap, (k + 1) * cap)
-        zpath = path[:, 0] + 1j * path[:, 1]
         xy, ps, pv = self.path_xy[row], self.path_s[row], self.path_v[row]
         xy[:m], xy[m:] = zpath, zpath[-1]
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
         ps[:m], ps[m:] = s, s[-1]
         pv[:m], pv[m:] = profile, 0.0
         self.last[k] = k * cap + m - 1
@@ -242,7 +240,6 @@ class FleetRound:
         next_frame = runner.sim_time
         pose = runner.poses()
         z = pose[:, 0] + 1j * pose[:, 1]
-        self.z = z  # updated in place every tick
         timed_out = False
         ticks = 0
         while True:
@@ -274,15 +271,29 @@ class FleetRound:
         return self._result(timed_out)
 
     def _control(self, pose: np.ndarray, z: np.ndarray, moving: np.ndarray):
-        """One control tick: ``(remaining, close, v, omega)``: per robot the remaining path
+        """One control tick: ``(remaining, near_end, v, omega)``: per robot the remaining path
         length and the commands, and whether a moving robot is near its path's end. Speeds
         follow the path's profile, brake to the leg's end or the queue's hold point, and yield
         to others."""
         runner, n = self.runner, self.n
         yaw = pose[:, 2]
         out, look, h = np.empty((3, n)), np.empty(n, dtype=complex), np.empty(n, dtype=complex)
-        near_end = _track(z, yaw, moving, self.prog, self.last, self.path_xy, self.path_s,
-                          self.path_v, self.length, self.v_cmd, 1 / self.spacing, out, look, h)  # fmt: skip
+        near_end = _track(
+            z,
+            yaw,
+            moving,
+            self.prog,
+            self.last,
+            self.path_xy,
+            self.path_s,
+            self.path_v,
+            self.length,
+            self.v_cmd,
+            1 / self.spacing,
+            out,
+            look,
+            h,
+        )
         remaining, v_des = out[0], out[2]
         hold = self.docks.hold(moving, remaining)
         waiting = None
@@ -298,7 +309,7 @@ class FleetRound:
         v, omega = np.empty(n), np.empty(n)
         _steer(
             look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick, self.dock_yaw, yaw, v, omega
-        )  # noqa: E501
+        )
         if n > 1:
             order = self.traffic.priority(runner.sim_time)
             v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, order)

@@ -90,7 +90,7 @@ class PhysicsRunner:
         self.cache: RoundCache | None = None
         self.last_cached = False  # whether the last round came from the cache
         self._digest: str | None = None
-        self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         a = self.fm.qpos_adr
         self._pose_idx = np.column_stack([a, a + 1, a + 2])
         self._quat_idx = np.column_stack([a + 3, a + 4, a + 5, a + 6])
@@ -123,12 +123,14 @@ class PhysicsRunner:
             self.motion.park(self.data.qpos, adr, home.pos[0], home.pos[1], home.yaw)
         mujoco.mj_forward(self.model, self.data)
 
-    def leg(self, a: Station, b: Station) -> tuple[np.ndarray, np.ndarray]:
-        """(path, speed profile) from station a to station b, cached."""
+    def leg(self, a: Station, b: Station) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The path from station a to station b, cached: its points as ``x + iy``, their arc
+        length and the speed profile."""
         key = (a.name, b.name)
         if key not in self._leg_cache:
             path = self.scenario.leg(a, b)
-            self._leg_cache[key] = (path, speed_profile(path))
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+            self._leg_cache[key] = (path[:, 0] + 1j * path[:, 1], arc, speed_profile(path))
         return self._leg_cache[key]
 
     def tau_ref(self) -> float:

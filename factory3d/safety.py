@@ -106,7 +106,7 @@ def _envelope(
     vetoed_by,
     v_out,
     w_out,
-):  # noqa: E501
+):
     """The envelope of one tick: ``v_out``/``w_out`` are ``v``/``omega`` with every unsafe
     plan replaced by its fallback, ``vetoed_by[i, j]`` whether i braked for j; returns whether
     anybody braked. ``w_now``: the yaw rates applied last tick."""
@@ -162,7 +162,7 @@ def _envelope(
                 for s in range(1, samples):
                     gap = footprint_gap(
                         pos[0, i, s], head[0, i, s], pos[r, j, s], head[r, j, s], a0, a1
-                    )  # noqa: E501
+                    )
                     if gap < limit:
                         conflict[r, i, j] = anyone = True
                         break
@@ -212,8 +212,22 @@ class SafetyEnvelope:
         ``order``: robot indices, highest priority first."""
         v_out, w_out = np.empty(self.n), np.empty(self.n)
         self.vetoed = _envelope(
-            z, yaw, v, omega, v_now, self.w_cmd, np.asarray(order), self.tick, self.dv,
-            self.ticks, *self.half, self.contact, self.near, self.vetoed_by, v_out, w_out,
-        )  # fmt: skip
+            z,
+            yaw,
+            v,
+            omega,
+            v_now,
+            self.w_cmd,
+            np.asarray(order),
+            self.tick,
+            self.dv,
+            self.ticks,
+            *self.half,
+            self.contact,
+            self.near,
+            self.vetoed_by,
+            v_out,
+            w_out,
+        )
         self.w_cmd = w_out
         return v_out, w_out

@@ -93,12 +93,36 @@ def yield_check(z, h, v_intent, v_now, moving, docked, stop, waits_for, touching
             dd = cabs(dv.real, dv.imag)
             t = np_min(
                 np_max(-cmul(rel, dv.conjugate()).real / np_max(dd * dd, 1e-9), 0.0), HORIZON
-            )  # noqa: E501
+            )
             miss = rel + cmul(dv, complex(t, 0.0))
             in_its_way = fx[j, i] > 0.0 and fx[j, i] < 2.5 and fy[j, i] < half_width[j, i]
             if cabs(miss.real, miss.imag) < SAFE_DISTANCE and not in_its_way:
                 waits_for[i, j] = stop[i] = True
     return True
+
+
+@kernel
+def waits_closure(waits_for, reach) -> None:
+    """``reach[i, j]``: i waits for j, directly or through others (the transitive closure of
+    ``waits_for``, Warshall's algorithm)."""
+    reach[:, :] = waits_for
+    n = reach.shape[0]
+    for m in range(n):
+        for i in range(n):
+            if reach[i, m]:
+                for j in range(n):
+                    reach[i, j] |= reach[m, j]
+
+
+@kernel
+def _deadlocked(waits_for, blocked_for, backing, now: float, reach) -> bool:
+    """Whether a robot blocked longer than ``BLOCKED_LONG``, and not backing off, waits for
+    itself through others (a cycle); ``reach``: the closure (:func:`waits_closure`)."""
+    waits_closure(waits_for, reach)
+    for i in range(reach.shape[0]):
+        if reach[i, i] and blocked_for[i] > BLOCKED_LONG and backing[i] <= now:
+            return True
+    return False
 
 
 @kernel
@@ -120,7 +144,7 @@ def _limit(
     waits_for,
     touching,
     v_out,
-) -> int:  # noqa: E501
+) -> int:
     """:meth:`Traffic.limit` up to the deadlock search: 0 if nobody is near anybody, else 1,
     or 2 if a robot has been blocked longer than ``BLOCKED_LONG``. Updates ``blocked_for``,
     ``backing`` and ``stalled_until`` in place; ``v_out``: ``v_des`` with the stopped at 0."""
@@ -145,14 +169,6 @@ def _limit(
             status = 2
         v_out[i] = 0.0 if stop[i] else v_des[i]
     return status
-
-
-def waits_closure(waits_for: np.ndarray) -> np.ndarray:
-    """(N, N) bool: i waits for j, directly or through others (transitive closure)."""
-    reach = waits_for.copy()
-    for _ in range(int(np.ceil(np.log2(max(len(reach), 2)))) + 1):
-        reach = reach | ((reach.astype(np.int32) @ reach.astype(np.int32)) > 0)
-    return reach
 
 
 class Traffic:
@@ -192,10 +208,24 @@ class Traffic:
             return v_des, None
         stop, waits_for, v_out = self.stop, self.waits_for, self.v_out
         status = _limit(
-            z, h, v_des, v_now, moving, docked, self.vetoes, self.vetoed, self.backing,
-            self.stalled_until, self.blocked_for, now, self.tick, stop, waits_for, self.touching,
+            z,
+            h,
+            v_des,
+            v_now,
+            moving,
+            docked,
+            self.vetoes,
+            self.vetoed,
+            self.backing,
+            self.stalled_until,
+            self.blocked_for,
+            now,
+            self.tick,
+            stop,
+            waits_for,
+            self.touching,
             v_out,
-        )  # fmt: skip
+        )
         if status == 0:
             return v_des, None
         if status == 2:
@@ -217,11 +247,11 @@ class Traffic:
         the robots waiting behind the cycle); if none can, the lowest index gets the right of
         way for as long (it stops only when about to touch). A robot whose last back-off the
         safety envelope stopped is passed over for ``STALL_MEMORY``, so another one tries."""
-        reach = waits_closure(waits_for)
+        reach = np.empty_like(waits_for)
+        if not _deadlocked(waits_for, self.blocked_for, self.backing, now, reach):
+            return
         cyc = reach & reach.T  # i and j wait for each other: a deadlock
         stuck = np.diag(cyc) & (self.blocked_for > BLOCKED_LONG) & (self.backing <= now)
-        if not stuck.any():
-            return
         can_back = self.room_behind(z, h) & moving & (self.stalled_until <= now)
         done: set[int] = set()
         for i in np.flatnonzero(stuck):
