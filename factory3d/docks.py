@@ -81,7 +81,7 @@ class DockQueues:
         if st >= 0 and k in self.queues[st]:
             self.queues[st].remove(k)
 
-    def release(self, pose: np.ndarray, here: list[Station], left: np.ndarray, done) -> None:
+    def release(self, pose: np.ndarray, here: list[Station], left: list, done: list) -> None:
         """Free every station whose occupant has driven ``CLEAR_DISTANCE`` clear of it
         (``left[k]``: robot k has finished its dwell there) or finished its errand."""
         for st in list(self.occupied):

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from factory3d.docks import DockQueues
+from factory3d.docks import QUEUE_RADIUS, DockQueues
 from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
 from factory3d.safety import SafetyEnvelope
@@ -38,6 +38,7 @@ __all__ = ["Errand", "FleetRound", "RoundResult", "Stop", "has_events"]
 STOP_TOL = 0.08  # m, arrival tolerance at a station (of the remaining path)
 ARRIVE_NEAR = 0.12  # m from a station within which a robot that has slowed down has arrived
 ARRIVE_CHECK = 0.25  # m of path left from which arrival is checked
+NEAR_END, QUEUEING = 1, 2  # flags of a control tick (see _track)
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 HEALTH_EVERY = 5  # control ticks between full health checks
 LOOK_WINDOW = 12  # path points ahead of the last progress point searched for the nearest
@@ -85,15 +86,19 @@ def has_events(result: RoundResult) -> bool:
 
 
 @kernel
-def _track(z, yaw, moving, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h):
+def _track(
+    z, yaw, moving, seeking, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h
+):  # noqa: E501
     """Progress along the paths: each robot's progress point ``prog`` (flat indices, updated)
     moves to the nearest path point in a window of ``LOOK_WINDOW`` ahead (the first nearest,
     as ``argmin``). Writes per robot its heading ``h = e^{i yaw}``, the look-ahead point
     (``per_m`` points per metre, further ahead the faster it drives) and the rows of ``out``:
     the remaining path length, the speed limit at the progress point and the speed that
-    stops at the path's end (:func:`~factory3d.kinematics.stopping_speed`). Returns whether a
-    moving robot is within ``ARRIVE_CHECK`` of its path's end."""
-    close = False
+    stops at the path's end (:func:`~factory3d.kinematics.stopping_speed`), and row 3 set to
+    the remaining length (the distance to stop in). Returns flags: ``NEAR_END`` if a moving
+    robot is within ``ARRIVE_CHECK`` of its path's end, ``QUEUEING`` if a moving robot
+    ``seeking`` a shared station's dock is within ``QUEUE_RADIUS`` of it."""
+    flags = 0
     for k in range(z.size):
         h[k] = complex(math.cos(yaw[k]), math.sin(yaw[k]))
         p, end = prog[k], last[k]
@@ -108,9 +113,13 @@ def _track(z, yaw, moving, prog, last, path_xy, path_s, path_v, length, v_cmd, p
         out[1, k] = path_v[p]
         ahead = (0.5 + 0.5 * abs(v_cmd[k])) * per_m + 1
         look[k] = path_xy[min(p + int(ahead), end)]
-        close |= moving[k] and out[0, k] < ARRIVE_CHECK
+        out[3, k] = out[0, k]
+        if moving[k] and out[0, k] < ARRIVE_CHECK:
+            flags |= NEAR_END
+        if moving[k] and seeking[k] and out[0, k] <= QUEUE_RADIUS:
+            flags |= QUEUEING
     stopping_speed(out[1], out[0], STOP_TOL, CREEP, out[2])
-    return close
+    return flags
 
 
 @kernel
@@ -122,6 +131,21 @@ def _advance(pose, z, dist) -> None:
         was, z[k] = z[k], complex(pose[k, 0] + y.real, y.imag)
         d = z[k] - was
         dist[k] += cabs(d.real, d.imag)
+
+
+@kernel
+def _add_waits(wait, tick: float, moving, hold, stop_dist, held, vetoed_by, vetoed: bool) -> None:
+    """Add ``tick`` to the wait of every moving robot that queues within 0.3 m of its hold
+    point, was stopped by yielding (``held``) or braked by the safety envelope."""
+    for k in range(wait.size):
+        if not moving[k]:
+            continue
+        waits = (hold[k] >= 0 and stop_dist[k] < 0.3) or held[k]
+        if vetoed and not waits:
+            for j in range(wait.size):
+                waits |= vetoed_by[k, j]
+        if waits:
+            wait[k] += tick
 
 
 @kernel
@@ -172,6 +196,12 @@ class FleetRound:
         self.docks = DockQueues(runner.shared, n)
         self.traffic = Traffic(n, runner.scenario.planner.grid, runner.tick)
         self.safety = SafetyEnvelope(n, runner.tick, ACCEL * runner.tick)
+        self.traffic.vetoes = self.safety.vetoed_by  # (updated in place every tick)
+        self.dv_max, self.per_m = ACCEL * runner.tick, 1 / self.spacing
+        # one tick's working arrays: remaining length, speed limit, speed, distance to stop in;
+        # look-ahead points; headings
+        self.out, self.look, self.h = np.empty((4, n)), np.empty(n, complex), np.empty(n, complex)
+        self.no_hold, self.nobody = np.full(n, -1.0), np.zeros(n, dtype=bool)
         self.v_cmd = np.zeros(n)
         self.capacity = 64
         self.base = self.rows * self.capacity
@@ -189,15 +219,16 @@ class FleetRound:
         self._phases_changed()
 
     def _phases_changed(self) -> None:
-        """Masks of the phases, recomputed (as new arrays) whenever a robot changes phase."""
+        """Masks of the phases (``done`` and ``left``, not dwelling, as lists), recomputed
+        whenever a robot changes phase."""
         self.moving = self.phase == DRIVE
         self.parked = ~self.moving  # dwelling, or done in its bay
-        self.done = self.phase == DONE
-        self.left = self.phase != DWELL
+        self.done = (self.phase == DONE).tolist()
+        self.left = (self.phase != DWELL).tolist()
         dwelling = self.phase == DWELL
         self.n_dwell = int(np.count_nonzero(dwelling))
         # the earliest end of a dwell (a robot departs once sim time reaches it)
-        self.next_departure = self.dwell_until[dwelling].min() if self.n_dwell else np.inf
+        self.next_departure = float(self.dwell_until[dwelling].min()) if self.n_dwell else math.inf
         self.active = bool(self.n_dwell) or bool(_any(self.moving))
 
     def _station(self, k: int) -> Station:
@@ -275,52 +306,28 @@ class FleetRound:
         length and the commands, and whether a moving robot is near its path's end. Speeds
         follow the path's profile, brake to the leg's end or the queue's hold point, and yield
         to others."""
-        runner, n = self.runner, self.n
-        yaw = pose[:, 2]
-        out, look, h = np.empty((3, n)), np.empty(n, dtype=complex), np.empty(n, dtype=complex)
-        near_end = _track(
-            z,
-            yaw,
-            moving,
-            self.prog,
-            self.last,
-            self.path_xy,
-            self.path_s,
-            self.path_v,
-            self.length,
-            self.v_cmd,
-            1 / self.spacing,
-            out,
-            look,
-            h,
-        )
+        runner, n, docks = self.runner, self.n, self.docks
+        yaw, now = pose[:, 2], runner.sim_time
+        out, look, h = self.out, self.look, self.h
+        flags = _track(z, yaw, moving, docks.needs_dock, self.prog, self.last, self.path_xy,
+                       self.path_s, self.path_v, self.length, self.v_cmd, self.per_m, out, look,
+                       h)  # fmt: skip
         remaining, v_des = out[0], out[2]
-        hold = self.docks.hold(moving, remaining)
-        waiting = None
+        hold = docks.hold(moving, remaining) if flags & QUEUEING else None
         if hold is not None:  # brake to the hold point instead
-            stop_dist = np.where(hold >= 0, remaining - hold, remaining)
-            stopping_speed(out[1], stop_dist, STOP_TOL, CREEP, v_des)
-            waiting = moving & ((hold >= 0) & (stop_dist < 0.3))
-        v_des, held = self.traffic.limit(
-            z, h, v_des, self.v_cmd, moving, self.parked, runner.sim_time
-        )
-        if held is not None:
-            waiting = moving & held if waiting is None else waiting | (moving & held)
+            out[3] = np.where(hold >= 0, remaining - hold, remaining)
+            stopping_speed(out[1], out[3], STOP_TOL, CREEP, v_des)
+        v_des, held = self.traffic.limit(z, h, v_des, self.v_cmd, moving, self.parked, now)
         v, omega = np.empty(n), np.empty(n)
-        _steer(
-            look, z, h, v_des, self.v_cmd, moving, ACCEL * runner.tick, self.dock_yaw, yaw, v, omega
-        )
+        _steer(look, z, h, v_des, self.v_cmd, moving, self.dv_max, self.dock_yaw, yaw, v, omega)
         if n > 1:
-            order = self.traffic.priority(runner.sim_time)
-            v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, order)
-            self.traffic.vetoes, self.traffic.vetoed = self.safety.vetoed_by, self.safety.vetoed
-            if self.safety.vetoed:
-                braked = moving & _any(self.safety.vetoed_by, axis=1)
-                waiting = braked if waiting is None else waiting | braked
-        if waiting is not None:  # (adding 0 s to the others leaves them as they are)
-            self.wait += waiting * runner.tick
+            v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, self.traffic.priority(now))
+            self.traffic.vetoed = self.safety.vetoed
+        _add_waits(self.wait, runner.tick, moving, hold if hold is not None else self.no_hold,
+                   out[3], held if held is not None else self.nobody,
+                   self.safety.vetoed_by, self.safety.vetoed)  # fmt: skip
         self.v_cmd = v
-        return remaining, near_end, v, omega
+        return remaining, bool(flags & NEAR_END), v, omega
 
     def _arrive(self, moving, remaining, near_end: bool, pose: np.ndarray, z: np.ndarray):
         """Arrivals (start dwelling), departures (next leg or done) and freed docks;

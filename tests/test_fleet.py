@@ -223,6 +223,21 @@ def test_yield_check_is_numpys():
     assert stops > 1000 and waits > 500  # the scenes do make robots stop and give way
 
 
+def test_waits_closure_is_the_transitive_closure():
+    from factory3d.traffic import waits_closure
+
+    rng = np.random.default_rng(10)
+    for _ in range(500):
+        n = int(rng.integers(1, 25))
+        waits = rng.random((n, n)) < rng.choice([0.05, 0.15, 0.4])
+        want = waits.copy()  # the boolean matrix powers the NumPy controller used
+        for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
+            want = want | ((want.astype(np.int32) @ want.astype(np.int32)) > 0)
+        got = np.empty_like(waits)
+        waits_closure(waits, got)
+        assert (got == want).all()
+
+
 def _separation_numpy(za, ha, zb, hb, half):
     a0, a1 = half
     d, c = zb - za, hb * np.conj(ha)
