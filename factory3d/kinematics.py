@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from factory3d.numerics import cmul_im, cmul_re, kernel, np_max, np_min, np_sign
+from factory3d.numerics import cmul, kernel, np_max, np_min, np_sign
 from factory3d.scenario import Scenario
 
 __all__ = [
@@ -113,9 +113,8 @@ def pure_pursuit(look, z, h, v_des, v_now, moving, dv_max: float, v_out, w_out) 
     formulation bit for bit.
     """
     for k in range(z.size):
-        dx, dy = look[k].real - z[k].real, look[k].imag - z[k].imag
-        hx, hy = h[k].real, -h[k].imag  # conj(h)
-        lx, ly = cmul_re(dx, dy, hx, hy), cmul_im(dx, dy, hx, hy)
+        local = cmul(look[k] - z[k], h[k].conjugate())
+        lx, ly = local.real, local.imag
         turn = abs(math.atan2(ly, lx)) > TURN_IN_PLACE
         go, want, now = moving[k], v_des[k], v_now[k]
         if not go or (turn and want > 0):

@@ -6,19 +6,20 @@ calls. A round must come out exactly as the NumPy formulation computed it (recor
 the physics-round cache depend on it), so the kernels use NumPy's own formulas where a value
 reaches the controls:
 
-* :func:`fma` -- a fused multiply-add (one rounding), as NumPy's complex loops use it;
-* :func:`cmul` (and its parts :func:`cmul_re` / :func:`cmul_im`) -- NumPy's complex product
-  ``(a + ib)(c + id)``: ``fma(a, c, -(b d)) + i fma(a, d, b c)``; a real factor is the
-  complex ``x + 0i``, as NumPy casts it;
+* :func:`cmul` -- NumPy's complex product ``(a + ib)(c + id)``: ``fma(a, c, -(b d)) +
+  i fma(a, d, b c)`` with ``fma`` a fused multiply-add (one rounding), as NumPy's complex loops
+  compute it; a real factor is the complex ``x + 0i``, as NumPy casts it;
 * :func:`cabs` -- NumPy's ``abs`` of a complex number: ``L sqrt(fma(r, r, 1))`` with ``L`` the
   larger and ``r`` the ratio of the smaller to the larger magnitude of its parts;
 * :func:`np_max` / :func:`np_min` / :func:`np_sign` -- ``np.maximum``, ``np.minimum`` and
   ``np.sign`` of floats (the second argument on a tie, as for 0.0 and -0.0; NaN propagates).
 
 ``math.cos``/``math.sin``/``math.sqrt`` compile to the C library's functions, which NumPy's
-``cos``, ``sin`` and ``exp(1j x)`` return on the machines we measured
-(``tests/test_fleet.py`` checks all of these against NumPy on random inputs). Numba does not
-contract ``a * b + c`` into an FMA unless asked (no ``fastmath``).
+``cos``, ``sin`` and ``exp(1j x)`` return on x86-64 with glibc (``tests/test_fleet.py``
+checks all of these against NumPy on random inputs; it skips where NumPy's complex loops do
+not use FMA, as on CPUs without it: there the kernels are still deterministic, but NumPy's
+own products round differently). Numba does not contract ``a * b + c`` into an FMA unless
+asked (no ``fastmath``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numba
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["cabs", "cmul", "cmul_im", "cmul_re", "fma", "kernel", "np_max", "np_min", "np_sign"]
+__all__ = ["cabs", "cmul", "kernel", "np_max", "np_min", "np_sign"]
 
 
 def kernel(fn):
@@ -46,24 +47,6 @@ def _fma(typingctx, a, b, c):
         return builder.fma(*args)
 
     return sig, codegen
-
-
-@kernel
-def fma(a: float, b: float, c: float) -> float:
-    """``a * b + c`` rounded once."""
-    return _fma(a, b, c)
-
-
-@kernel
-def cmul_re(a: float, b: float, c: float, d: float) -> float:
-    """Real part of NumPy's ``(a + ib) * (c + id)``."""
-    return _fma(a, c, -(b * d))
-
-
-@kernel
-def cmul_im(a: float, b: float, c: float, d: float) -> float:
-    """Imaginary part of NumPy's ``(a + ib) * (c + id)``."""
-    return _fma(a, d, b * c)
 
 
 @kernel

@@ -73,6 +73,23 @@ def test_envelope_brakes_the_robot_that_would_drive_into_another():
 # (bit for bit: recorded rounds and the physics-round cache depend on it)
 
 
+def _numpy_uses_fma() -> bool:
+    """Whether NumPy's complex product rounds once per part (an FMA loop, as on x86-64 with
+    AVX2/AVX-512), the arithmetic factory3d.numerics reproduces: the plain formula then
+    differs from it in the last bit for about half of all products."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=64) + 1j * rng.normal(size=64), rng.normal(size=64) + 1j
+    plain = [complex(x.real * y.real - x.imag * y.imag, x.real * y.imag + x.imag * y.real)
+             for x, y in zip(a.tolist(), b.tolist(), strict=True)]  # fmt: skip
+    return (a * b).tolist() != plain
+
+
+needs_numpy_fma = pytest.mark.skipif(
+    not _numpy_uses_fma(), reason="NumPy's complex loops here do not use FMA"
+)
+
+
+@needs_numpy_fma
 def test_compiled_arithmetic_is_numpys():
     from factory3d.numerics import cabs, cmul, kernel
 
@@ -116,6 +133,7 @@ def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
     return v, omega
 
 
+@needs_numpy_fma
 def test_pure_pursuit_is_bit_identical_to_numpy():
     from factory3d.kinematics import pure_pursuit
 
