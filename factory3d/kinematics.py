@@ -110,7 +110,9 @@ def pure_pursuit(look, z, h, v_des, v_now, moving, dv_max: float, v_out, w_out) 
     times the speed, and a point far off the nose turns the robot in place. Robots that are
     not ``moving`` get zeros. The point's frame is NumPy's complex product
     (:mod:`factory3d.numerics`), so the commands are those of the vectorised NumPy
-    formulation bit for bit.
+    formulation bit for bit. (The bearing test uses the C library's ``atan2``, which differs
+    from NumPy's SIMD ``arctan2`` in the last bit for some inputs: only a point within that
+    bit of ``TURN_IN_PLACE`` could be judged differently.)
     """
     for k in range(z.size):
         local = cmul(look[k] - z[k], h[k].conjugate())
