@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from factory3d.numerics import cmul, kernel, np_max, np_min, np_sign
+from factory3d.numerics import cmul, kernel, moving_average, np_max, np_min, np_sign
 from factory3d.scenario import Scenario
 
 __all__ = [
@@ -50,7 +50,7 @@ def speed_profile(path: np.ndarray, v_max: float = CRUISE) -> np.ndarray:
         cross = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
         kappa = 2 * cross / np.maximum(ab * bc * ac, 1e-9)
         v[1:-1] = np.minimum(v_max, np.sqrt(LAT_ACCEL / np.maximum(kappa, 1e-6)))
-        v = np.minimum(v, np.convolve(np.pad(v, 2, mode="edge"), np.ones(5) / 5, "valid"))
+        v = np.minimum(v, moving_average(np.pad(v, 2, mode="edge"), 5))
     ds = np.linalg.norm(np.diff(path, axis=0), axis=1)
     v[-1] = 0.0
     for k in range(n - 2, -1, -1):  # braking into the end

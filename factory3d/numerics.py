@@ -20,6 +20,14 @@ checks all of these against NumPy on random inputs; it skips where NumPy's compl
 not use FMA, as on CPUs without it: there the kernels are still deterministic, but NumPy's
 own products round differently). Numba does not contract ``a * b + c`` into an FMA unless
 asked (no ``fastmath``).
+
+Nothing on the way to a round's result goes through BLAS: OpenBLAS chooses its kernels at run
+time by CPU (an AVX-512 ``ddot`` or ``dgemm`` rounds differently from an AVX2 one), so a matrix
+product, a 1-D ``np.linalg.norm`` or ``np.convolve`` (both a ``dot``) would make a round depend
+on the machine. :func:`place` (the floor plan's rigid transforms) and :func:`moving_average`
+(the planner's and the speed profile's smoothing) write them out element by element;
+``tests/test_fleet.py`` replays the pinned rounds under another OpenBLAS kernel and NumPy's
+lowest SIMD level and requires the same bits.
 """
 
 from __future__ import annotations
@@ -27,10 +35,11 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["cabs", "cmul", "kernel", "np_max", "np_min", "np_sign"]
+__all__ = ["cabs", "cmul", "kernel", "np_max", "np_min", "moving_average", "np_sign", "place"]
 
 
 def kernel(fn):
@@ -86,3 +95,22 @@ def np_sign(x: float) -> float:
     if x < 0:
         return -1.0
     return x if x != x else 0.0
+
+
+def place(points: np.ndarray, mat: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """``points @ mat.T + pos`` for (k, 3) points, a 3x3 rotation and a translation, summed in
+    a fixed order without BLAS (the same bits on every x86-64 CPU)."""
+    p = np.asarray(points, dtype=float)
+    return p[:, :1] * mat[:, 0] + p[:, 1:2] * mat[:, 1] + p[:, 2:3] * mat[:, 2] + pos
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """``np.convolve(x, np.ones(window) / window, "valid")`` without BLAS: the window's
+    terms ``x[i + k] / window`` summed for k = 0, 1, ... in that order."""
+    x = np.asarray(x, dtype=float)
+    n = len(x) - window + 1
+    w = 1.0 / window
+    out = x[:n] * w
+    for k in range(1, window):
+        out += x[k : k + n] * w
+    return out

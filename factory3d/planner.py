@@ -29,6 +29,8 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from factory3d.numerics import moving_average
+
 __all__ = ["Footprint", "OccupancyGrid", "RoutePlanner", "path_length"]
 
 FLOOR_EDGE = -2
@@ -112,7 +114,7 @@ class OccupancyGrid:
 
     def segment(self, a, b) -> np.ndarray:
         """Points along a-b at half-cell spacing (both ends included)."""
-        n = max(2, int(math.ceil(np.linalg.norm(np.subtract(b, a)) / (self.res / 2))) + 1)
+        n = max(2, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / (self.res / 2))) + 1)
         return np.linspace(a, b, n)
 
     def clearance_at(self, pts: np.ndarray) -> np.ndarray:
@@ -160,7 +162,7 @@ class RoutePlanner:
         px, py = np.meshgrid(xs, ys)
         for a, b, radius in keepout:  # station lanes: routes may end at them, never cross them
             ab = np.subtract(b, a)
-            t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab @ ab, 1e-12), 0, 1)
+            t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab[0] * ab[0] + ab[1] * ab[1], 1e-12), 0, 1)
             near = (px - a[0] - t * ab[0]) ** 2 + (py - a[1] - t * ab[1]) ** 2 <= radius**2
             self.drivable &= ~near
         idx = np.arange(ny * nx).reshape(ny, nx)
@@ -282,8 +284,7 @@ class RoutePlanner:
             return pts
         half = window // 2
         padded = np.pad(pts, ((half, half), (0, 0)), mode="edge")
-        kernel = np.ones(window) / window
-        smooth = np.column_stack([np.convolve(padded[:, i], kernel, "valid") for i in (0, 1)])
+        smooth = np.column_stack([moving_average(padded[:, i], window) for i in (0, 1)])
         s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
         fixed = (s < keep_start) | (s > s[-1] - keep_end)
         fixed |= self.grid.clearance_at(smooth) <= self.grid.inflation
@@ -305,7 +306,7 @@ class RoutePlanner:
         ramp = np.clip(np.minimum(s, s[-1] - s) / taper, 0, 1)
         room = np.clip(self.grid.clearance_at(pts) - self.grid.inflation - 0.05, 0, None)
         offset = np.minimum(self.lane_offset, room) * ramp
-        offset = np.convolve(np.pad(offset, 3, mode="edge"), np.ones(7) / 7, mode="valid")
+        offset = moving_average(np.pad(offset, 3, mode="edge"), 7)
         shifted = pts + offset[:, None] * right
         ok = self.drivable[self.grid.cells(shifted)] | (ramp < 1)
         shifted[~ok] = pts[~ok]

@@ -69,6 +69,7 @@ _SOURCES = (
     "drives.py",
     "planner.py",
     "scenario.py",
+    "scenario_parse.py",
     "compose.py",
     "roundcache.py",
 )

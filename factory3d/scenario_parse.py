@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from factory3d.errors import ScenarioError
+from factory3d.numerics import place
 from factory3d.planner import Footprint
 from factory3d.scenario import CONSTANTS, MAX_EXTENT, STATION_KINDS, Scenario, Station
 
@@ -237,9 +238,9 @@ def _footprints(model, data, where: str) -> tuple[list[Footprint], list[str]]:
             va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
             fa, fn = model.mesh_faceadr[mid], model.mesh_facenum[mid]
             mesh = trimesh.Trimesh(model.mesh_vert[va : va + vn], model.mesh_face[fa : fa + fn])
-            verts = np.asarray(mesh.convex_hull.vertices) @ mat.T + pos
+            verts = place(np.asarray(mesh.convex_hull.vertices), mat, pos)
         else:
-            verts = _primitive_corners(gtype, size) @ mat.T + pos
+            verts = place(_primitive_corners(gtype, size), mat, pos)
         if verts[:, 2].min() > 0.45 or verts[:, 2].max() < 0.0:
             continue  # above or below the AMRs
         vertical = abs(mat[2, 2]) > 0.999

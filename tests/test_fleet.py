@@ -3,6 +3,8 @@ and the controller's behaviour pinned bit for bit on recorded rounds."""
 
 import hashlib
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -384,11 +386,61 @@ def _recorded_rounds() -> list:
 
 
 def test_recorded_rounds_are_bit_identical():
-    # recorded on the controller before its speed-ups (python tests/test_fleet.py --record),
-    # x86-64 with the pinned MuJoCo and NumPy: a faster controller must drive exactly the
-    # same controls to exactly the same results
+    # recorded with python tests/test_fleet.py --record (x86-64, the pinned MuJoCo, NumPy and
+    # Numba): a faster controller must drive exactly the same controls to the same results
     want = json.loads(RECORDED.read_text())["rounds"]
     assert _recorded_rounds() == want
+
+
+def _openblas_core() -> str | None:
+    """The kernel family NumPy's bundled OpenBLAS chose for this CPU (None without one)."""
+    import ctypes
+    import glob
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "libscipy_openblas*"))
+    if not libs:
+        return None
+    get = ctypes.CDLL(libs[0]).scipy_openblas_get_corename64_
+    get.restype = ctypes.c_char_p
+    return get().decode()
+
+
+def _simd_loops() -> list[str]:
+    """NumPy's dispatched SIMD targets in use on this CPU."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return [f for f in __cpu_dispatch__ if __cpu_features__[f]]
+
+
+_PROBE = """
+import json, sys
+sys.path.insert(0, {tests!r})
+from test_fleet import _openblas_core, _recorded_rounds, _simd_loops
+print(json.dumps({{"core": _openblas_core(), "simd": _simd_loops(), "rounds": _recorded_rounds()}}))
+"""
+
+
+def test_recorded_rounds_do_not_depend_on_the_cpu():
+    # an AVX2 machine drove every pinned round with other controls than an AVX-512 one: the
+    # planner smoothed routes with np.convolve, a BLAS dot whose OpenBLAS kernel is chosen per
+    # CPU. Replayed under OpenBLAS's oldest x86-64 kernel and with every NumPy SIMD loop
+    # dispatched down to the baseline, the rounds must keep the recorded bits
+    native = _openblas_core()
+    env = os.environ | {
+        "OPENBLAS_CORETYPE": "Prescott",
+        "NPY_DISABLE_CPU_FEATURES": " ".join(_simd_loops()),
+        "NUMBA_CPU_NAME": "generic",
+        "NUMBA_CACHE_DIR": str(Path(os.environ.get("TMPDIR", "/tmp")) / "qmarl-numba-generic"),
+    }
+    probe = _PROBE.format(tests=str(Path(__file__).parent))
+    out = subprocess.run(
+        [sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=900
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.splitlines()[-1])
+    assert native is None or got["core"] != native  # another BLAS kernel did run
+    assert got["simd"] == []  # and NumPy used none of its dispatched SIMD loops
+    assert got["rounds"] == json.loads(RECORDED.read_text())["rounds"]
 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
