@@ -169,6 +169,13 @@ class FactoryEnv(ParallelEnv):
         return self._get_renderer().frame(self)
 
     def close(self) -> None:
+        p = self.physics
+        if p.rounds_simulated + p.rounds_cached:  # how, not what: a log line, never infos
+            log.info(
+                "physics: %d round(s) simulated, %d from the cache",
+                p.rounds_simulated,
+                p.rounds_cached,
+            )
         if self.physics.cache is not None:
             self.physics.cache.close()
         if self._renderer is not None:
@@ -273,7 +280,6 @@ class FactoryEnv(ParallelEnv):
             "timeouts": 0,
             "robot_contacts": 0,
             "obstacle_contacts": 0,
-            "physics_cached_rounds": 0,
         }
         self._round_reward = 0.0
 
@@ -332,7 +338,6 @@ class FactoryEnv(ParallelEnv):
         self._episode["timeouts"] += int(result.timed_out.any())
         self._episode["robot_contacts"] += int(result.robot_contacts.sum() // 2)
         self._episode["obstacle_contacts"] += int(result.obstacle_contacts.sum())
-        self._episode["physics_cached_rounds"] += int(self.physics.last_cached)
         self._round_reward = r
         return metrics, r
 
@@ -357,7 +362,6 @@ class FactoryEnv(ParallelEnv):
             self._per_agent,
             [w.name for w in self.scenario.warehouses],
             self.t,
-            self.physics.last_cached,
             episode,
         )
 

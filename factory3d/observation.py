@@ -74,12 +74,13 @@ def state(
 
 def episode_summary(totals: dict, horizon: int, reward_total: float) -> dict:
     """The last round's ``infos["factory"]["episode"]``: Table IV loads and precision as means
-    over the ``horizon`` rounds, the rest as totals; the total reward; the physics-cache hit rate."""
+    over the ``horizon`` rounds, the rest as totals; the total reward. (How a round was computed --
+simulated or looked up in the physics cache -- is never part of it: the same seed gives the
+same infos with the cache cold, warm or off.)"""
     ep = dict(totals)
     for k in _EPISODE_MEANS:
         ep[k] /= horizon
     ep["total_reward"] = reward_total
-    ep["physics_cache_hit_rate"] = ep["physics_cached_rounds"] / horizon
     return ep
 
 
@@ -90,7 +91,6 @@ def round_infos(
     per_agent: dict,
     warehouses: list[str],
     round_index: int,
-    cached: bool,
     episode: dict | None,
 ) -> dict[str, dict]:
     """Per agent: its own facts of the round (load, precision, errand, utilities, reward share,
@@ -103,7 +103,6 @@ def round_infos(
         "timeout_cause": result.timeout_cause,
         "robot_contacts": int(result.robot_contacts.sum() // 2),
         "obstacle_contacts": int(result.obstacle_contacts.sum()),
-        "physics_cached": cached,
     }
     if episode is not None:
         factory["episode"] = episode

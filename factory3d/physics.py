@@ -85,10 +85,12 @@ class PhysicsRunner:
         # event_callback(kind, robots, sim_time): "collision" at a round's first robot-robot
         # contact, "timeout" before the robots are recovered (debug images hook in here)
         self.event_callback: Callable[[str, list[int], float], None] | None = None
+        self.reported: set[str] = set()  # keys of the rounds whose events were reported
         self.timeout = float(scenario.constants["round_timeout"])
         # exact memo of rounds (factory3d.roundcache); None simulates every round
         self.cache: RoundCache | None = None
         self.last_cached = False  # whether the last round came from the cache
+        self.rounds_simulated = self.rounds_cached = 0  # how rounds were computed (for logs)
         self._digest: str | None = None
         self._leg_cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         a = self.fm.qpos_adr
@@ -199,23 +201,32 @@ class PhysicsRunner:
         self.dock()
         self.last_cached = False
         rendering = frame_callback is not None and bool(self.frame_interval)
-        key = None
-        if self.cache is not None and not rendering and self.control_log is None:
-            key = self.round_key(errands)
+        replay = rendering or self.control_log is not None  # must drive the round itself
+        key = self.round_key(errands)
+        # a round's events (collisions, time-outs: debug images) are reported once per
+        # distinct round; later occurrences are plain rounds, looked up like any other
+        callback = self.event_callback if key not in self.reported else None
+        if self.cache is not None and not replay:
             hit = self.cache.get(key)
-            # a round whose events call event_callback (debug images) is simulated again
-            if hit is not None and (self.event_callback is None or not has_events(hit)):
+            if hit is not None and (callback is None or not has_events(hit)):
                 self.last_cached = True
+                self.rounds_cached += 1
                 self.sim_time = hit.sim_time
                 return hit
-        result = FleetRound(self, errands).run(frame_callback)
-        if result.timed_out.any():  # the fleet manager recovers the robots to their bays
-            if self.event_callback is not None:
-                self.event_callback(
-                    "timeout", np.flatnonzero(result.timed_out).tolist(), self.sim_time
-                )
-            self.park_all()
-        if key is not None and (self.event_callback is None or not has_events(result)):
+        hook, self.event_callback = self.event_callback, callback
+        self.rounds_simulated += 1
+        try:
+            result = FleetRound(self, errands).run(frame_callback)
+            if result.timed_out.any():  # the fleet manager recovers the robots to their bays
+                if callback is not None:
+                    callback("timeout", np.flatnonzero(result.timed_out).tolist(), self.sim_time)
+                self.park_all()
+        finally:
+            if self.event_callback is callback:  # (the hook may unhook itself meanwhile)
+                self.event_callback = hook
+        if callback is not None and has_events(result):
+            self.reported.add(key)
+        if self.cache is not None and not replay:
             self.cache.put(key, result)
         return result
 

@@ -162,7 +162,8 @@ class RoutePlanner:
         px, py = np.meshgrid(xs, ys)
         for a, b, radius in keepout:  # station lanes: routes may end at them, never cross them
             ab = np.subtract(b, a)
-            t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(ab[0] * ab[0] + ab[1] * ab[1], 1e-12), 0, 1)
+            length2 = max(ab[0] * ab[0] + ab[1] * ab[1], 1e-12)
+            t = np.clip(((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / length2, 0, 1)
             near = (px - a[0] - t * ab[0]) ** 2 + (py - a[1] - t * ab[1]) ** 2 <= radius**2
             self.drivable &= ~near
         idx = np.arange(ny * nx).reshape(ny, nx)

@@ -22,8 +22,15 @@ from pathlib import Path
 
 from qmarl.errors import ConfigError
 
-__all__ = ["TrainConfig", "dump_toml", "load_config"]
+__all__ = ["CONFIG_DIR", "TrainConfig", "default_config_path", "dump_toml", "load_config"]
 
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+"""the project's configs: paper.toml (the paper, literally), default.toml, one per scheme"""
+
+RENAMED = {
+    "episodes": "'updates' (each update trains on one episode of each of the `envs` "
+    "environments: training episodes = updates x envs)"
+}
 ENV_KEYS_IN_TRAIN = ("scenario", "drive", "n_amrs", "episode_rounds")
 MODEL_KEYS_IN_TRAIN = ("beta_actor", "beta_critic", "n_rotations")
 ADVANTAGES = ("td", "gae")
@@ -36,8 +43,9 @@ class TrainConfig:
 
     scheme: str = "proposed"
     """benchmark scheme: proposed, comp1, comp2, comp3, comp4 or rule"""
-    episodes: int = 1000
-    """training updates; each collects one episode from every one of the ``envs`` environments"""
+    updates: int = 1000
+    """training updates (Algorithm 1's outer loop); each collects one episode from every one of
+    the ``envs`` environments, so the run trains on ``updates x envs`` episodes (:attr:`episodes`)"""
     envs: int = 1
     """K environments stepped in lockstep per update (the paper: 1)"""
     workers: int = 0
@@ -96,6 +104,8 @@ class TrainConfig:
     def from_dict(cls, values: dict, where: str) -> TrainConfig:
         """A config from a checkpoint's or a task's dictionary, refusing unknown keys."""
         names = {f.name for f in fields(cls)}
+        for old in set(values) & set(RENAMED):
+            raise ConfigError(f"{where}: key '{old}' was renamed {RENAMED[old]}")
         unknown = sorted(set(values) - names)
         if unknown:
             raise ConfigError(
@@ -104,6 +114,11 @@ class TrainConfig:
         return cls(**values).validate(where)
 
     # -- derived --------------------------------------------------------------------------
+    @property
+    def episodes(self) -> int:
+        """Training episodes of the whole run: ``updates x envs``."""
+        return self.updates * self.envs
+
     @property
     def scenario(self) -> str:
         """The floor plan of ``[env]`` (a built-in name or an MJCF path)."""
@@ -143,7 +158,7 @@ class TrainConfig:
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             bad("device", f"must be cpu or cuda, got {self.device!r}")
         for key, lo in (
-            ("episodes", 1),
+            ("updates", 1),
             ("envs", 1),
             ("target_update", 1),
             ("checkpoint_every", 1),
@@ -180,6 +195,15 @@ class TrainConfig:
             except ConfigError as exc:
                 raise ConfigError(f"{where}: {exc}") from None
         return self
+
+
+def default_config_path(scheme: str) -> Path:
+    """The tuned config a run of ``scheme`` gets without ``--config``: ``configs/<scheme>.toml``
+    (which extends ``configs/default.toml``), or ``configs/default.toml`` itself."""
+    for path in (CONFIG_DIR / f"{scheme}.toml", CONFIG_DIR / "default.toml"):
+        if path.is_file():
+            return path
+    raise ConfigError(f"{CONFIG_DIR}: the project's configs are missing (pass --config FILE)")
 
 
 def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
@@ -226,6 +250,8 @@ def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfi
             )
     names = {f.name for f in fields(TrainConfig)} - {"env", "model"}
     for key in train:
+        if key in RENAMED:
+            raise ConfigError(f"{path}: key '{key}' was renamed {RENAMED[key]}")
         if key in ENV_KEYS_IN_TRAIN:
             raise ConfigError(f"{path}: key '{key}' belongs in the [env] table")
         if key in MODEL_KEYS_IN_TRAIN:

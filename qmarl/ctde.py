@@ -1,11 +1,11 @@
 """The CTDE quantum multi-agent actor-critic: the paper's Algorithm 1, top to bottom.
 
-For each episode: collect one episode from every one of K environments in lockstep (one batched
+For each update: collect one episode from every one of K environments in lockstep (one batched
 actor forward per round for all agents of all environments, actions sampled); then for every
 time step the TD error ``y_t = r_t + gamma V_target(s_{t+1}) - V(s_t)`` (eq. for y_t; 0 bootstrap
 at the episode's end), actor loss ``-sum_t sum_n y_t log pi(a_t^n | z_t^n)`` (y detached, the
 paper's MAPG eq. for L_actor), critic loss ``sum_t y_t^2`` (eq. for L_critic), one Adam step each;
-the target critic is copied every ``target_update`` episodes. Quantum circuits get their
+the target critic is copied every ``target_update`` updates. Quantum circuits get their
 gradients by autograd or, with ``grad = "parameter_shift"``, by the parameter-shift rule.
 Episodes are played by :func:`qmarl.rollout.rollout`; the TD and GAE estimators live in
 :mod:`qmarl.advantage`, the run directory's files (metrics.csv, checkpoints, curves) in
@@ -33,7 +33,7 @@ from qmarl.layout import REWARD_TERMS, FactoryLayout
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.nets import count_parameters
 from qmarl.rollout import Policy, Round, rollout
-from qmarl.runlog import RunDir, check_checkpoint, plot_curves
+from qmarl.runlog import RunDir, check_checkpoint, checkpoint_updates, plot_curves
 from qmarl.schemes import get_scheme
 
 __all__ = ["Policy", "Trainer", "build_models", "gae", "td_errors"]
@@ -98,22 +98,22 @@ class Trainer:
             self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
-            bar = _progress(range(start, cfg.episodes), cfg.episodes, start, self.progress)
+            bar = _progress(range(start, cfg.updates), cfg.updates, start, self.progress)
             try:
-                for episode in bar:
-                    batch, infos = self._collect(pool, policy, episode)
+                for update in bar:
+                    batch, infos = self._collect(pool, policy, update)
                     t0 = time.perf_counter()
-                    losses = self._update(batch, opt_a, opt_c, episode)
+                    losses = self._update(batch, opt_a, opt_c, update)
                     self.timing["update"] += time.perf_counter() - t0
-                    if target is not None and (episode + 1) % cfg.target_update == 0:
+                    if target is not None and (update + 1) % cfg.target_update == 0:
                         target.load_state_dict(critic.state_dict())
-                    row = _row(episode, batch, infos, losses)
+                    row = _row(update, cfg.envs, batch, infos, losses)
                     rows.append(row)
-                    self._record(row, board, episode, (actor, critic, target, opt_a, opt_c, gen))
+                    self._record(row, board, update, (actor, critic, target, opt_a, opt_c, gen))
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(reward=f"{row['total_reward']:.1f}")
                     if self._stop_signal:
-                        self._stopped(episode)
+                        self._stopped(update)
                         break
             finally:
                 self._restore_signal_handlers(handlers)
@@ -131,36 +131,36 @@ class Trainer:
             f"{pool.n_actions} actions"
         )
 
-    def _record(self, row: dict, board, episode: int, state: tuple) -> None:
-        """One episode's row to TensorBoard and metrics.csv; a checkpoint of ``state`` (models,
-        optimisers, generator) every ``checkpoint_every`` episodes, at the end or on a signal."""
+    def _record(self, row: dict, board, update: int, state: tuple) -> None:
+        """One update's row to TensorBoard and metrics.csv; a checkpoint of ``state`` (models,
+        optimisers, generator) every ``checkpoint_every`` updates, at the end or on a signal."""
         if board is not None:
             for key, value in row.items():
-                if key != "episode":
-                    board.add_scalar(key, float(value), int(row["episode"]))
+                if key not in ("update", "episodes"):
+                    board.add_scalar(key, float(value), int(row["episodes"]))
         if self.run is not None:
             self.run.append_metrics(row)
-            last = episode + 1 == self.cfg.episodes
-            if (episode + 1) % self.cfg.checkpoint_every == 0 or last or self._stop_signal:
-                self._save(episode + 1, *state)
+            last = update + 1 == self.cfg.updates
+            if (update + 1) % self.cfg.checkpoint_every == 0 or last or self._stop_signal:
+                self._save(update + 1, *state)
 
-    def _stopped(self, episode: int) -> None:
+    def _stopped(self, update: int) -> None:
         self.stopped_by = self._stop_signal
         where = self.run.path if self.run is not None else "the run directory"
         self.log(
-            f"stopped by {self._stop_signal} after episode {episode + 1}; checkpoint written. "
+            f"stopped by {self._stop_signal} after update {update + 1}; checkpoint written. "
             f"Resume with: qmarl train --out {where} --resume"
         )
 
-    def _collect(self, pool: EnvPool, policy: Policy, episode: int):
+    def _collect(self, pool: EnvPool, policy: Policy, update: int):
         """One episode from every environment, actions sampled from the shared actor."""
         cfg = self.cfg
-        seeds = [cfg.seed * 100_003 + episode * cfg.envs + k for k in range(cfg.envs)]
+        seeds = [cfg.seed * 100_003 + update * cfg.envs + k for k in range(cfg.envs)]
 
         def check(r: Round) -> None:
             if not np.all(np.isfinite(r.next_obs)):
                 raise QmarlError(
-                    f"scheme {cfg.scheme}, episode {episode + 1}: non-finite observation from the environment"
+                    f"scheme {cfg.scheme}, update {update + 1}: non-finite observation from the environment"
                 )
 
         ep = rollout(pool, policy, seeds, greedy=False, on_round=check, timing=self.timing)
@@ -175,7 +175,7 @@ class Trainer:
         batch["dones"] = batch["dones"].float()
         return batch, ep.final_infos
 
-    def _update(self, b: dict, opt_a, opt_c, episode: int) -> dict:
+    def _update(self, b: dict, opt_a, opt_c, update: int) -> dict:
         """``cfg.epochs`` gradient steps of actor and critic on one collected batch.
 
         With the defaults this is Algorithm 1 literally: the TD error ``y_t`` on the target
@@ -188,7 +188,7 @@ class Trainer:
         if self.critic is None:
             return {"actor_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}
         if cfg.lr_decay:
-            frac = 1.0 - episode / cfg.episodes
+            frac = 1.0 - update / cfg.updates
             for opt, lr in ((opt_a, cfg.actor_lr), (opt_c, cfg.critic_lr)):
                 for group in opt.param_groups if opt is not None else ():
                     group["lr"] = lr * frac
@@ -202,7 +202,7 @@ class Trainer:
         for _ in range(cfg.epochs):
             critic_loss, weight = self._critic_loss(b, rewards, adv, returns)
             actor_loss, entropy, old_logp = self._actor_loss(b, weight, old_logp)
-            self._step(critic_loss, actor_loss, opt_a, opt_c, episode)
+            self._step(critic_loss, actor_loss, opt_a, opt_c, update)
         return {
             "actor_loss": actor_loss.item(),
             "critic_loss": critic_loss.item(),
@@ -270,10 +270,10 @@ class Trainer:
             actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
         return actor_loss, entropy, old_logp
 
-    def _step(self, critic_loss, actor_loss, opt_a, opt_c, episode: int) -> None:
+    def _step(self, critic_loss, actor_loss, opt_a, opt_c, update: int) -> None:
         """Backward both losses (finite, or a one-line error), clip the gradients, Adam steps."""
         for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
-            self._check_finite(name, value, episode)
+            self._check_finite(name, value, update)
         opt_c.zero_grad()
         critic_loss.backward()
         if opt_a is not None:
@@ -282,30 +282,30 @@ class Trainer:
         for name, module in (("actor", self.actor), ("critic", self.critic)):
             for pname, p in module.named_parameters():
                 if p.grad is not None and not torch.isfinite(p.grad).all():
-                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), episode)
+                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), update)
             if self.cfg.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(module.parameters(), self.cfg.max_grad_norm)
         opt_c.step()
         if opt_a is not None:
             opt_a.step()
 
-    def _check_finite(self, name: str, value: torch.Tensor, episode: int) -> None:
+    def _check_finite(self, name: str, value: torch.Tensor, update: int) -> None:
         if torch.isfinite(value).all():
             return
         note = ""
         if self.run is not None and self.run.checkpoint.exists():
             note = f"; the last good state is in {self.run.checkpoint}"
         raise QmarlError(
-            f"scheme {self.cfg.scheme}, episode {episode + 1}: non-finite {name}{note}"
+            f"scheme {self.cfg.scheme}, update {update + 1}: non-finite {name}{note}"
         )
 
     # -- checkpoints ---------------------------------------------------------------------------
-    def _save(self, episodes_done, actor, critic, target, opt_a, opt_c, gen) -> None:
+    def _save(self, updates_done, actor, critic, target, opt_a, opt_c, gen) -> None:
         self.run.save_checkpoint(
             {
                 "scheme": self.cfg.scheme,
                 "config": asdict(self.cfg),
-                "episode": episodes_done,
+                "update": updates_done,
                 "sizes": self.pool.sizes,
                 "actor": actor.state_dict(),
                 "critic": None if critic is None else critic.state_dict(),
@@ -333,7 +333,7 @@ class Trainer:
             raise CheckpointError(
                 f"{path}: does not fit this run ({str(exc).splitlines()[0][:120]})"
             ) from None
-        return int(state["episode"])
+        return checkpoint_updates(state, path)
 
     # -- signals -------------------------------------------------------------------------------
     def _install_signal_handlers(self):
@@ -374,17 +374,20 @@ def _optimizers(cfg: TrainConfig, actor, critic):
     return opt_a, opt_c
 
 
-def _row(episode: int, batch: dict, infos: list[dict], losses: dict) -> dict:
+def _row(update: int, envs: int, batch: dict, infos: list[dict], losses: dict) -> dict:
+    """metrics.csv's row of one update: its number, the training episodes so far, the mean
+    total reward and Table IV metrics of its ``envs`` episodes, the losses, physics events."""
     eps = [info["factory"]["episode"] for info in infos]
-    row = {"episode": episode + 1, "total_reward": float(batch["rewards"].sum(dim=0).mean())}
+    row = {
+        "update": update + 1,
+        "episodes": (update + 1) * envs,
+        "total_reward": float(batch["rewards"].sum(dim=0).mean()),
+    }
     for key in TABLE4_KEYS:
         row[key] = float(np.mean([e[key] for e in eps]))
     row |= losses
     row["timeouts"] = int(sum(e["timeouts"] for e in eps))
     row["robot_contacts"] = int(sum(e["robot_contacts"] for e in eps))
-    row["physics_cache_hit_rate"] = float(
-        np.mean([e.get("physics_cache_hit_rate", 0.0) for e in eps])
-    )
     return row
 
 
@@ -404,4 +407,4 @@ def _progress(it, total: int, start: int, enabled: bool):
         return it
     from tqdm import tqdm
 
-    return tqdm(it, total=total, initial=start, unit="ep", dynamic_ncols=True, desc="train")
+    return tqdm(it, total=total, initial=start, unit="update", dynamic_ncols=True, desc="train")

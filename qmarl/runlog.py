@@ -15,10 +15,18 @@ from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_bytes
 from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
 
-__all__ = ["METRICS", "RunDir", "check_checkpoint", "load_checkpoint", "plot_curves"]
+__all__ = [
+    "METRICS",
+    "RunDir",
+    "check_checkpoint",
+    "checkpoint_updates",
+    "load_checkpoint",
+    "plot_curves",
+]
 
 METRICS = [
-    "episode",
+    "update",
+    "episodes",
     "total_reward",
     *TABLE4_KEYS,
     "actor_loss",
@@ -26,7 +34,6 @@ METRICS = [
     "entropy",
     "timeouts",
     "robot_contacts",
-    "physics_cache_hit_rate",
 ]
 CHECKPOINT_FORMAT = 1
 
@@ -148,8 +155,19 @@ def check_checkpoint(state: dict, path, scheme: str, sizes: list[int]) -> None:
         )
 
 
+def checkpoint_updates(state: dict, path="checkpoint") -> int:
+    """The updates a checkpoint holds (a one-line error for one that counts another way)."""
+    if "update" not in state:
+        raise CheckpointError(
+            f"{path}: written by an older version (it counts 'episode', not 'update'); "
+            "train the run again"
+        )
+    return int(state["update"])
+
+
 def plot_curves(rows: list[dict], out, title: str = "") -> None:
-    """The paper's Fig. 4 panels for one run: reward and Table IV metrics per episode."""
+    """The paper's Fig. 4 panels for one run: reward and Table IV metrics per update, over the
+    training episodes so far."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,7 +175,7 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
 
     keys = FIG4_KEYS
     fig, axes = plt.subplots(3, 3, figsize=(12, 8))
-    ep = [int(r["episode"]) for r in rows]
+    ep = [int(r["episodes"]) for r in rows]
     for ax, key in zip(axes.flat, keys, strict=True):
         vals = np.array([float(r[key]) for r in rows])
         ax.plot(ep, vals, lw=0.8, alpha=0.5)
@@ -165,7 +183,7 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
             w = max(1, len(vals) // 20)
             ax.plot(ep[w - 1 :], np.convolve(vals, np.ones(w) / w, "valid"), lw=1.5)
         ax.set_title(key.replace("_", " "), fontsize=9)
-        ax.set_xlabel("episode", fontsize=8)
+        ax.set_xlabel("training episodes", fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     tmp = f"{out}.tmp.png"

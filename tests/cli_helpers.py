@@ -2,12 +2,12 @@
 
 
 def tiny_train(scheme: str, out, *extra: str) -> list[str]:
-    """``qmarl train`` arguments for a one-episode, two-round run into ``out``."""
+    """``qmarl train`` arguments for a one-update, two-round run into ``out``."""
     return [
         "train",
         "--scheme",
         scheme,
-        "--episodes",
+        "--updates",
         "1",
         "--episode-rounds",
         "2",

@@ -40,15 +40,15 @@ def test_every_scheme_file_loads_and_records_itself(tmp_path, scheme):
 
 def test_extends_merges_tables_and_the_file_wins(tmp_path):
     (tmp_path / "base.toml").write_text(
-        "[train]\ngamma = 0.9\nepisodes = 7\n[env]\nw_d = 0.5\nn_amrs = 4\n"
+        "[train]\ngamma = 0.9\nupdates = 7\n[env]\nw_d = 0.5\nn_amrs = 4\n"
         "[model.proposed]\nbeta_actor = 2.0\nn_rotations = 30\n"
     )
     (tmp_path / "child.toml").write_text(
-        'extends = "base.toml"\n[train]\nepisodes = 9\n[env]\nn_amrs = 3\n'
+        'extends = "base.toml"\n[train]\nupdates = 9\n[env]\nn_amrs = 3\n'
         "[model.proposed]\nbeta_actor = 4.0\n"
     )
     cfg = load_config(tmp_path / "child.toml")
-    assert (cfg.gamma, cfg.episodes) == (0.9, 9)
+    assert (cfg.gamma, cfg.updates) == (0.9, 9)
     assert cfg.env == {"w_d": 0.5, "n_amrs": 3}
     assert cfg.model["proposed"] == {"beta_actor": 4.0, "n_rotations": 30}
 

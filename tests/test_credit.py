@@ -110,7 +110,7 @@ def test_factors_credit_trains_on_the_factory():
     env_fn = functools.partial(factory3d.make_env, "lcd_factory", episode_rounds=3)
     weights = {}
     for credit in ("shares", "factors"):
-        cfg = _factors_cfg("proposed", episodes=2, seed=4, epochs=2, clip_ratio=0.2)
+        cfg = _factors_cfg("proposed", updates=2, seed=4, epochs=2, clip_ratio=0.2)
         cfg.credit = credit
         trainer = Trainer(cfg, env_fn, log=lambda *a: None, progress=False)
         rows = trainer.train()

@@ -28,6 +28,19 @@ def test_pettingzoo_seed_test(scenario, drive, n):
     )
 
 
+def test_pettingzoo_seed_test_with_the_physics_cache_cold_then_warm(tmp_path):
+    # the seed test's first environment simulates and stores what its second looks up: infos
+    # must not say which (cold), nor differ when both look up (warm)
+    path = str(tmp_path / "rounds.sqlite")
+    for _ in ("cold", "warm"):
+        parallel_seed_test(
+            lambda: make_env("lcd_factory", n_amrs=3, episode_rounds=3, physics_cache=path),
+            num_cycles=3,
+        )
+    env = make_env("lcd_factory", n_amrs=3, physics_cache=path)
+    assert len(env.physics.cache) > 0  # the cache was in play
+
+
 def test_spaces_follow_the_scenario():
     small, big = make_env("lcd_factory"), make_env("lcd_factory_xl")
     assert small.observation_space("amr_0").shape == (3 + 1 + 2 + 2,)  # 8 qubits for the actor

@@ -20,7 +20,7 @@ from qmarl.evaluate import evaluate_policy
 @pytest.mark.slow
 def test_default_comp1_beats_the_random_walk_after_a_short_run(tmp_path):
     cfg = load_config("configs/comp1.toml")
-    cfg.episodes, cfg.envs, cfg.seed = 40, 2, 0  # 80 ten-round episodes
+    cfg.updates, cfg.envs, cfg.seed = 40, 2, 0  # 80 ten-round episodes
     cfg.env = cfg.env | {"episode_rounds": 10}
     env_fn = env_factory(cfg, physics_cache=str(tmp_path / "rounds.sqlite"))
     trainer = Trainer(cfg, env_fn, log=lambda *a: None, progress=False)

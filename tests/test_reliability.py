@@ -20,7 +20,7 @@ from factory3d.scenario import ASSETS, Scenario
 from qmarl.runlog import load_checkpoint
 
 CONFIG = (
-    '[train]\nscheme = "comp2"\nepisodes = 6\ncheckpoint_every = 2\nseed = 3\n'
+    '[train]\nscheme = "comp2"\nupdates = 6\ncheckpoint_every = 2\nseed = 3\n'
     "[env]\nepisode_rounds = 2\n"
 )
 
@@ -107,7 +107,7 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
 @pytest.mark.slow
 def test_sigterm_stops_after_a_checkpoint_and_says_how_to_resume(tmp_path):
     config = tmp_path / "c.toml"
-    config.write_text(CONFIG.replace("episodes = 6", "episodes = 200"))
+    config.write_text(CONFIG.replace("updates = 6", "updates = 200"))
     proc = _train(tmp_path / "run", config)
     metrics = tmp_path / "run" / "metrics.csv"
     for _ in range(600):  # wait until training runs (the handler is installed), however slow

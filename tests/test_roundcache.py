@@ -100,25 +100,25 @@ def test_cached_round_equals_simulated_round_bit_for_bit(tmp_path, name, drive, 
         assert_same(want, got)
 
 
-def test_infos_say_which_rounds_came_from_the_cache(tmp_path):
+def test_repeated_joint_errands_hit_and_infos_do_not_say_so(tmp_path, caplog):
     env = factory3d.make_env("lcd_factory", physics_cache=str(tmp_path / "c.sqlite"), seed=0)
     env.reset(seed=0)
-    # rounds 1 and 3 repeat round 0's joint errand with other quantities: hits
+    # rounds 2 and 3 repeat round 0's joint errand with other quantities: hits
     plans = [(0, 0), (1, 1), (0, 1), (0, 0)]  # (errand, level)
     errand = [(np.zeros(6, int), np.zeros(6, int)), (np.ones(6, int), np.ones(6, int))]
-    cached = []
+    cached, facts = [], []
     for e, level in plans:
         _, _, _, _, infos = env.step(actions_of(env, *errand[e], level=level))
-        cached.append(infos["amr_0"]["factory"]["physics_cached"])
+        cached.append(env.physics.last_cached)
+        facts.append(infos["amr_0"]["factory"])
     assert cached == [False, False, True, True]
-    env2 = factory3d.make_env(
-        "lcd_factory", physics_cache=str(tmp_path / "c.sqlite"), seed=0, episode_rounds=2
-    )
-    env2.reset(seed=1)
-    env2.step(actions_of(env2, *errand[0]))
-    _, _, _, _, infos = env2.step(actions_of(env2, np.array([1, 0, 1, 0, 1, 0]), np.zeros(6, int)))
-    assert infos["amr_3"]["factory"]["physics_cached"] is False
-    assert infos["amr_3"]["factory"]["episode"]["physics_cache_hit_rate"] == 0.5
+    # how a round was computed is not a result: infos are the same either way
+    assert not any("cache" in key for f in facts for key in f)
+    physics = ("sim_time", "timed_out", "timeout_cause", "robot_contacts", "obstacle_contacts")
+    assert [facts[3][k] for k in physics] == [facts[0][k] for k in physics]
+    with caplog.at_level("INFO", logger="factory3d"):
+        env.close()  # it goes to the log instead
+    assert "2 round(s) simulated, 2 from the cache" in caplog.text
 
 
 def test_changed_floor_plan_drive_fleet_or_timeout_misses(tmp_path):
@@ -262,8 +262,8 @@ def test_off_never_touches_the_disk(tmp_path, monkeypatch):
         assert env.physics.cache is None
         env.reset(seed=0)
         for _ in range(2):
-            _, _, _, _, infos = env.step({a: 0 for a in env.agents})
-            assert infos["amr_0"]["factory"]["physics_cached"] is False
+            env.step({a: 0 for a in env.agents})
+            assert env.physics.last_cached is False
         env.close()
     assert list(home.iterdir()) == [] and list(xdg.iterdir()) == []
     # the default, for contrast, is the user cache dir
@@ -313,12 +313,12 @@ def test_warm_cli_fills_the_cache_and_training_then_only_hits(tmp_path, monkeypa
     assert main(["physics", "warm", *small, "--quiet"]) == 0  # nothing left to simulate
     assert "16 already in" in capsys.readouterr().out and len(_cache_rows(path)) == 16
     out = tmp_path / "run"
-    argv = ["train", "--scheme", "comp4", "--episodes", "2", "--episode-rounds", "3"]
-    assert main([*argv, *small, "--out", str(out), "--quiet", "--no-debug-images"]) == 0
-    assert "physics cache hit rate 100 %" in capsys.readouterr().out
-    rows = (out / "metrics.csv").read_text().splitlines()
-    col = rows[0].split(",").index("physics_cache_hit_rate")
-    assert [float(r.split(",")[col]) for r in rows[1:]] == [1.0, 1.0]
+    argv = ["train", "--scheme", "comp4", "--updates", "2", "--episode-rounds", "3"]
+    assert main([*argv, *small, "--out", str(out), "--no-debug-images"]) == 0
+    # 2 updates x 2 environments x 3 rounds: each environment logs its 6 rounds as hits
+    err = capsys.readouterr().err
+    assert err.count("physics: 0 round(s) simulated, 6 from the cache") == 2, err
+    assert "cache" not in (out / "metrics.csv").read_text()  # how, not what: not a result
     # the XL plan's space is refused with what to do instead; a --limit sample is not
     assert main(["physics", "warm", "--scenario", "lcd_factory_xl", "--physics-cache", path]) == 2
     err = capsys.readouterr().err
@@ -337,19 +337,35 @@ def _cache_rows(path):
         db.close()
 
 
-def test_debug_images_stop_bypassing_the_cache_at_their_limit(tmp_path):
+def test_a_time_out_is_imaged_once_then_looked_up(tmp_path):
     env = factory3d.make_env(
         "lcd_factory",
         n_amrs=2,
         debug_dir=str(tmp_path / "debug"),
-        max_debug_images=1,
         physics_cache=str(tmp_path / "c.sqlite"),
     )
     env.reset(seed=0)
     env.physics.timeout = 3.0  # every round times out: an event with a debug image
-    for _ in range(3):
+    cached = []
+    for _ in range(4):
         _, _, _, _, infos = env.step({a: 0 for a in env.agents})
         assert infos["amr_0"]["factory"]["timed_out"]
-    assert len(env.debug_images) <= 1 and env.physics.event_callback is None
-    # the first time-out was simulated (and not stored), the second stored, the third a hit
-    assert infos["amr_0"]["factory"]["physics_cached"] is True
+        cached.append(env.physics.last_cached)
+    # simulated once (its debug image drawn, the result stored), then a hit every time
+    assert cached == [False, True, True, True]
+    assert env.physics.rounds_simulated == 1 and env.physics.event_callback is not None
+    assert len(env.debug_images) == 1 and "timeout" in env.debug_images[0]
+    # another distinct round with a time-out still gets its own image
+    env.step({a: 1 for a in env.agents})
+    assert len(env.debug_images) == 2 and env.physics.rounds_simulated == 2
+
+
+def test_debug_images_stop_at_their_limit(tmp_path):
+    env = factory3d.make_env(
+        "lcd_factory", n_amrs=2, debug_dir=str(tmp_path / "debug"), max_debug_images=1
+    )
+    env.reset(seed=0)
+    env.physics.timeout = 3.0
+    for a in (0, 1, 4):  # three distinct joint errands (QC, another warehouse), each timing out
+        env.step({agent: a for agent in env.agents})
+    assert len(env.debug_images) == 1 and env.physics.event_callback is None

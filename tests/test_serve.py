@@ -34,7 +34,7 @@ def server(tmp_path_factory):
             "train",
             "--scheme",
             "proposed",
-            "--episodes",
+            "--updates",
             "1",
             "--episode-rounds",
             "2",

@@ -42,7 +42,7 @@ def test_learner_reaches_90_percent_of_the_optimum_on_a_known_game(scheme, episo
     for seed in range(3):
         cfg = TrainConfig(
             scheme=scheme,
-            episodes=episodes,
+            updates=episodes,
             seed=seed,
             envs=8,
             target_update=1,
@@ -57,7 +57,7 @@ def test_learner_reaches_90_percent_of_the_optimum_on_a_known_game(scheme, episo
 
 @pytest.mark.parametrize("scheme", sorted(SCHEMES))
 def test_each_scheme_trains_two_episodes_on_the_factory(tmp_path, scheme):
-    cfg = TrainConfig(scheme=scheme, episodes=2, seed=1)
+    cfg = TrainConfig(scheme=scheme, updates=2, seed=1)
     rows = Trainer(
         cfg, factory_fn(), out=tmp_path / scheme, log=lambda *a: None, progress=False
     ).train()
@@ -82,7 +82,7 @@ def test_each_learning_option_trains_and_changes_the_update(scheme, option):
     """Every option runs end to end on the factory and changes what the update does."""
     weights = {}
     for name, extra in (("paper", {}), (option, LEARNING_OPTIONS[option])):
-        cfg = TrainConfig(scheme=scheme, episodes=2, seed=5, target_update=1, **extra)
+        cfg = TrainConfig(scheme=scheme, updates=2, seed=5, target_update=1, **extra)
         trainer = Trainer(cfg, factory_fn(), log=lambda *a: None, progress=False)
         rows = trainer.train()
         assert len(rows) == 2 and all(torch.isfinite(torch.tensor(r["entropy"])) for r in rows)
@@ -164,7 +164,7 @@ def test_parameter_shift_and_autograd_give_the_same_first_update(scheme):
 
 def test_same_seed_same_metrics_and_independent_of_workers(tmp_path):
     def run(name, workers):
-        cfg = TrainConfig(scheme="proposed", episodes=2, envs=2, workers=workers, seed=4)
+        cfg = TrainConfig(scheme="proposed", updates=2, envs=2, workers=workers, seed=4)
         Trainer(cfg, factory_fn(), out=tmp_path / name, log=lambda *a: None, progress=False).train()
         return (tmp_path / name / "metrics.csv").read_text()
 
@@ -173,18 +173,25 @@ def test_same_seed_same_metrics_and_independent_of_workers(tmp_path):
     assert a == run("c", 2)
 
 
-def test_resumed_run_equals_uninterrupted_run(tmp_path):
-    full = TrainConfig(scheme="comp2", episodes=4, seed=2, checkpoint_every=2)
-    Trainer(full, factory_fn(), out=tmp_path / "full", log=lambda *a: None, progress=False).train()
-    part = TrainConfig(scheme="comp2", episodes=2, seed=2, checkpoint_every=2)
-    Trainer(part, factory_fn(), out=tmp_path / "part", log=lambda *a: None, progress=False).train()
-    part.episodes = 4
-    Trainer(part, factory_fn(), out=tmp_path / "part", log=lambda *a: None, progress=False).train(
-        resume=True
-    )
-    assert (tmp_path / "full" / "metrics.csv").read_text() == (
+@pytest.mark.parametrize("cache", ["off", "on"])
+def test_resumed_run_equals_uninterrupted_run(tmp_path, cache):
+    # with the cache on, the full run meets it cold (every round simulated and stored), the
+    # interrupted and resumed run warm (every round looked up): the files must not differ
+    kw = {} if cache == "off" else {"physics_cache": str(tmp_path / "rounds.sqlite")}
+    full = TrainConfig(scheme="comp2", updates=4, seed=2, checkpoint_every=2)
+    quiet = {"log": lambda *a: None, "progress": False}
+    Trainer(full, factory_fn(**kw), out=tmp_path / "full", **quiet).train()
+    part = TrainConfig(scheme="comp2", updates=2, seed=2, checkpoint_every=2)
+    Trainer(part, factory_fn(**kw), out=tmp_path / "part", **quiet).train()
+    part.updates = 4
+    Trainer(part, factory_fn(**kw), out=tmp_path / "part", **quiet).train(resume=True)
+    assert (tmp_path / "full" / "metrics.csv").read_bytes() == (
         tmp_path / "part" / "metrics.csv"
-    ).read_text()
+    ).read_bytes()
+    if cache == "on":  # the resumed run did look its rounds up
+        env = factory_fn(**kw)()
+        assert 0 < len(env.physics.cache) <= 4 * 2  # 4 updates x 1 env x 2 rounds
+        env.close()
 
 
 def _cli(*args, cwd=None):
@@ -234,8 +241,8 @@ def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
         (("evaluate", str(tmp_path / "missing")), "no such run directory"),
         (("evaluate", str(corrupt)), "unreadable checkpoint"),
         (
-            ("train", "--episodes", "0", "--out", str(tmp_path / "w")),
-            "key 'episodes': must be >= 1",
+            ("train", "--updates", "0", "--out", str(tmp_path / "w")),
+            "key 'updates': must be >= 1",
         ),
     ]
     for args, message in cases:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import logging
+import sys
 
 from qmarl.config import TrainConfig
 
@@ -45,6 +47,32 @@ def resolve_env(cfg: TrainConfig) -> TrainConfig:
         env.close()
     cfg.env = dict(cfg.env) | values
     return cfg
+
+
+def log_physics(show: bool) -> None:
+    """Show the factory's INFO lines on stderr (each environment says at close how many of its
+    rounds were simulated and how many came from the physics cache: how, never what, so they
+    stay out of infos and metrics.csv)."""
+    import logging
+
+    log = logging.getLogger("factory3d")
+    if show and not any(isinstance(h, _Stderr) for h in log.handlers):
+        handler = _Stderr()
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+
+
+class _Stderr(logging.StreamHandler):
+    """A log handler writing to whatever ``sys.stderr`` is when a line is logged."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
 
 
 def add_physics_cache_flag(p) -> None:

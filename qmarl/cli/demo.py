@@ -63,10 +63,10 @@ def run(args: argparse.Namespace) -> int:
     for scheme in SCHEMES:
         cfg = load_config(configs / f"{scheme}.toml")
         cfg.seed = 0
-        cfg.episodes = args.updates if scheme == "proposed" else 1
+        cfg.updates = args.updates if scheme == "proposed" else 1
         cfg = resolve_env(cfg)
         print(
-            f"\n== train {scheme}: {cfg.episodes} update(s) x {cfg.envs} environments "
+            f"\n== train {scheme}: {cfg.updates} update(s) x {cfg.envs} environments "
             f"on {cfg.scenario} -> {out / scheme}"
         )
         Trainer(cfg, env_factory(cfg), out=out / scheme).train(force=True)

@@ -63,7 +63,7 @@ def build_app(
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
     meta = {
         "version": __version__,
-        "run_id": f"{Path(run_dir).resolve().name}@episode{state['episode']}",
+        "run_id": f"{Path(run_dir).resolve().name}@update{checkpoint_updates(state)}",
         "scheme": cfg.scheme,
         "scenario": cfg.scenario,
         "agents": list(env.possible_agents),

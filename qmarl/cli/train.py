@@ -6,21 +6,37 @@ import argparse
 from pathlib import Path
 
 from qmarl.cli.common import add_physics_cache_flag
-from qmarl.config import TrainConfig, load_config
+from qmarl.config import TrainConfig, default_config_path, load_config
+from qmarl.errors import ConfigError
 
-FLAGS = ("scheme", "episodes", "envs", "seed", "device", "grad", "workers")
+FLAGS = ("scheme", "updates", "envs", "seed", "device", "grad", "workers")
 ENV_FLAGS = ("scenario", "drive", "n_amrs", "episode_rounds")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train a scheme (Algorithm 1) on a factory scenario")
+    p = sub.add_parser(
+        "train",
+        help="train a scheme (Algorithm 1) on a factory scenario",
+        description="Train a scheme. Without --config a run gets the project's tuned settings "
+        "(configs/<scheme>.toml, which extends configs/default.toml: the learning options "
+        "docs/learning.md measured best); the paper's literal Algorithm 1 and Table II are "
+        "--config configs/paper.toml.",
+    )
     p.add_argument("--scheme", help="proposed | comp1 | comp2 | comp3 | comp4 | rule")
     p.add_argument(
-        "--config", help="TOML file with [train], [env], [model.<scheme>] tables (see configs/)"
+        "--config",
+        help="TOML file with [train], [env], [model.<scheme>] tables (default: the tuned "
+        "configs/<scheme>.toml; the paper, literally: configs/paper.toml)",
     )
     p.add_argument("--scenario", help="built-in floor plan name or MJCF path (default lcd_factory)")
-    p.add_argument("--episodes", type=int, help="training episodes (default 1000)")
-    p.add_argument("--envs", type=int, help="environments stepped in lockstep (default 1)")
+    p.add_argument(
+        "--updates",
+        type=int,
+        help="training updates; each trains on one episode of every environment "
+        "(training episodes = updates x envs)",
+    )
+    p.add_argument("--episodes", type=int, help=argparse.SUPPRESS)  # renamed: refused in run()
+    p.add_argument("--envs", type=int, help="environments stepped in lockstep, K episodes per update")
     p.add_argument("--workers", type=int, help="worker processes stepping environments (default 0)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="cpu or cuda")
@@ -42,13 +58,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def resolve_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's config: a resumed run's own, else ``--config``, else the tuned default of the
+    scheme; then the flags on top."""
+    if getattr(args, "episodes", None) is not None:
+        raise ConfigError(
+            "--episodes was renamed --updates (each update trains on one episode of each of "
+            "the --envs environments: training episodes = updates x envs)"
+        )
     out = Path(args.out)
     if args.resume and (out / "config.toml").exists():
         cfg = load_config(out / "config.toml")
     elif args.config:
         cfg = load_config(args.config)
     else:
-        cfg = TrainConfig()
+        cfg = load_config(default_config_path(args.scheme or TrainConfig.scheme))
     for k in FLAGS:
         if getattr(args, k, None) is not None:
             setattr(cfg, k, getattr(args, k))
@@ -60,9 +83,8 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     from factory3d import FactoryError
-    from qmarl.cli.common import env_factory, physics_cache_kwargs, resolve_env
+    from qmarl.cli.common import env_factory, log_physics, physics_cache_kwargs, resolve_env
     from qmarl.ctde import Trainer
-    from qmarl.errors import ConfigError
 
     cache = physics_cache_kwargs(args)
     cfg = resolve_config(args)
@@ -74,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{where}: [env]: {exc}") from None
     extra = {} if args.no_debug_images else {"debug_dir": str(Path(args.out) / "debug")}
     extra |= cache
+    log_physics(not args.quiet)
     trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
     rows = trainer.train(resume=args.resume, force=args.force)
     t = trainer.timing
@@ -81,9 +104,9 @@ def run(args: argparse.Namespace) -> int:
     if rows:
         last = rows[-1]
         print(
-            f"done: {len(rows)} episodes in {args.out}; last total reward {float(last['total_reward']):.2f}; "
+            f"done: {len(rows)} updates, {last['episodes']} training episodes in {args.out}; "
+            f"last total reward {float(last['total_reward']):.2f}; "
             f"time env {t['env']:.1f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.1f} s, "
-            f"update {t['update']:.1f} s; physics cache hit rate "
-            f"{100 * sum(float(r.get('physics_cache_hit_rate') or 0) for r in rows) / len(rows):.0f} %"
+            f"update {t['update']:.1f} s"
         )
     return 130 if trainer.stopped_by else 0

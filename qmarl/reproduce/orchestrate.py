@@ -75,9 +75,11 @@ def reproduce(
 
 
 def run_config(base: TrainConfig, profile: Profile, scheme: str, seed: int) -> TrainConfig:
-    """The validated training config of the (scheme, seed) run."""
+    """The validated training config of the (scheme, seed) run: the profile's training
+    episodes as whole updates of ``base.envs`` episodes each (rounded up)."""
     rounds = {"episode_rounds": profile.rounds} if profile.rounds else {}
-    changes = {"scheme": scheme, "seed": seed, "episodes": profile.episodes}
+    updates = -(-profile.episodes // base.envs)
+    changes = {"scheme": scheme, "seed": seed, "updates": updates}
     return TrainConfig(**(vars(base) | changes | {"env": base.env | rounds})).validate()
 
 

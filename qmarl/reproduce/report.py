@@ -161,7 +161,7 @@ def _fig4(out: Path, seeds: int) -> None:
             ax.plot(x, arr.mean(0), label=scheme)
             ax.fill_between(x, arr.min(0), arr.max(0), alpha=0.2)
         ax.set_title(TABLE4_LABELS.get(key, "(total) reward"), fontsize=9)
-        ax.set_xlabel("episode")
+        ax.set_xlabel("update")
         ax.legend(fontsize=7)
         fig.tight_layout()
         _save(fig, out, f"fig4_{key}.png")

@@ -7,17 +7,16 @@ from collections.abc import Callable
 
 from qmarl.config import TrainConfig
 from qmarl.io import atomic_write_text
+from qmarl.threads import use_threads
 
 
 def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn: Callable) -> dict:
     """Train (or resume, or skip) one run and evaluate it greedily; returns its evaluation."""
-    import torch
-
     from qmarl.ctde import Trainer
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
-    from qmarl.runlog import RunDir
+    from qmarl.runlog import RunDir, checkpoint_updates
 
-    torch.set_num_threads(1)
+    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
     cfg = TrainConfig.from_dict(cfg_dict, run_dir)
     run = RunDir(run_dir)
     done_file = run.path / "evaluation.json"
@@ -26,7 +25,7 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
     resume = run.checkpoint.exists()
     if resume:
         state = run.load_checkpoint()
-        finished = int(state["episode"]) >= cfg.episodes
+        finished = checkpoint_updates(state, run.checkpoint) >= cfg.updates
     else:
         finished = False
     if not finished:
@@ -48,13 +47,11 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
 def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, options: dict) -> dict:
     """Fig. 5: the trained proposed policy over ``rounds`` rounds in phases of input precision
     (``options`` carries the factory's precision schedule)."""
-    import torch
-
     from qmarl.envpool import EnvPool
     from qmarl.evaluate import load_policy
     from qmarl.rollout import Policy, rollout
 
-    torch.set_num_threads(1)
+    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
     cfg, actor = load_policy(run_dir)
     cfg.env = cfg.env | {"episode_rounds": rounds}
     policy = Policy(actor)
@@ -70,9 +67,7 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
 
 def encoding_run(encoding: str, seed: int, steps: int) -> list[float]:
     """Fig. 6: one MSE curve of the state-encoding mini-experiment."""
-    import torch
-
     from qmarl.encoding_experiment import run_encoding_experiment
 
-    torch.set_num_threads(1)
+    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
     return run_encoding_experiment(encoding, seed, steps)
