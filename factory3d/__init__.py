@@ -1,43 +1,87 @@
 """factory3d: the physics-grounded LCD smart factory (MuJoCo), independent of any learner.
 
-Everything a user (and the ``qmarl`` CLI) needs is exported here.
+Everything a user (and the ``qmarl`` CLI) needs is exported here. Importing the package only
+chooses the headless GL backend (:mod:`factory3d.gl`, which must run before any ``import
+mujoco``) and defines the exceptions; each other export loads its module (and with it MuJoCo,
+dm_control, SciPy, Numba) on first use, so ``import factory3d`` stays cheap for a command that
+never builds a factory.
 """
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING
 
 from factory3d.gl import configure_gl as _configure_gl
 
 _configure_gl()  # must precede every `import mujoco`
 
-from factory3d.env import TABLE4, FactoryConfig, FactoryEnv, make_env  # noqa: E402
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
 from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
-from factory3d.logistics import PrecisionSchedule  # noqa: E402
-from factory3d.physics import (  # noqa: E402
-    Errand,
-    PhysicsRunner,
-    RoundResult,
-    Stop,
-    reference_time,
-)
-from factory3d.plan_image import draw_plan  # noqa: E402
-from factory3d.render import CAMERAS, FactoryRenderer, camera_names  # noqa: E402
-from factory3d.roundcache import (  # noqa: E402
-    CACHE_ENV,
-    RoundCache,
-    default_cache_path,
-    resolve_cache_path,
-)
-from factory3d.scenario import BUILTIN, Scenario, builtin_path  # noqa: E402
+
+if TYPE_CHECKING:
+    from factory3d.scenario import Scenario
 
 __version__ = "0.1.0"
+
+# export -> the submodule that defines it, imported on first attribute access
+_LAZY = {
+    "TABLE4": "env",
+    "FactoryConfig": "env",
+    "FactoryEnv": "env",
+    "make_env": "env",
+    "PrecisionSchedule": "logistics",
+    "Errand": "physics",
+    "PhysicsRunner": "physics",
+    "RoundResult": "physics",
+    "Stop": "physics",
+    "reference_time": "physics",
+    "draw_plan": "plan_image",
+    "CAMERAS": "render",
+    "FactoryRenderer": "render",
+    "camera_names": "render",
+    "CACHE_ENV": "roundcache",
+    "RoundCache": "roundcache",
+    "default_cache_path": "roundcache",
+    "resolve_cache_path": "roundcache",
+    "BUILTIN": "scenario",
+    "Scenario": "scenario",
+    "builtin_path": "scenario",
+}
+
+
+def __getattr__(name: str):
+    """Load a lazy export (or a submodule, e.g. ``factory3d.planner``) on first access."""
+    if name in _LAZY:
+        value = getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
+    elif name.startswith("__"):
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    else:
+        try:
+            value = import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def list_scenarios() -> list[str]:
     """Names of the built-in floor plans."""
+    from factory3d.scenario import BUILTIN
+
     return list(BUILTIN)
 
 
 def load_scenario(name_or_path: str, **kw) -> Scenario:
     """A built-in floor plan by name, or a user's MJCF file by path."""
+    from factory3d.scenario import BUILTIN, Scenario
+
     if name_or_path in BUILTIN:
         return Scenario.builtin(name_or_path, **kw)
     if not name_or_path.endswith(".xml"):

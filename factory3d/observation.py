@@ -74,9 +74,9 @@ def state(
 
 def episode_summary(totals: dict, horizon: int, reward_total: float) -> dict:
     """The last round's ``infos["factory"]["episode"]``: Table IV loads and precision as means
-    over the ``horizon`` rounds, the rest as totals; the total reward. (How a round was computed --
-simulated or looked up in the physics cache -- is never part of it: the same seed gives the
-same infos with the cache cold, warm or off.)"""
+        over the ``horizon`` rounds, the rest as totals; the total reward. (How a round was computed --
+    simulated or looked up in the physics cache -- is never part of it: the same seed gives the
+    same infos with the cache cold, warm or off.)"""
     ep = dict(totals)
     for k in _EPISODE_MEANS:
         ep[k] /= horizon

@@ -295,9 +295,7 @@ class Trainer:
         note = ""
         if self.run is not None and self.run.checkpoint.exists():
             note = f"; the last good state is in {self.run.checkpoint}"
-        raise QmarlError(
-            f"scheme {self.cfg.scheme}, update {update + 1}: non-finite {name}{note}"
-        )
+        raise QmarlError(f"scheme {self.cfg.scheme}, update {update + 1}: non-finite {name}{note}")
 
     # -- checkpoints ---------------------------------------------------------------------------
     def _save(self, updates_done, actor, critic, target, opt_a, opt_c, gen) -> None:

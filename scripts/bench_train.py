@@ -1,165 +1,133 @@
-"""Wall time per training episode for each scheme on the default scenario (planar drive).
+"""What a training run costs, measured as a user runs it: the real ``qmarl train`` command in
+fresh processes (start-up, plots and teardown included), on the default plan with a warm
+physics cache, side by side in one run:
 
-Splits each episode into environment stepping, actor forwards (action selection) and the
-update, and projects the time of a 1000-episode ``proposed`` run.
+* **threads**: one per process (the default, ``qmarl.threads``) against torch's own default
+  (``--threads 0``: one per core);
+* **debug images**: off (``--no-debug-images``) against on (the default: a PNG of each time-out
+  round, drawn once per distinct round);
+* **alone** on the machine, or **beside** a second identical run (as the reproduction's
+  parallel workers and any other job share the cores).
 
-    python scripts/bench_train.py [--episodes 3] [--envs 1] [--workers 0]
+Each cell is the median of ``--repeats`` runs; the ratio column compares a row with the first
+row (one thread, no debug images, alone). Warm the cache first (``qmarl physics warm``).
 
-``--cache-study DIR`` measures the physics-round cache instead, each step a fresh process of
-the real command: ``qmarl physics warm`` of the default plan into an empty cache, a
-``proposed`` run of ``--study-episodes`` episodes with a cold (empty) cache and one with the
-warmed cache, and a short run with the cache off as the baseline; it prints the wall times,
-the per-episode split (environment / actor / update) and the hit rate after 100, 300 and
-1000 episodes.
-
-    python scripts/bench_train.py --cache-study runs/cache-study [--study-episodes 1000]
+    python scripts/bench_train.py [--config configs/proposed.toml] [--updates 50] [--repeats 3]
+    python scripts/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import re
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-import torch
+SPLIT = re.compile(r"time env ([0-9.]+) s .*actor ([0-9.]+) s, update ([0-9.]+) s")
 
-import factory3d
-from qmarl.config import TrainConfig
-from qmarl.ctde import Trainer
-from qmarl.schemes import SCHEMES
+
+def _start(argv: list[str]) -> tuple[subprocess.Popen, float]:
+    cmd = [sys.executable, "-m", "qmarl", *argv]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), (
+        time.perf_counter()
+    )
+
+
+def _finish(proc: subprocess.Popen, t0: float) -> dict:
+    out, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(proc.args)} failed:\n{err[-2000:]}")
+    m = SPLIT.search(out)
+    env, actor, update = (float(x) for x in m.groups()) if m else (float("nan"),) * 3
+    return {"wall": wall, "env": env, "actor": actor, "update": update}
+
+
+def _train_argv(args, out: Path, threads: int, debug: bool) -> list[str]:
+    argv = ["--threads", str(threads), "train", "--config", args.config]
+    argv += ["--updates", str(args.updates), "--seed", "0", "--out", str(out), "--force", "--quiet"]
+    return argv if debug else [*argv, "--no-debug-images"]
+
+
+def _measure(args, tmp: Path, threads: int, debug: bool, beside: bool) -> dict:
+    """Median over repeats of one configuration (with ``beside``: two runs at once)."""
+    runs = []
+    for r in range(args.repeats):
+        n = 2 if beside else 1
+        procs = [
+            _start(_train_argv(args, tmp / f"t{threads}d{int(debug)}b{k}r{r}", threads, debug))
+            for k in range(n)
+        ]
+        runs += [_finish(p, t0) for p, t0 in procs]
+    return {k: statistics.median(run[k] for run in runs) for k in runs[0]}
+
+
+def bench_training(args) -> None:
+    rows = [
+        (1, False, False),
+        (0, False, False),
+        (1, True, False),
+        (1, False, True),
+        (0, False, True),
+    ]
+    print(
+        f"qmarl train --config {args.config} --updates {args.updates} (warm physics cache), "
+        f"median of {args.repeats} fresh processes"
+    )
+    print(
+        "| threads | debug images | machine | wall [s] | env [s] | actor [s] | update [s] | "
+        "wall / first row |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    first = None
+    with tempfile.TemporaryDirectory() as d:
+        for threads, debug, beside in rows:
+            m = _measure(args, Path(d), threads, debug, beside)
+            first = first or m["wall"]
+            label = "1" if threads == 1 else "torch default"
+            print(
+                f"| {label} | {'on' if debug else 'off'} | {'beside a 2nd run' if beside else 'alone'} "
+                f"| {m['wall']:.1f} | {m['env']:.1f} | {m['actor']:.1f} | {m['update']:.1f} "
+                f"| {m['wall'] / first:.2f} |",
+                flush=True,
+            )
+
+
+def bench_first_contact(args) -> None:
+    """Start-up as a newcomer meets it: ``qmarl --help``, ``--version`` and a one-episode
+    ``comp4`` run on a warm cache (medians of ``--repeats`` fresh processes)."""
+    with tempfile.TemporaryDirectory() as d:
+        one = ["train", "--scheme", "comp4", "--envs", "1", "--updates", "1"]
+        one += ["--out", str(Path(d) / "one"), "--force", "--quiet", "--no-debug-images"]
+        cases = {"qmarl --help": ["--help"], "qmarl --version": ["--version"]}
+        cases["qmarl train --scheme comp4 (1 episode)"] = one
+        print(f"start-up, median of {args.repeats} fresh processes")
+        print("| command | wall [s] |")
+        print("|---|---|")
+        for name, argv in cases.items():
+            walls = []
+            for _ in range(args.repeats):
+                proc, t0 = _start(argv)
+                proc.communicate()
+                walls.append(time.perf_counter() - t0)
+            print(f"| {name} | {statistics.median(walls):.2f} |", flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=3)
-    ap.add_argument("--envs", type=int, default=1)
-    ap.add_argument("--workers", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cache-study", metavar="DIR", help="measure the physics cache (see above)")
-    ap.add_argument("--study-episodes", type=int, default=1000)
-    ap.add_argument("--baseline-episodes", type=int, default=20)
-    ap.add_argument("--warm-workers", type=int, default=2)
-    ap.add_argument("--warm-limit", type=int, help="warm only N joint errands (a smoke test)")
-    ap.add_argument(
-        "--phases", default="baseline,cold,warm", help="runs of the study (comma-separated)"
-    )
+    ap.add_argument("--config", default="configs/proposed.toml")
+    ap.add_argument("--updates", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--first-contact", action="store_true", help="start-up times instead")
     args = ap.parse_args()
-    if args.cache_study:
-        cache_study(Path(args.cache_study), args)
-        return
-    torch.set_num_threads(args.threads)
-    env_fn = functools.partial(factory3d.make_env, "lcd_factory", drive="planar")
-    print(
-        f"per-episode wall time, {args.episodes} episodes each, K = {args.envs} env(s), {args.workers} worker(s)"
-    )
-    print(
-        "| scheme | episode [s] | environment [s] | actor forward [ms] | update [ms] | env share |"
-    )
-    print("|---|---|---|---|---|---|")
-    per_episode = {}
-    for name in SCHEMES:
-        cfg = TrainConfig(
-            scheme=name, episodes=args.episodes, envs=args.envs, workers=args.workers, seed=0
-        )
-        trainer = Trainer(cfg, env_fn, log=lambda *a: None, progress=False)
-        t0 = time.perf_counter()
-        trainer.train()
-        wall = (time.perf_counter() - t0) / args.episodes
-        t = {k: v / args.episodes for k, v in trainer.timing.items()}
-        per_episode[name] = wall
-        print(
-            f"| {name} | {wall:.2f} | {t['env']:.2f} | {1e3 * t['actor']:.1f} | {1e3 * t['update']:.1f} | {100 * t['env'] / wall:.0f} % |",
-            flush=True,
-        )
-    proj = 1000 * per_episode["proposed"]
-    print(
-        f"\nprojected 1000-episode proposed run: {proj / 60:.1f} min ({statistics.mean(per_episode.values()):.2f} s/episode over schemes)"
-    )
-
-
-def _qmarl(*argv: str) -> tuple[float, str]:
-    """Run ``qmarl ARGV`` in a fresh process; (wall seconds, stdout)."""
-    t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "qmarl", *argv], capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise SystemExit(f"qmarl {' '.join(argv)} failed:\n{r.stderr[-2000:]}")
-    return wall, r.stdout
-
-
-def _train(out: Path, cache: str, episodes: int) -> dict:
-    argv = ["train", "--scheme", "proposed", "--episodes", str(episodes), "--seed", "0"]
-    argv += ["--out", str(out), "--force", "--quiet", "--physics-cache", cache]
-    wall, stdout = _qmarl(*argv)
-    print(f"  {out.name}: {wall:.0f} s; {stdout.strip().splitlines()[-1]}", flush=True)
-    split = {
-        k: float(re.search(rf"{k} ([0-9.]+) s", stdout).group(1))
-        for k in ("env", "actor", "update")
-    }
-    lines = (out / "metrics.csv").read_text().splitlines()
-    col = lines[0].split(",").index("physics_cache_hit_rate")
-    rates = [float(row.split(",")[col]) for row in lines[1:]]
-    return {"wall": wall, "episodes": len(rates), "split": split, "rates": rates}
-
-
-def cache_study(folder: Path, args) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    warm_cache, cold_cache = folder / "warm.sqlite", folder / "cold.sqlite"
-    for f in folder.glob("*.sqlite*"):
-        f.unlink()
-    n = args.study_episodes
-    print(f"physics-cache study: default plan, planar drive, proposed, seed 0, {n} episodes")
-    phases = set(args.phases.split(","))
-    runs = {}
-    if "baseline" in phases:
-        runs["cache off"] = _train(folder / "off", "off", args.baseline_episodes)
-        print(f"baseline, cache off: {runs['cache off']['wall']:.0f} s", flush=True)
-    if "cold" in phases:
-        runs["cold cache"] = _train(folder / "cold", str(cold_cache), n)
-        print(f"cold run: {runs['cold cache']['wall']:.0f} s", flush=True)
-    if "warm" in phases:
-        warm = ["physics", "warm", "--physics-cache", str(warm_cache), "--quiet"]
-        warm += ["--workers", str(args.warm_workers)]
-        warm += ["--limit", str(args.warm_limit)] if args.warm_limit else []
-        wall, stdout = _qmarl(*warm)
-        print(f"qmarl physics warm (--workers {args.warm_workers}): {wall:.0f} s; {stdout.strip()}")
-        runs["warm cache"] = _train(folder / "warm", str(warm_cache), n)
-        print(f"warm run: {runs['warm cache']['wall']:.0f} s", flush=True)
-    print()
-    print(
-        "| run | episodes | wall [min] | per episode [s] | env [s/ep] | actor [s/ep] "
-        "| update [s/ep] | hit rate (cumulative) after 100 / 300 / 1000 ep |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    for name, r in runs.items():
-        e = r["episodes"]
-        per = {k: v / e for k, v in r["split"].items()}
-        hits = " / ".join(
-            f"{100 * statistics.mean(r['rates'][:k]):.0f} %" if e >= k else "-"
-            for k in (100, 300, 1000)
-        )
-        print(
-            f"| {name} | {e} | {r['wall'] / 60:.1f} | {r['wall'] / e:.2f} | {per['env']:.3f} "
-            f"| {per['actor']:.3f} | {per['update']:.3f} | {hits} |"
-        )
-    print()
-    base = runs.get("cache off")
-    for name in [k for k in ("cold cache", "warm cache") if k in runs and base]:
-        r = runs[name]
-        print(
-            f"{name}: {r['wall'] / r['episodes']:.2f} s/episode vs {base['wall'] / base['episodes']:.2f} "
-            f"with the cache off: {base['wall'] / base['episodes'] / (r['wall'] / r['episodes']):.1f}x"
-        )
-        at = [k for k in (100, 300, 1000) if k <= r["episodes"]]
-        window = ", ".join(
-            f"ep {k - 9}-{k}: {100 * statistics.mean(r['rates'][k - 10 : k]):.0f} %" for k in at
-        )
-        print(f"  hit rate per episode around {window}")
+    if args.first_contact:
+        bench_first_contact(args)
+    else:
+        bench_training(args)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 Each subcommand lives in its own module and registers itself with :func:`build_parser`.
 Errors a user can fix (bad flags, files, configs) end as a single line and exit code 2.
+Registering the subcommands imports nothing heavy (no factory, MuJoCo or torch): each
+subcommand imports what it needs when it runs, so ``qmarl --help`` and ``--version`` are quick.
 """
 
 from __future__ import annotations
@@ -31,6 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Quantum multi-agent actor-critic for a physics-grounded smart factory.",
     )
     parser.add_argument("--version", action="version", version=f"qmarl-factory {__version__}")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="torch threads per process (default 1, measured best for these circuit sizes; "
+        "0: torch's default; also $QMARL_THREADS)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMANDS:
         module.register(sub)
@@ -46,14 +55,18 @@ def user_errors() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import factory3d  # noqa: F401  (chooses the headless GL backend before anything imports mujoco)
-
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv)  # --help and --version exit here, before any heavy import
     if args.command is None:
         parser.print_help()
         return 0
+    # chooses the headless GL backend before a subcommand imports mujoco; the package itself is
+    # light (its exports load on first use)
+    import factory3d  # noqa: F401
+    from qmarl.threads import use_threads
+
     try:
+        use_threads(args.threads)  # before the subcommand loads torch (qmarl.threads)
         return int(args.run(args) or 0)
     except user_errors() as exc:
         print(f"qmarl {args.command}: error: {exc}", file=sys.stderr)

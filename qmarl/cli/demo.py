@@ -36,11 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import mujoco
+    import os
+
+    import mujoco  # (qmarl.cli.main imported factory3d first: the GL backend is chosen)
     import numpy
     import torch
 
-    import factory3d  # first: it chooses the GL backend before mujoco is imported
+    import factory3d
     import qmarl
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.cli.evaluate import LABELS, evaluate_run
@@ -64,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(configs / f"{scheme}.toml")
         cfg.seed = 0
         cfg.updates = args.updates if scheme == "proposed" else 1
+        # the environments in worker processes: a cold physics cache keeps every core busy
+        cfg.workers = min(cfg.envs, os.cpu_count() or 1)
         cfg = resolve_env(cfg)
         print(
             f"\n== train {scheme}: {cfg.updates} update(s) x {cfg.envs} environments "

@@ -47,7 +47,7 @@ def build_app(
     from qmarl.cli.common import env_factory
     from qmarl.evaluate import load_policy
     from qmarl.nets import count_parameters
-    from qmarl.runlog import load_checkpoint
+    from qmarl.runlog import checkpoint_updates, load_checkpoint
     from qmarl.serve import create_app
 
     cfg, actor = load_policy(run_dir, device=device)

@@ -36,7 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(training episodes = updates x envs)",
     )
     p.add_argument("--episodes", type=int, help=argparse.SUPPRESS)  # renamed: refused in run()
-    p.add_argument("--envs", type=int, help="environments stepped in lockstep, K episodes per update")
+    p.add_argument(
+        "--envs", type=int, help="environments stepped in lockstep, K episodes per update"
+    )
     p.add_argument("--workers", type=int, help="worker processes stepping environments (default 0)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="cpu or cuda")
