@@ -56,7 +56,7 @@ class RunDir:
 
         Returns whether training continues from the checkpoint. ``resume`` on a run killed
         before its first checkpoint (metrics rows, no checkpoint) starts it again from
-        episode 0, saying so: the run's seeds make the restart give the same rows.
+        update 0, saying so: the run's seeds make the restart give the same rows.
         """
         if self.path.exists() and not self.path.is_dir():
             raise QmarlError(f"{self.path}: exists and is not a directory")
@@ -65,7 +65,7 @@ class RunDir:
                 f"{self.path}: already holds a run; pass --resume to continue it or --force to replace it"
             )
         if resume and not self.checkpoint.exists():
-            log(f"{self.path}: no checkpoint to resume from yet; starting from episode 0")
+            log(f"{self.path}: no checkpoint to resume from yet; starting from update 0")
             resume, force = False, True
         self.path.mkdir(parents=True, exist_ok=True)
         if force and not resume:

@@ -66,7 +66,7 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
     before the first checkpoint of a rarely-checkpointing run), always followed by --resume."""
     config = tmp_path / "c.toml"
     config.write_text(CONFIG.replace("checkpoint_every = 2\n", "").replace("= 6", "= 4"))
-    rare = tmp_path / "rare.toml"  # checkpoints after 100 episodes: only metrics when killed
+    rare = tmp_path / "rare.toml"  # checkpoints after 100 updates: only metrics when killed
     rare.write_text(
         CONFIG.replace("checkpoint_every = 2", "checkpoint_every = 100").replace("= 6", "= 4")
     )
@@ -89,17 +89,17 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path):
             _whole_rows(out / "metrics.csv")
         checkpoint = out / "checkpoint.pt"
         had_checkpoint = checkpoint.exists()
-        assert had_checkpoint or cfg is rare or got <= 1, "no checkpoint after whole episodes"
+        assert had_checkpoint or cfg is rare or got <= 1, "no checkpoint after whole updates"
         if had_checkpoint:
-            done = load_checkpoint(checkpoint)["episode"]  # never a corrupt checkpoint
-            assert cfg is rare or done >= got - 1, "more than one episode of work lost"
+            done = load_checkpoint(checkpoint)["update"]  # never a corrupt checkpoint
+            assert cfg is rare or done >= got - 1, "more than one update of work lost"
         out.mkdir(exist_ok=True)
         (out / ".checkpoint.pt.cut.tmp").write_bytes(b"half a checkpoint")  # as a kill mid-write
         resumed = _train(out, cfg, "--resume")
         stdout, stderr = resumed.communicate(timeout=300)
         assert resumed.returncode == 0, stderr
         if not had_checkpoint:
-            assert "starting from episode 0" in stdout, (k, got, stdout)
+            assert "starting from update 0" in stdout, (k, got, stdout)
         assert (out / "metrics.csv").read_text() == expected, (k, got)
         assert not list(out.glob(".*.tmp"))  # no temp files left behind
 
@@ -120,7 +120,7 @@ def test_sigterm_stops_after_a_checkpoint_and_says_how_to_resume(tmp_path):
     assert "Resume with: qmarl train --out" in out + err
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     rows = _whole_rows(tmp_path / "run" / "metrics.csv")
-    assert 1 <= state["episode"] < 200 and len(rows) - 1 == state["episode"]
+    assert 1 <= state["update"] < 200 and len(rows) - 1 == state["update"]
 
 
 BASE = (ASSETS / "lcd_factory.xml").read_text()
