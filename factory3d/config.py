@@ -48,8 +48,11 @@ class FactoryConfig:
     debug_dir: str | None = None
     """folder for debug images of time-outs, collisions and physics faults"""
     max_debug_images: int = 20
-    """debug images saved at most; then collisions and time-outs are reported in infos only
-    (and rounds with them may come from the physics cache, which debug images bypass)"""
+    """debug images saved at most; then collisions and time-outs are reported in infos only"""
+    debug_replay: bool = False
+    """re-simulate a round with a time-out or collision that comes from the physics cache, once
+    per distinct round, to draw its debug image (off: only rounds this process simulates get
+    one; a cached one is logged with its cause and looked up, never simulated again)"""
     physics_cache: str | None = None
     """exact memo of physics rounds (:mod:`factory3d.roundcache`): an SQLite file path;
     None: ``$QMARL_PHYSICS_CACHE``, else the user cache dir

@@ -106,6 +106,7 @@ class FactoryEnv(ParallelEnv):
         self.debug_images: list[str] = []
         if cfg.debug_dir:
             self.physics.event_callback = self._physics_event
+            self.physics.replay_events = cfg.debug_replay
         self._init_state()
 
     # -- PettingZoo API ----------------------------------------------------------------------
@@ -367,6 +368,14 @@ class FactoryEnv(ParallelEnv):
 
     # -- rendering hooks (factory3d.render) ------------------------------------------------------
     def _physics_event(self, kind: str, robots: list[int], sim_time: float) -> None:
+        if kind == "cached":  # a known round: its facts are in the result, no image
+            log.warning(
+                "round %d: a time-out or collision of %s, from the physics cache (no debug "
+                "image; debug_replay re-simulates such rounds to draw one)",
+                self.t + 1,
+                ", ".join(f"amr_{k}" for k in robots),
+            )
+            return
         path = self._debug_image(kind, robots)
         if path:
             log.warning(

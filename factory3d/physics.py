@@ -86,6 +86,7 @@ class PhysicsRunner:
         # contact, "timeout" before the robots are recovered (debug images hook in here)
         self.event_callback: Callable[[str, list[int], float], None] | None = None
         self.reported: set[str] = set()  # keys of the rounds whose events were reported
+        self.replay_events = False  # re-simulate a cached round with events to report them
         self.timeout = float(scenario.constants["round_timeout"])
         # exact memo of rounds (factory3d.roundcache); None simulates every round
         self.cache: RoundCache | None = None
@@ -204,14 +205,19 @@ class PhysicsRunner:
         replay = rendering or self.control_log is not None  # must drive the round itself
         key = self.round_key(errands)
         # a round's events (collisions, time-outs: debug images) are reported once per
-        # distinct round; later occurrences are plain rounds, looked up like any other
+        # distinct round; a cached round's as "cached" (its cause is in the result), unless
+        # replay_events asks to simulate it again for them; later occurrences are plain rounds
         callback = self.event_callback if key not in self.reported else None
         if self.cache is not None and not replay:
             hit = self.cache.get(key)
-            if hit is not None and (callback is None or not has_events(hit)):
+            if hit is not None and not (callback and self.replay_events and has_events(hit)):
                 self.last_cached = True
                 self.rounds_cached += 1
                 self.sim_time = hit.sim_time
+                if callback is not None and has_events(hit):
+                    self.reported.add(key)
+                    robots = np.flatnonzero(hit.timed_out | (hit.robot_contacts > 0)).tolist()
+                    callback("cached", robots, hit.sim_time)
                 return hit
         hook, self.event_callback = self.event_callback, callback
         self.rounds_simulated += 1

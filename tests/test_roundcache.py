@@ -337,7 +337,7 @@ def _cache_rows(path):
         db.close()
 
 
-def test_a_time_out_is_imaged_once_then_looked_up(tmp_path):
+def test_a_time_out_is_imaged_once_then_looked_up(tmp_path, caplog):
     env = factory3d.make_env(
         "lcd_factory",
         n_amrs=2,
@@ -358,6 +358,26 @@ def test_a_time_out_is_imaged_once_then_looked_up(tmp_path):
     # another distinct round with a time-out still gets its own image
     env.step({a: 1 for a in env.agents})
     assert len(env.debug_images) == 2 and env.physics.rounds_simulated == 2
+    env.close()
+    # a later run on the warm cache looks both up, logging each once, and draws no image;
+    # with debug_replay it simulates each once more to draw its image
+    for replay, simulated in ((False, 0), (True, 2)):
+        again = factory3d.make_env(
+            "lcd_factory",
+            n_amrs=2,
+            debug_dir=str(tmp_path / f"debug{replay}"),
+            physics_cache=str(tmp_path / "c.sqlite"),
+            debug_replay=replay,
+        )
+        again.reset(seed=0)
+        again.physics.timeout = 3.0
+        with caplog.at_level("WARNING", logger="factory3d"):
+            caplog.clear()
+            for a in (0, 1, 0, 1):
+                again.step({agent: a for agent in again.agents})
+        assert again.physics.rounds_simulated == simulated
+        assert len(again.debug_images) == simulated
+        assert caplog.text.count("from the physics cache (no debug image") == 2 - simulated
 
 
 def test_debug_images_stop_at_their_limit(tmp_path):

@@ -56,6 +56,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="no PNGs of time-outs/collisions in OUT/debug",
     )
+    p.add_argument(
+        "--debug-replay",
+        action="store_true",
+        help="also draw PNGs of time-outs/collisions of rounds from the physics cache "
+        "(re-simulates each such round once; default: only rounds this run simulates)",
+    )
     p.set_defaults(run=run)
 
 
@@ -97,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         where = resumed if args.resume and resumed.exists() else args.config or "command line"
         raise ConfigError(f"{where}: [env]: {exc}") from None
     extra = {} if args.no_debug_images else {"debug_dir": str(Path(args.out) / "debug")}
+    if args.debug_replay and not args.no_debug_images:
+        extra["debug_replay"] = True
     extra |= cache
     log_physics(not args.quiet)
     trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
