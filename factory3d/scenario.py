@@ -92,6 +92,9 @@ class Station:
         return self.pos + APPROACH * self.direction
 
 
+_PARSED: dict[tuple, Scenario] = {}  # parsed floor plans of this process (Scenario.from_mjcf)
+
+
 @dataclass
 class Scenario:
     """A validated floor plan: stations, obstacles, constants and the route planner."""
@@ -112,10 +115,22 @@ class Scenario:
     # -- loading ------------------------------------------------------------------------------
     @classmethod
     def from_mjcf(cls, path: str | Path, n_amrs: int | None = None, validate: bool = True):
-        """Parse and validate a floor plan; ``n_amrs`` overrides the file's ``n_amrs``."""
+        """Parse and validate a floor plan; ``n_amrs`` overrides the file's ``n_amrs``.
+
+        A process parses each file once: the result (with its route planner, built on first
+        use) is shared by every later call for the same file contents and arguments (a
+        Scenario is never changed after parsing)."""
         from factory3d.scenario_parse import parse_mjcf
 
-        return parse_mjcf(Path(path), n_amrs, validate)
+        path = Path(path)
+        try:
+            st = path.stat()
+        except OSError:
+            return parse_mjcf(path, n_amrs, validate)  # which says what is wrong
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size, n_amrs, validate)
+        if key not in _PARSED:
+            _PARSED[key] = parse_mjcf(path, n_amrs, validate)
+        return _PARSED[key]
 
     @classmethod
     def builtin(cls, name: str = "lcd_factory", **kw) -> Scenario:
