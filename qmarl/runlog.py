@@ -168,13 +168,11 @@ def checkpoint_updates(state: dict, path="checkpoint") -> int:
 def plot_curves(rows: list[dict], out, title: str = "") -> None:
     """The paper's Fig. 4 panels for one run: reward and Table IV metrics per update, over the
     training episodes so far."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global state
 
     keys = FIG4_KEYS
-    fig, axes = plt.subplots(3, 3, figsize=(12, 8))
+    fig = Figure(figsize=(12, 8))
+    axes = fig.subplots(3, 3)
     ep = [int(r["episodes"]) for r in rows]
     for ax, key in zip(axes.flat, keys, strict=True):
         vals = np.array([float(r[key]) for r in rows])
@@ -185,8 +183,8 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
         ax.set_title(key.replace("_", " "), fontsize=9)
         ax.set_xlabel("training episodes", fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    # fixed margins: tight_layout would draw the whole figure once more just to measure it
+    fig.subplots_adjust(left=0.05, right=0.985, bottom=0.06, top=0.93, hspace=0.5, wspace=0.22)
     tmp = f"{out}.tmp.png"
     fig.savefig(tmp, dpi=90)
-    plt.close(fig)
     os.replace(tmp, out)
