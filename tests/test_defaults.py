@@ -11,7 +11,7 @@ from qmarl.cli import build_parser
 from qmarl.cli.train import resolve_config
 from qmarl.config import CONFIG_DIR, load_config
 from qmarl.errors import ConfigError
-from qmarl.threads import DEFAULT_THREADS, THREADS_ENV, resolve_threads
+from qmarl.runtime import DEFAULT_THREADS, THREADS_ENV, resolve_threads
 
 
 def _train_args(tmp_path, *argv):
@@ -93,3 +93,34 @@ def test_a_qmarl_command_runs_torch_with_the_chosen_threads(tmp_path, flag, want
     )
     assert r.returncode == 0, r.stderr
     assert int(r.stdout.split()[-1]) == want
+
+
+def test_results_do_not_depend_on_the_thread_count_or_the_cpus_kernels(tmp_path):
+    # torch's AVX-512 and AVX2 kernels, and MKL's default GEMM path at 1 and 2 threads, wrote
+    # different metrics.csv bytes for the same seed; a qmarl process runs the portable ones
+    def train(name, *flags, **env):
+        out = tmp_path / name
+        argv = [*flags, "train", "--scheme", "proposed", "--updates", "2", "--episode-rounds"]
+        argv += ["3", "--out", str(out), "--quiet", "--physics-cache", "off"]
+        probe = (
+            "import sys, torch; from qmarl.cli import main; code = main(sys.argv[1:]);"
+            "print(torch.backends.cpu.get_cpu_capability()); sys.exit(code)"
+        )
+        r = subprocess.run(
+            [sys.executable, "-c", probe, *argv],
+            capture_output=True,
+            text=True,
+            env=os.environ | env,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stderr
+        return (out / "metrics.csv").read_bytes(), r.stdout.split()[-1]
+
+    one, capability = train("one")
+    two, _ = train("two", "--threads", "2")
+    assert one == two
+    if capability != "AVX2":  # a CPU without AVX2 keeps its own kernels
+        pytest.skip(f"no AVX2 here ({capability})")
+    native, native_capability = train("native", QMARL_KERNELS="native")
+    if native_capability != "AVX2":  # an AVX-512 machine: its own kernels round otherwise
+        assert native != one

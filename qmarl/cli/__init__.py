@@ -63,10 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     # chooses the headless GL backend before a subcommand imports mujoco; the package itself is
     # light (its exports load on first use)
     import factory3d  # noqa: F401
-    from qmarl.threads import use_threads
+    from qmarl.runtime import configure_torch
 
     try:
-        use_threads(args.threads)  # before the subcommand loads torch (qmarl.threads)
+        configure_torch(args.threads)  # before the subcommand runs torch (qmarl.runtime)
         return int(args.run(args) or 0)
     except user_errors() as exc:
         print(f"qmarl {args.command}: error: {exc}", file=sys.stderr)

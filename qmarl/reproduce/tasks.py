@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 from qmarl.config import TrainConfig
 from qmarl.io import atomic_write_text
-from qmarl.threads import use_threads
+from qmarl.runtime import configure_torch
 
 
 def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn: Callable) -> dict:
@@ -16,7 +16,7 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
     from qmarl.runlog import RunDir, checkpoint_updates
 
-    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
+    configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg = TrainConfig.from_dict(cfg_dict, run_dir)
     run = RunDir(run_dir)
     done_file = run.path / "evaluation.json"
@@ -51,7 +51,7 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
     from qmarl.evaluate import load_policy
     from qmarl.rollout import Policy, rollout
 
-    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
+    configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg, actor = load_policy(run_dir)
     cfg.env = cfg.env | {"episode_rounds": rounds}
     policy = Policy(actor)
@@ -69,5 +69,5 @@ def encoding_run(encoding: str, seed: int, steps: int) -> list[float]:
     """Fig. 6: one MSE curve of the state-encoding mini-experiment."""
     from qmarl.encoding_experiment import run_encoding_experiment
 
-    use_threads()  # one thread per worker unless $QMARL_THREADS says otherwise
+    configure_torch()  # one thread, portable kernels (qmarl.runtime)
     return run_encoding_experiment(encoding, seed, steps)
