@@ -7,7 +7,9 @@ physics cache, side by side in one run:
 * **debug images**: off (``--no-debug-images``) against on (the default: a PNG of each time-out
   round, drawn once per distinct round);
 * **alone** on the machine, or **beside** a second identical run (as the reproduction's
-  parallel workers and any other job share the cores).
+  parallel workers and any other job share the cores);
+* **kernels**: portable (the default, ``qmarl.runtime``: torch's AVX2 kernels, MKL's strict
+  reproducible path) against the machine's own (``QMARL_KERNELS=native``).
 
 Each cell is the median of ``--repeats`` runs; the ratio column compares a row with the first
 row (one thread, no debug images, alone). Warm the cache first (``qmarl physics warm``).
@@ -19,6 +21,7 @@ row (one thread, no debug images, alone). Warm the cache first (``qmarl physics 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import statistics
 import subprocess
@@ -30,11 +33,11 @@ from pathlib import Path
 SPLIT = re.compile(r"time env ([0-9.]+) s .*actor ([0-9.]+) s, update ([0-9.]+) s")
 
 
-def _start(argv: list[str]) -> tuple[subprocess.Popen, float]:
+def _start(argv: list[str], env: dict | None = None) -> tuple[subprocess.Popen, float]:
     cmd = [sys.executable, "-m", "qmarl", *argv]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), (
-        time.perf_counter()
-    )
+    env = os.environ | (env or {})
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return proc, time.perf_counter()
 
 
 def _finish(proc: subprocess.Popen, t0: float) -> dict:
@@ -53,13 +56,16 @@ def _train_argv(args, out: Path, threads: int, debug: bool) -> list[str]:
     return argv if debug else [*argv, "--no-debug-images"]
 
 
-def _measure(args, tmp: Path, threads: int, debug: bool, beside: bool) -> dict:
+def _measure(args, tmp: Path, threads: int, debug: bool, beside: bool, kernels: str) -> dict:
     """Median over repeats of one configuration (with ``beside``: two runs at once)."""
     runs = []
     for r in range(args.repeats):
         n = 2 if beside else 1
         procs = [
-            _start(_train_argv(args, tmp / f"t{threads}d{int(debug)}b{k}r{r}", threads, debug))
+            _start(
+                _train_argv(args, tmp / f"t{threads}d{int(debug)}b{k}r{r}", threads, debug),
+                {"QMARL_KERNELS": kernels},
+            )
             for k in range(n)
         ]
         runs += [_finish(p, t0) for p, t0 in procs]
@@ -68,30 +74,31 @@ def _measure(args, tmp: Path, threads: int, debug: bool, beside: bool) -> dict:
 
 def bench_training(args) -> None:
     rows = [
-        (1, False, False),
-        (0, False, False),
-        (1, True, False),
-        (1, False, True),
-        (0, False, True),
+        (1, False, False, "portable"),
+        (0, False, False, "portable"),
+        (1, True, False, "portable"),
+        (1, False, False, "native"),
+        (1, False, True, "portable"),
+        (0, False, True, "portable"),
     ]
     print(
         f"qmarl train --config {args.config} --updates {args.updates} (warm physics cache), "
         f"median of {args.repeats} fresh processes"
     )
     print(
-        "| threads | debug images | machine | wall [s] | env [s] | actor [s] | update [s] | "
-        "wall / first row |"
+        "| threads | debug images | machine | kernels | wall [s] | env [s] | actor [s] | "
+        "update [s] | wall / first row |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     first = None
     with tempfile.TemporaryDirectory() as d:
-        for threads, debug, beside in rows:
-            m = _measure(args, Path(d), threads, debug, beside)
+        for threads, debug, beside, kernels in rows:
+            m = _measure(args, Path(d), threads, debug, beside, kernels)
             first = first or m["wall"]
             label = "1" if threads == 1 else "torch default"
             print(
                 f"| {label} | {'on' if debug else 'off'} | {'beside a 2nd run' if beside else 'alone'} "
-                f"| {m['wall']:.1f} | {m['env']:.1f} | {m['actor']:.1f} | {m['update']:.1f} "
+                f"| {kernels} | {m['wall']:.1f} | {m['env']:.1f} | {m['actor']:.1f} | {m['update']:.1f} "
                 f"| {m['wall'] / first:.2f} |",
                 flush=True,
             )
