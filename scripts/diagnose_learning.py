@@ -26,6 +26,7 @@ import torch
 import factory3d  # noqa: F401  (GL backend before mujoco)
 from qmarl.cli.common import env_factory
 from qmarl.config import TrainConfig
+from qmarl.runtime import configure_torch
 from qmarl.ctde import Policy, build_models
 from qmarl.envpool import env_sizes
 from qmarl.evaluate import EVAL_SEED_OFFSET, load_policy
@@ -443,7 +444,7 @@ def main(argv=None) -> int:
     h.add_argument("runs", nargs="+")
     h.set_defaults(fn=cmd_herding)
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    configure_torch()  # one thread, portable kernels: what the CLI runs
     args.fn(args)
     return 0
 

@@ -42,9 +42,9 @@ def apply_overrides(cfg, sets: list[str]):
 
 def one_seed(args) -> dict:
     config, sets, seed, out, eval_episodes = args
-    import torch
+    from qmarl.runtime import configure_torch
 
-    torch.set_num_threads(1)
+    configure_torch()  # one thread, portable kernels: what the CLI runs
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.config import load_config
     from qmarl.ctde import Trainer
