@@ -77,6 +77,14 @@ def test_console_entry_points_print_usage_and_version():
     assert ver.stdout.strip() == f"qmarl-factory {qmarl.__version__}"
 
 
+def _json_of(code: str) -> dict:
+    """What ``code`` prints as JSON, run in a fresh interpreter with no GL backend chosen."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
 def test_import_factory3d_chooses_gl_but_loads_its_exports_on_first_use():
     code = (
         "import json, os, sys\n"
@@ -88,10 +96,7 @@ def test_import_factory3d_chooses_gl_but_loads_its_exports_on_first_use():
         "loaded = sorted({m.split('.')[0] for m in sys.modules})\n"
         "print(json.dumps({'light': light, 'gl': gl, 'names': names, 'loaded': loaded}))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
-    assert out.returncode == 0, out.stderr[-2000:]
-    res = json.loads(out.stdout)
+    res = _json_of(code)
     assert res["light"] == []
     backend, env_gl = res["gl"]
     assert backend in ("egl", "osmesa") and env_gl == backend
@@ -134,10 +139,7 @@ def test_a_subcommand_that_imports_mujoco_first_still_gets_the_gl_backend():
         "import factory3d\n"
         "print(json.dumps({'code': code, 'seen': seen, 'backend': factory3d.gl_backend()}))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
-    assert out.returncode == 0, out.stderr[-2000:]
-    res = json.loads(out.stdout)
+    res = _json_of(code)
     assert res["code"] == 0
     assert res["backend"] in ("egl", "osmesa")
     assert res["seen"] == [res["backend"]]
