@@ -274,7 +274,7 @@ def test_off_never_touches_the_disk(tmp_path, monkeypatch):
     assert (xdg / "qmarl-factory" / CACHE_FILE).exists()
 
 
-def test_rendering_and_debug_events_bypass_the_cache(tmp_path):
+def test_rendering_and_replayed_debug_events_bypass_the_cache(tmp_path):
     sc = load_scenario("lcd_factory", n_amrs=2)
     runner = PhysicsRunner(sc, drive="planar", frame_interval=1.0)
     runner.cache = RoundCache(tmp_path / CACHE_FILE, runner.digest, 2)
@@ -286,7 +286,8 @@ def test_rendering_and_debug_events_bypass_the_cache(tmp_path):
     assert_same(truth, again)
     runner.run_round(errands)
     assert runner.last_cached
-    # a stored round with a collision re-runs the physics when debug images hook in
+    # a stored round with a collision is looked up and reported as cached to the debug hook;
+    # with replay_events it re-runs the physics once to report its events as they happen
     fake = _synthetic(1)
     fake.robot_contacts = np.array([1, 1])
     for k in ("travel_time", "distance", "wait_time", "obstacle_contacts", "timed_out"):
@@ -294,6 +295,12 @@ def test_rendering_and_debug_events_bypass_the_cache(tmp_path):
     runner.cache.put(runner.round_key(errands), fake)
     events = []
     runner.event_callback = lambda *a: events.append(a)
+    assert runner.run_round(errands) is not None and runner.last_cached
+    assert [e[:2] for e in events] == [("cached", [0, 1])]
+    runner.run_round(errands)  # reported once per distinct round
+    assert len(events) == 1 and runner.last_cached
+    runner.reported.clear()
+    runner.replay_events = True
     got = runner.run_round(errands)
     assert not runner.last_cached
     assert_same(truth, got)
