@@ -35,7 +35,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
+def _train_and_evaluate(task) -> dict:
+    """A reference scheme's short run (``proposed`` is trained already), then the evaluation
+    of the run greedy and sampled (quietly: several of these run at once)."""
+    from qmarl.cli.common import env_factory
+    from qmarl.cli.evaluate import evaluate_run
+    from qmarl.ctde import Trainer
+
+    scheme, run_dir, cfg, episodes = task
+    if scheme != "proposed":
+        trainer = Trainer(cfg, env_factory(cfg), out=run_dir, log=lambda *a: None, progress=False)
+        trainer.train(force=True)
+    return evaluate_run(run_dir, episodes, seed=0, progress=False)
+
+
 def run(args: argparse.Namespace) -> int:
+    import multiprocessing as mp
     import os
 
     import mujoco  # (qmarl.cli.main imported factory3d first: the GL backend is chosen)
@@ -45,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     import factory3d
     import qmarl
     from qmarl.cli.common import env_factory, resolve_env
-    from qmarl.cli.evaluate import LABELS, evaluate_run
+    from qmarl.cli.evaluate import LABELS
     from qmarl.config import load_config
     from qmarl.ctde import Trainer
     from qmarl.errors import QmarlError
@@ -61,20 +76,31 @@ def run(args: argparse.Namespace) -> int:
         f"numpy {numpy.__version__}; GL backend {factory3d.gl_backend() or 'none'}"
     )
     out = Path(args.out)
-    results = {}
+    cores = os.cpu_count() or 1
+    cfgs = {}
     for scheme in SCHEMES:
         cfg = load_config(configs / f"{scheme}.toml")
         cfg.seed = 0
         cfg.updates = args.updates if scheme == "proposed" else 1
         # the environments in worker processes: a cold physics cache keeps every core busy
-        cfg.workers = min(cfg.envs, os.cpu_count() or 1)
-        cfg = resolve_env(cfg)
-        print(
-            f"\n== train {scheme}: {cfg.updates} update(s) x {cfg.envs} environments "
-            f"on {cfg.scenario} -> {out / scheme}"
-        )
-        Trainer(cfg, env_factory(cfg), out=out / scheme).train(force=True)
-        results[scheme] = evaluate_run(str(out / scheme), args.eval_episodes, seed=0)
+        cfg.workers = min(cfg.envs, cores) if scheme == "proposed" else 0
+        cfgs[scheme] = resolve_env(cfg)
+    cfg = cfgs["proposed"]
+    print(
+        f"\n== train proposed: {cfg.updates} update(s) x {cfg.envs} environments "
+        f"on {cfg.scenario} -> {out / 'proposed'}"
+    )
+    Trainer(cfg, env_factory(cfg), out=out / "proposed").train(force=True)
+    # the references' one-update runs and every evaluation are independent: one process each
+    # (each run and evaluation is seeded on its own, so the numbers are those of doing them
+    # one after the other)
+    print(
+        f"\n== train comp4 and rule (1 update each) and evaluate all three on "
+        f"{args.eval_episodes} held-out episodes, {min(cores, len(SCHEMES))} at a time"
+    )
+    tasks = [(s, str(out / s), cfgs[s], args.eval_episodes) for s in SCHEMES]
+    with mp.get_context("fork").Pool(min(cores, len(SCHEMES))) as pool:
+        results = dict(zip(SCHEMES, pool.map(_train_and_evaluate, tasks), strict=True))
     print(f"\n== held-out evaluation, {args.eval_episodes} episodes each (mean)")
     head = "".join(f" {s + ' ' + m[:6]:>16s}" for s in SCHEMES for m in ("greedy", "sampled"))
     print(f"  {'metric':42s}{head}")
