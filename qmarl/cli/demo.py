@@ -61,15 +61,12 @@ def run(args: argparse.Namespace) -> int:
     import qmarl
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.cli.evaluate import LABELS
-    from qmarl.config import load_config
+    from qmarl.config import default_config_path, load_config
     from qmarl.ctde import Trainer
     from qmarl.errors import QmarlError
 
     if args.updates < 1 or args.eval_episodes < 1:
         raise QmarlError("--updates and --eval-episodes must be >= 1")
-    configs = Path(__file__).resolve().parents[2] / "configs"
-    if not (configs / "proposed.toml").is_file():
-        raise QmarlError(f"{configs}: the demo needs the configs/ folder of a source checkout")
 
     print(
         f"qmarl-factory {qmarl.__version__}: mujoco {mujoco.__version__}, torch {torch.__version__}, "
@@ -79,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     cores = os.cpu_count() or 1
     cfgs = {}
     for scheme in SCHEMES:
-        cfg = load_config(configs / f"{scheme}.toml")
+        cfg = load_config(default_config_path(scheme))  # the tuned configs/<scheme>.toml
         cfg.seed = 0
         cfg.updates = args.updates if scheme == "proposed" else 1
         # the environments in worker processes: a cold physics cache keeps every core busy
@@ -120,7 +117,5 @@ def run(args: argparse.Namespace) -> int:
             run_dir=str(out / "proposed"), out=str(video), rounds=2, sim_fps=4.0
         )
         render.run(ns)
-    print(
-        f"\ndone: runs, curves and checkpoints in {out}/; next: qmarl train --config configs/proposed.toml"
-    )
+    print(f"\ndone: runs, curves and checkpoints in {out}/; next: qmarl train --scheme proposed")
     return 0
