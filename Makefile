@@ -3,11 +3,15 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+CORE_STAMP := $(VENV)/.installed-core
 APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
 
-.PHONY: install sysdeps demo test test-fast lint format bench clean
+.PHONY: install install-core sysdeps demo test test-fast lint format bench clean
 
 install: sysdeps $(STAMP)
+
+# what the demo needs: the package and its runtime dependencies (no Ray, TorchRL, server, tests)
+install-core: sysdeps $(CORE_STAMP)
 
 sysdeps:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -17,13 +21,17 @@ sysdeps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
 	fi
 
-$(STAMP): pyproject.toml constraints.txt
+$(CORE_STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e .
+	touch $(CORE_STAMP)
+
+$(STAMP): $(CORE_STAMP)
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,distributed,serve,rl]"
 	touch $(STAMP)
 
-demo: install
+demo: install-core
 	$(BIN)/qmarl demo
 
 test: install

@@ -83,21 +83,26 @@ def run(args: argparse.Namespace) -> int:
         cfg.workers = min(cfg.envs, cores) if scheme == "proposed" else 0
         cfgs[scheme] = resolve_env(cfg)
     cfg = cfgs["proposed"]
+    # the references' one-update runs and their evaluations are independent of proposed's
+    # training: a process of their own does them meanwhile, on the time the two lockstep
+    # environment workers leave idle (each run is seeded on its own: the same numbers as one
+    # after the other)
+    refs = [(s, str(out / s), cfgs[s], args.eval_episodes) for s in SCHEMES if s != "proposed"]
     print(
         f"\n== train proposed: {cfg.updates} update(s) x {cfg.envs} environments "
-        f"on {cfg.scenario} -> {out / 'proposed'}"
+        f"on {cfg.scenario} -> {out / 'proposed'}; meanwhile train comp4 and rule (1 update "
+        f"each) and evaluate them on {args.eval_episodes} held-out episodes"
     )
-    Trainer(cfg, env_factory(cfg), out=out / "proposed").train(force=True)
-    # the references' one-update runs and every evaluation are independent: one process each
-    # (each run and evaluation is seeded on its own, so the numbers are those of doing them
-    # one after the other)
-    print(
-        f"\n== train comp4 and rule (1 update each) and evaluate all three on "
-        f"{args.eval_episodes} held-out episodes, {min(cores, len(SCHEMES))} at a time"
-    )
-    tasks = [(s, str(out / s), cfgs[s], args.eval_episodes) for s in SCHEMES]
-    with mp.get_context("fork").Pool(min(cores, len(SCHEMES))) as pool:
-        results = dict(zip(SCHEMES, pool.map(_train_and_evaluate, tasks), strict=True))
+    with mp.get_context("fork").Pool(1) as pool:
+        pending = pool.map_async(_train_and_evaluate, refs)
+        Trainer(cfg, env_factory(cfg), out=out / "proposed").train(force=True)
+        print(f"\n== evaluate proposed on {args.eval_episodes} held-out episodes")
+        results = {
+            "proposed": _train_and_evaluate(
+                ("proposed", str(out / "proposed"), cfg, args.eval_episodes)
+            )
+        }
+        results |= dict(zip([r[0] for r in refs], pending.get(), strict=True))
     print(f"\n== held-out evaluation, {args.eval_episodes} episodes each (mean)")
     head = "".join(f" {s + ' ' + m[:6]:>16s}" for s in SCHEMES for m in ("greedy", "sampled"))
     print(f"  {'metric':42s}{head}")
@@ -112,9 +117,9 @@ def run(args: argparse.Namespace) -> int:
         from qmarl.cli import render
 
         video = out / "proposed.mp4"
-        print(f"\n== render 2 rounds of the trained policy -> {video}")
+        print(f"\n== render a round of the trained policy -> {video}")
         ns = render.register_defaults(
-            run_dir=str(out / "proposed"), out=str(video), rounds=2, sim_fps=4.0
+            run_dir=str(out / "proposed"), out=str(video), rounds=1, sim_fps=4.0
         )
         render.run(ns)
     print(f"\ndone: runs, curves and checkpoints in {out}/; next: qmarl train --scheme proposed")
