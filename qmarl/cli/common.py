@@ -53,8 +53,6 @@ def log_physics(show: bool) -> None:
     """Show the factory's INFO lines on stderr (each environment says at close how many of its
     rounds were simulated and how many came from the physics cache: how, never what, so they
     stay out of infos and metrics.csv)."""
-    import logging
-
     log = logging.getLogger("factory3d")
     if show and not any(isinstance(h, _Stderr) for h in log.handlers):
         handler = _Stderr()
