@@ -12,46 +12,48 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING
 
-from factory3d.gl import configure_gl as _configure_gl
+from factory3d.render.gl import configure_gl as _configure_gl
 
 _configure_gl()  # must precede every `import mujoco`
 
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError  # noqa: E402
-from factory3d.gl import GLBackendError, gl_backend  # noqa: E402
+from factory3d.render.gl import GLBackendError, gl_backend  # noqa: E402
 
 if TYPE_CHECKING:
-    from factory3d.scenario import Scenario
+    from factory3d.floorplan.scenario import Scenario
 
 __version__ = "0.1.0"
 
-# export -> the submodule that defines it, imported on first attribute access
+# export -> the module that defines it, imported on first attribute access. The folders are
+# the layers, each building only on those above it in this list: floorplan (the plan and its
+# routes), fleet (the controller), rounds (MuJoCo rounds and their cache), render, env.
 _LAZY = {
-    "TABLE4": "env",
-    "FactoryConfig": "env",
-    "FactoryEnv": "env",
-    "make_env": "env",
-    "PrecisionSchedule": "logistics",
-    "Errand": "physics",
-    "PhysicsRunner": "physics",
-    "RoundResult": "physics",
-    "Stop": "physics",
-    "reference_time": "physics",
-    "draw_plan": "plan_image",
-    "CAMERAS": "render",
-    "FactoryRenderer": "render",
-    "camera_names": "render",
-    "CACHE_ENV": "roundcache",
-    "RoundCache": "roundcache",
-    "default_cache_path": "roundcache",
-    "resolve_cache_path": "roundcache",
-    "BUILTIN": "scenario",
-    "Scenario": "scenario",
-    "builtin_path": "scenario",
+    "TABLE4": "env.factory_env",
+    "FactoryConfig": "env.factory_env",
+    "FactoryEnv": "env.factory_env",
+    "make_env": "env.factory_env",
+    "PrecisionSchedule": "env.logistics",
+    "Errand": "fleet.errand",
+    "PhysicsRunner": "rounds.physics",
+    "RoundResult": "fleet.errand",
+    "Stop": "fleet.errand",
+    "reference_time": "fleet.kinematics",
+    "draw_plan": "render.plan_image",
+    "CAMERAS": "render.renderer",
+    "FactoryRenderer": "render.renderer",
+    "camera_names": "render.renderer",
+    "CACHE_ENV": "rounds.cache",
+    "RoundCache": "rounds.cache",
+    "default_cache_path": "rounds.cache",
+    "resolve_cache_path": "rounds.cache",
+    "BUILTIN": "floorplan.scenario",
+    "Scenario": "floorplan.scenario",
+    "builtin_path": "floorplan.scenario",
 }
 
 
 def __getattr__(name: str):
-    """Load a lazy export (or a submodule, e.g. ``factory3d.planner``) on first access."""
+    """Load a lazy export (or a subpackage, e.g. ``factory3d.floorplan``) on first access."""
     if name in _LAZY:
         value = getattr(import_module(f"{__name__}.{_LAZY[name]}"), name)
     elif name.startswith("__"):
@@ -73,14 +75,14 @@ def __dir__() -> list[str]:
 
 def list_scenarios() -> list[str]:
     """Names of the built-in floor plans."""
-    from factory3d.scenario import BUILTIN
+    from factory3d.floorplan.scenario import BUILTIN
 
     return list(BUILTIN)
 
 
 def load_scenario(name_or_path: str, **kw) -> Scenario:
     """A built-in floor plan by name, or a user's MJCF file by path."""
-    from factory3d.scenario import BUILTIN, Scenario
+    from factory3d.floorplan.scenario import BUILTIN, Scenario
 
     if name_or_path in BUILTIN:
         return Scenario.builtin(name_or_path, **kw)

@@ -1,7 +1,7 @@
 """Compiled arithmetic for the fleet controller's kernels, equal to NumPy's bit for bit.
 
-The control tick (:mod:`factory3d.fleet`, :mod:`factory3d.traffic`, :mod:`factory3d.safety`,
-:mod:`factory3d.kinematics`) runs as a few Numba kernels instead of dozens of small NumPy
+The control tick (:mod:`factory3d.fleet.controller`, :mod:`factory3d.fleet.traffic`, :mod:`factory3d.fleet.safety`,
+:mod:`factory3d.fleet.kinematics`) runs as a few Numba kernels instead of dozens of small NumPy
 calls. A round must come out exactly as the NumPy formulation computed it (recorded rounds and
 the physics-round cache depend on it), so the kernels use NumPy's own formulas where a value
 reaches the controls:

@@ -17,7 +17,7 @@ from qmarl.errors import ConfigError
 __all__ = ["FACTOR_CREDIT", "REWARD_TERMS", "FactoryLayout"]
 
 # eq. 6's weighted terms of one AMR's reward share, as the env reports them in
-# ``infos[agent]["reward_terms"]`` (factory3d.logistics.REWARD_TERMS is the factory's copy;
+# ``infos[agent]["reward_terms"]`` (factory3d.env.logistics.REWARD_TERMS is the factory's copy;
 # tests/test_boundaries.py checks that both agree)
 REWARD_TERMS = ("quality", "delay", "balance", "warehouse")
 

@@ -25,7 +25,7 @@ import numpy as np
 
 import factory3d
 from factory3d import PhysicsRunner
-from factory3d.errands import random_errands
+from factory3d.rounds.errands import random_errands
 
 DEFAULT_CONFIGS = (
     "lcd_factory:planar:6,lcd_factory:wheels:6,lcd_factory_xl:planar:6,"

@@ -4,7 +4,7 @@ Every round is a seeded random joint errand (per AMR a uniformly drawn warehouse
 control with probability 1/2, then home; round ``i`` of a configuration draws from
 ``default_rng([seed, i])``), plus a few hand-made jams (every AMR to one warehouse with QC,
 which queues and may time out). For each round the recording keeps every
-:class:`~factory3d.fleet.RoundResult` field in an exact form (arrays as dtype, shape and the
+:class:`~factory3d.fleet.errand.RoundResult` field in an exact form (arrays as dtype, shape and the
 SHA-256 of their bytes; floats as ``float.hex``) and the SHA-256 of every control tick's
 ``ctrl`` vector (the runner's ``control_log``), so a comparison names the first tick at which
 two controllers differ.
@@ -28,7 +28,7 @@ import numpy as np
 
 import factory3d
 from factory3d import Errand, PhysicsRunner
-from factory3d.errands import jam_errands, random_errands
+from factory3d.rounds.errands import jam_errands, random_errands
 
 DEFAULT_CONFIGS = (
     "lcd_factory:planar:6:16,lcd_factory:wheels:6:8,lcd_factory:planar:4:3,"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from factory3d.scenario import ASSETS
+from factory3d.floorplan.scenario import ASSETS
 
 DEFAULT = ASSETS / "lcd_factory.xml"
 

@@ -19,7 +19,7 @@ def test_table_iv_keys_are_the_same_list_in_both_packages():
 
 
 def test_reward_terms_are_the_same_list_in_both_packages_and_sum_to_the_share():
-    from factory3d.logistics import REWARD_TERMS as FACTORY_TERMS
+    from factory3d.env.logistics import REWARD_TERMS as FACTORY_TERMS
     from qmarl.layout import REWARD_TERMS
 
     assert FACTORY_TERMS == REWARD_TERMS

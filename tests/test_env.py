@@ -5,7 +5,7 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from factory3d import ActionError, ScenarioError, make_env
-from factory3d.env import TABLE4
+from factory3d.env.factory_env import TABLE4
 
 CONFIGS = [
     ("lcd_factory", "planar", None),

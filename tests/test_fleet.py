@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from factory3d import PhysicsRunner, load_scenario
-from factory3d.errands import jam_errands, random_errands
-from factory3d.safety import SafetyEnvelope, footprint_gap
+from factory3d.fleet.safety import SafetyEnvelope, footprint_gap
+from factory3d.rounds.errands import jam_errands, random_errands
 
 
 def contacts_and_timeouts(name, drive, n, rounds):
@@ -118,7 +118,7 @@ def test_compiled_arithmetic_is_numpys():
 
 
 def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
-    from factory3d.kinematics import MIN_TURN_SPEED, OMEGA_MAX, TURN_IN_PLACE, TURN_RATE
+    from factory3d.fleet.kinematics import MIN_TURN_SPEED, OMEGA_MAX, TURN_IN_PLACE, TURN_RATE
 
     local = (look - z) * np.conj(h)
     lx, ly = local.real, local.imag
@@ -137,7 +137,7 @@ def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
 
 @needs_numpy_fma
 def test_pure_pursuit_is_bit_identical_to_numpy():
-    from factory3d.kinematics import pure_pursuit
+    from factory3d.fleet.kinematics import pure_pursuit
 
     rng = np.random.default_rng(5)
     edges = np.array([0.0, -0.0, 0.5, -0.5, 1.2, 1e-7, -1e-7])
@@ -160,8 +160,8 @@ def test_pure_pursuit_is_bit_identical_to_numpy():
 
 
 def test_stopping_speed_and_alignment_are_bit_identical_to_numpy():
-    from factory3d.fleet import _align
-    from factory3d.kinematics import ACCEL, stopping_speed
+    from factory3d.fleet.controller import _align
+    from factory3d.fleet.kinematics import ACCEL, stopping_speed
 
     rng = np.random.default_rng(6)
     for _ in range(2000):
@@ -185,8 +185,8 @@ def test_stopping_speed_and_alignment_are_bit_identical_to_numpy():
 
 
 def _yield_check_numpy(z, h, v_intent, v_now, moving, docked):
-    from factory3d.scenario import AMR_HALF
-    from factory3d.traffic import HORIZON, NEAR, SAFE_DISTANCE
+    from factory3d.fleet.traffic import HORIZON, NEAR, SAFE_DISTANCE
+    from factory3d.floorplan.scenario import AMR_HALF
 
     n = len(z)
     rel = z[None, :] - z[:, None]
@@ -220,7 +220,7 @@ def _yield_check_numpy(z, h, v_intent, v_now, moving, docked):
 
 
 def test_yield_check_is_numpys():
-    from factory3d.traffic import yield_check
+    from factory3d.fleet.traffic import yield_check
 
     rng = np.random.default_rng(9)
     stops = waits = 0
@@ -244,7 +244,7 @@ def test_yield_check_is_numpys():
 
 
 def test_waits_closure_is_the_transitive_closure():
-    from factory3d.traffic import waits_closure
+    from factory3d.fleet.traffic import waits_closure
 
     rng = np.random.default_rng(10)
     for _ in range(500):
@@ -269,7 +269,7 @@ def _separation_numpy(za, ha, zb, hb, half):
 
 
 def _plans_numpy(env, z, yaw, v1, w1):
-    from factory3d.safety import SUBSTEPS
+    from factory3d.fleet.safety import SUBSTEPS
 
     dt = env.tick / SUBSTEPS
     loss = np.repeat(np.arange(env.ticks), SUBSTEPS) * env.dv

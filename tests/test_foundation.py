@@ -42,7 +42,7 @@ def test_gl_backend_is_chosen_before_mujoco_import():
 
 
 def test_gl_selection_falls_back_and_reports_missing_libraries(monkeypatch):
-    from factory3d import gl
+    from factory3d.render import gl
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.setenv("PYOPENGL_PLATFORM", "")  # records the original value for teardown

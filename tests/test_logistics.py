@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from factory3d import logistics as L
+from factory3d.env import logistics as L
 
 
 def test_clip_load_records_overflow_and_underflow():

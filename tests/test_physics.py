@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from factory3d import Errand, PhysicsError, PhysicsRunner, Stop, load_scenario
-from factory3d.physics import CRUISE, free_flow_time
-from factory3d.planner import path_length
+from factory3d.floorplan.planner import path_length
+from factory3d.rounds.physics import CRUISE, free_flow_time
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,7 @@ def test_composition_from_one_to_twenty_four_amrs(n):
 
 def test_an_unknown_drive_is_refused_in_one_place_naming_the_choices(default):
     from factory3d import ScenarioError
-    from factory3d.drives import DRIVES, drive_model
+    from factory3d.fleet.drives import DRIVES, drive_model
 
     assert set(DRIVES) == {"planar", "wheels"}
     with pytest.raises(ScenarioError, match=r"^unknown drive model 'tracks'; choose one of") as e:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from factory3d import load_scenario
-from factory3d.physics import free_flow_time, speed_profile
-from factory3d.planner import path_length
+from factory3d.floorplan.planner import path_length
+from factory3d.rounds.physics import free_flow_time, speed_profile
 
 
 @pytest.mark.parametrize("name", ["lcd_factory", "lcd_factory_xl"])

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from factory3d import ScenarioError
-from factory3d.scenario import ASSETS, Scenario
+from factory3d.floorplan.scenario import ASSETS, Scenario
 from qmarl.runlog import load_checkpoint
 
 CONFIG = (

@@ -9,8 +9,8 @@ import pytest
 
 import factory3d
 from factory3d import Errand, PhysicsRunner, RoundCache, Stop, load_scenario
-from factory3d.physics import RoundResult
-from factory3d.roundcache import CACHE_FILE, clear_memory
+from factory3d.rounds.cache import CACHE_FILE, clear_memory
+from factory3d.rounds.physics import RoundResult
 
 
 @pytest.fixture(autouse=True)

@@ -5,7 +5,7 @@ import pytest
 from plan_helpers import mutated_plan
 
 from factory3d import ScenarioError, list_scenarios, load_scenario
-from factory3d.scenario import Scenario
+from factory3d.floorplan.scenario import Scenario
 
 
 @pytest.mark.parametrize(

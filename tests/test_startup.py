@@ -112,8 +112,10 @@ def test_import_factory3d_chooses_gl_but_loads_its_exports_on_first_use():
 def test_unknown_factory3d_attribute_is_an_attribute_error():
     import factory3d
 
-    assert factory3d.make_env is factory3d.env.make_env
-    assert factory3d.planner.__name__ == "factory3d.planner"  # submodules still resolve
+    assert factory3d.make_env is factory3d.env.factory_env.make_env
+    assert (
+        factory3d.floorplan.planner.__name__ == "factory3d.floorplan.planner"
+    )  # submodules still resolve
     with pytest.raises(AttributeError, match="no_such_thing"):
         _ = factory3d.no_such_thing
 

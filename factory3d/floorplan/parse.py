@@ -1,6 +1,6 @@
 """Reading a floor plan from MJCF: stations from ``<site>``, constants and capacities from
 ``<custom><numeric>``, the floor from the plane geom, static obstacles' footprints from the
-collidable geoms that do not move (convention: :mod:`factory3d.scenario`, docs/scenarios.md).
+collidable geoms that do not move (convention: :mod:`factory3d.floorplan.scenario`, docs/scenarios.md).
 
 Every problem raises :class:`ScenarioError` naming the file and element.
 """
@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from factory3d.errors import ScenarioError
+from factory3d.floorplan.planner import Footprint
+from factory3d.floorplan.stations import CONSTANTS, MAX_EXTENT, STATION_KINDS, Station
 from factory3d.numerics import place
-from factory3d.planner import Footprint
-from factory3d.scenario import CONSTANTS, MAX_EXTENT, STATION_KINDS, Scenario, Station
 
 __all__ = ["parse_mjcf"]
 
@@ -40,9 +40,10 @@ def _mujoco_warnings():
         mujoco.set_mju_user_warning(previous)
 
 
-def parse_mjcf(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
-    """The floor plan at ``path`` (``n_amrs`` overrides its constant), geometry-checked if
-    ``validate``."""
+def parse_mjcf(path: Path, n_amrs: int | None) -> dict:
+    """The fields of the :class:`~factory3d.floorplan.scenario.Scenario` at ``path``
+    (``n_amrs`` overrides its constant); the geometry is checked by
+    :func:`~factory3d.floorplan.checks.validate_geometry` once it is built."""
     model, data = _load(path)
     where = str(path)
     constants, capacities = _constants(model, where)
@@ -65,7 +66,7 @@ def parse_mjcf(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
     for kind in ("pickup", "qc", "defect"):
         if len(stations[kind]) > 1:
             raise ScenarioError(f"{where}: more than one <site name='{kind}'>")
-    scenario = Scenario(
+    return dict(
         path=path,
         name=path.stem,
         pickup=stations["pickup"][0],
@@ -78,11 +79,6 @@ def parse_mjcf(path: Path, n_amrs: int | None, validate: bool) -> Scenario:
         footprints=footprints,
         obstacle_names=names,
     )
-    if validate:
-        from factory3d.scenario_checks import validate_geometry
-
-        validate_geometry(scenario, where)
-    return scenario
 
 
 def _load(path: Path):

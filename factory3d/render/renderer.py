@@ -1,7 +1,7 @@
 """Offscreen rendering of the factory: camera presets, a side panel, video frames.
 
 One :class:`FactoryRenderer` per environment owns a MuJoCo offscreen context on the GL backend
-chosen by :mod:`factory3d.gl` (EGL, else OSMesa). The fast default turns off shadows,
+chosen by :mod:`factory3d.render.gl` (EGL, else OSMesa). The fast default turns off shadows,
 reflections and multisampling, which cost ~10x on a software renderer; ``quality="high"``
 turns them on. A frame is the 3-D view beside a side panel (frames >= 320 px wide): the round,
 the simulated clock, the reward so far and the scheme; one fill bar per warehouse; one row per
@@ -24,9 +24,9 @@ import mujoco
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from factory3d.compose import amr_colors
 from factory3d.errors import ScenarioError
-from factory3d.gl import require_gl
+from factory3d.render.gl import require_gl
+from factory3d.rounds.compose import amr_colors
 
 __all__ = ["CAMERAS", "FactoryRenderer", "camera_names"]
 

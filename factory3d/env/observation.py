@@ -5,16 +5,16 @@ Observation ``z^n`` of AMR n (all in [0, 1], one RY-encoded qubit each): its ind
 its load, and the episode's progress t / T. State ``s`` (for the centralised critic): every
 AMR's load / c^A_max and last delay (``-u^d / DELAY_SCALE``, clipped to 1), every warehouse's
 load / c^W_max, the mean precision of the AMRs' loads, and t / T. The infos of a round carry
-the paper's Table IV metrics (``factory3d.env.TABLE4``), the physics facts, each AMR's share
+the paper's Table IV metrics (``factory3d.env.factory_env.TABLE4``), the physics facts, each AMR's share
 of the reward (``reward_share``) and its weighted terms (``reward_terms``, keys
-``factory3d.logistics.REWARD_TERMS``), and, after the last round, the episode's totals and means.
+``factory3d.env.logistics.REWARD_TERMS``), and, after the last round, the episode's totals and means.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from factory3d.logistics import REWARD_TERMS
+from factory3d.env.logistics import REWARD_TERMS
 
 __all__ = [
     "DELAY_SCALE",

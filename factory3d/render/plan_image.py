@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from factory3d.scenario import Scenario
+from factory3d.floorplan.scenario import Scenario
 
 __all__ = ["draw_plan"]
 

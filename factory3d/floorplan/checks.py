@@ -6,17 +6,29 @@ Every problem raises :class:`ScenarioError` naming the file and the ``<site>``.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from factory3d.errors import ScenarioError
-from factory3d.scenario import AMR_HALF, Scenario, Station
+from factory3d.floorplan.planner import RoutePlanner
+from factory3d.floorplan.stations import AMR_HALF, Station
 
-__all__ = ["validate_geometry"]
+__all__ = ["FloorPlan", "validate_geometry"]
+
+
+class FloorPlan(Protocol):
+    """What the checks read of a :class:`~factory3d.floorplan.scenario.Scenario`."""
+
+    stations: list[Station]
+    spawns: list[Station]
+    planner: RoutePlanner
+
 
 SPAWN_GAP = 2 * AMR_HALF[1] + 0.3  # m between spawn poses: two parked AMRs side by side
 
 
-def validate_geometry(s: Scenario, where: str) -> None:
+def validate_geometry(s: FloorPlan, where: str) -> None:
     """Raise :class:`ScenarioError` for the first station the AMRs cannot use."""
     for st in s.stations:
         _check_station(s, st, where)
@@ -28,7 +40,7 @@ def _label(st: Station) -> str:
     return f"<site name='{'warehouse:' if st.kind == 'warehouse' else ''}{st.name}'>"
 
 
-def _check_station(s: Scenario, st: Station, where: str) -> None:
+def _check_station(s: FloorPlan, st: Station, where: str) -> None:
     grid = s.planner.grid
     label = _label(st)
     for what, p in (("position", st.pos), ("entry", st.entry), ("exit", st.exit)):
@@ -63,7 +75,7 @@ def _check_spawns(spawns: list[Station], where: str) -> None:
                 )
 
 
-def _check_reachable(s: Scenario, where: str) -> None:
+def _check_reachable(s: FloorPlan, where: str) -> None:
     planner = s.planner
     origin = s.spawns[0]
     for st in s.stations:

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from factory3d.floorplan.planner import OccupancyGrid
+from factory3d.floorplan.stations import AMR_HALF
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
-from factory3d.planner import OccupancyGrid
-from factory3d.scenario import AMR_HALF
 
 __all__ = ["Traffic", "waits_closure", "yield_check"]
 

@@ -3,8 +3,8 @@
 One ``step`` is one decision round: every AMR's action is decoded into (destination
 warehouse ``i``, conveyed quantity level ``p``, quality-control request ``q``), turned into an
 errand (bay -> [QC bay -> defect point] -> warehouse dock -> bay), driven in MuJoCo, and the
-measured trips feed the logistics model of :mod:`factory3d.logistics`. What the learner sees
-(observations, state, infos) is built by :mod:`factory3d.observation`.
+measured trips feed the logistics model of :mod:`factory3d.env.logistics`. What the learner sees
+(observations, state, infos) is built by :mod:`factory3d.env.observation`.
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from factory3d import logistics as L
-from factory3d import observation as O
-from factory3d.config import FactoryConfig
+from factory3d.env import logistics as L
+from factory3d.env import observation as O
+from factory3d.env.config import FactoryConfig
+from factory3d.env.observation import DELAY_SCALE
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
-from factory3d.observation import DELAY_SCALE
-from factory3d.physics import Errand, PhysicsRunner, RoundResult, Stop
-from factory3d.roundcache import RoundCache
-from factory3d.scenario import BUILTIN, Scenario
+from factory3d.floorplan.scenario import BUILTIN, Scenario
+from factory3d.rounds.cache import RoundCache
+from factory3d.rounds.physics import Errand, PhysicsRunner, RoundResult, Stop
 
 __all__ = ["DELAY_SCALE", "TABLE4", "FactoryConfig", "FactoryEnv", "make_env"]
 
@@ -155,7 +155,7 @@ class FactoryEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """The centralised critic's state ``s`` (see :mod:`factory3d.observation`)."""
+        """The centralised critic's state ``s`` (see :mod:`factory3d.env.observation`)."""
         return O.state(
             self.c_amr / self.c_amr_max,
             self.last_delay,
@@ -366,7 +366,7 @@ class FactoryEnv(ParallelEnv):
             episode,
         )
 
-    # -- rendering hooks (factory3d.render) ------------------------------------------------------
+    # -- rendering hooks (factory3d.render.renderer) ------------------------------------------------------
     def _physics_event(self, kind: str, robots: list[int], sim_time: float) -> None:
         if kind == "cached":  # a known round: its facts are in the result, no image
             log.warning(
@@ -420,7 +420,7 @@ class FactoryEnv(ParallelEnv):
 
     def _get_renderer(self):
         if self._renderer is None:
-            from factory3d.render import FactoryRenderer
+            from factory3d.render.renderer import FactoryRenderer
 
             self._renderer = FactoryRenderer(self)
         return self._renderer

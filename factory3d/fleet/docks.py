@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from factory3d.scenario import Station
+from factory3d.floorplan.stations import Station
 
 __all__ = ["DockQueues"]
 

@@ -1,16 +1,16 @@
 """The fleet controller: every AMR's errand driven at once, one round, measured.
 
-Interface: an :class:`Errand` per AMR (its :class:`Stop` s in order) goes in, a
-:class:`RoundResult` (travel times, distances, waits, contacts, time-outs, docking orders)
-comes out. :class:`FleetRound` holds one round's state, vectorised over the robots:
+Interface (:mod:`factory3d.fleet.errand`): an :class:`Errand` per AMR (its :class:`Stop` s in
+order) goes in, a :class:`RoundResult` (travel times, distances, waits, contacts, time-outs,
+docking orders) comes out. :class:`FleetRound` holds one round's state, vectorised over the robots:
 
 * **Path following** -- each leg is a planner path with a precomputed speed profile
-  (:mod:`factory3d.kinematics`); a vectorised pure-pursuit controller turns it into
+  (:mod:`factory3d.fleet.kinematics`); a vectorised pure-pursuit controller turns it into
   (v, omega) for all robots at once, within speed and acceleration limits, and the drive model
-  (:mod:`factory3d.drives`) turns those into actuator controls.
-* **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.docks`).
+  (:mod:`factory3d.fleet.drives`) turns those into actuator controls.
+* **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`).
 * **Yielding** -- robots give way to each other and back out of blocks
-  (:mod:`factory3d.traffic`).
+  (:mod:`factory3d.fleet.traffic`).
 * **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
   ``timeout_cause`` naming the robots still out and what they were waiting for.
 """
@@ -18,22 +18,18 @@ comes out. :class:`FleetRound` holds one round's state, vectorised over the robo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from factory3d.docks import QUEUE_RADIUS, DockQueues
-from factory3d.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.fleet.docks import QUEUE_RADIUS, DockQueues
+from factory3d.fleet.errand import Errand, RoundResult
+from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.fleet.safety import SafetyEnvelope
+from factory3d.fleet.traffic import Traffic
+from factory3d.floorplan.stations import Station
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
-from factory3d.safety import SafetyEnvelope
-from factory3d.scenario import Station
-from factory3d.traffic import Traffic
 
-if TYPE_CHECKING:
-    from factory3d.physics import PhysicsRunner
-
-__all__ = ["Errand", "FleetRound", "RoundResult", "Stop", "has_events"]
+__all__ = ["FleetRound"]
 
 STOP_TOL = 0.08  # m, arrival tolerance at a station (of the remaining path)
 ARRIVE_NEAR = 0.12  # m from a station within which a robot that has slowed down has arrived
@@ -48,43 +44,6 @@ DRIVE, DWELL, DONE = 0, 1, 2  # phases of a robot
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
-@dataclass
-class Stop:
-    """One station of an errand and how long the AMR stays there (seconds)."""
-
-    station: Station
-    dwell: float
-
-
-@dataclass
-class Errand:
-    """The stations one AMR visits this round, in order (the last is usually its home bay)."""
-
-    stops: list[Stop]
-
-
-@dataclass
-class RoundResult:
-    """What the physics measured for one round, one entry per AMR."""
-
-    travel_time: np.ndarray  # s from round start until the AMR finished its errand
-    distance: np.ndarray  # m driven
-    wait_time: np.ndarray  # s spent queued at docks or yielding
-    robot_contacts: np.ndarray  # robot-robot contact onsets
-    obstacle_contacts: np.ndarray  # robot-obstacle contact onsets
-    timed_out: np.ndarray  # bool
-    sim_time: float  # s simulated this round
-    steps: int  # physics steps taken
-    timeout_cause: str = ""
-    stop_order: dict[str, list[int]] = field(default_factory=dict)  # station -> docking order
-    queue_order: dict[str, list[int]] = field(default_factory=dict)  # station -> joining order
-
-
-def has_events(result: RoundResult) -> bool:
-    """Whether the round called ``event_callback`` (a robot-robot contact or a time-out)."""
-    return bool(result.robot_contacts.any() or result.timed_out.any())
-
-
 @kernel
 def _track(
     z, yaw, moving, seeking, prog, last, path_xy, path_s, path_v, length, v_cmd, per_m, out, look, h
@@ -94,7 +53,7 @@ def _track(
     as ``argmin``). Writes per robot its heading ``h = e^{i yaw}``, the look-ahead point
     (``per_m`` points per metre, further ahead the faster it drives) and the rows of ``out``:
     the remaining path length, the speed limit at the progress point and the speed that
-    stops at the path's end (:func:`~factory3d.kinematics.stopping_speed`), and row 3 set to
+    stops at the path's end (:func:`~factory3d.fleet.kinematics.stopping_speed`), and row 3 set to
     the remaining length (the distance to stop in). Returns flags: ``NEAR_END`` if a moving
     robot is within ``ARRIVE_CHECK`` of its path's end, ``QUEUEING`` if a moving robot
     ``seeking`` a shared station's dock is within ``QUEUE_RADIUS`` of it."""
@@ -151,7 +110,7 @@ def _add_waits(wait, tick: float, moving, hold, stop_dist, held, vetoed_by, veto
 @kernel
 def _steer(look, z, h, v_des, v_now, moving, dv_max, dock_yaw, yaw, v, omega) -> None:
     """The commands ``(v, omega)``: pure pursuit of the look-ahead points for the moving
-    robots (:func:`~factory3d.kinematics.pure_pursuit`), the docking alignment
+    robots (:func:`~factory3d.fleet.kinematics.pure_pursuit`), the docking alignment
     (:func:`_align`) for the others."""
     pure_pursuit(look, z, h, v_des, v_now, moving, dv_max, v, omega)
     _align(moving, dock_yaw, yaw, omega)
@@ -178,7 +137,9 @@ class FleetRound:
     each path's last point (``last``) are flat indices into them.
     """
 
-    def __init__(self, runner: PhysicsRunner, errands: list[Errand]):
+    def __init__(self, runner, errands: list[Errand]):
+        """``runner``: the :class:`~factory3d.rounds.physics.PhysicsRunner` that steps MuJoCo
+        for this round (its model, clock, legs and actuators)."""
         self.runner, self.errands = runner, errands
         n = self.n = runner.n
         self.rows = np.arange(n)
@@ -237,7 +198,12 @@ class FleetRound:
     def _start_leg(self, k: int) -> None:
         """Load robot k's path from where it is to its next stop into row k."""
         target = self._station(k)
-        zpath, s, profile = self.runner.leg(self.here[k], target)
+        self._load(k, *self.runner.leg(self.here[k], target))
+        self.docks.head_for(k, target)
+
+    def _load(self, k: int, zpath: np.ndarray, s: np.ndarray, profile: np.ndarray) -> None:
+        """Make ``zpath`` (points x + iy, arc length ``s``, speed limits ``profile``) robot k's
+        path, from its first point."""
         if len(zpath) > self.capacity:
             self._grow(len(zpath) - self.capacity + 64)
         m, cap = len(zpath), self.capacity
@@ -249,7 +215,6 @@ class FleetRound:
         self.last[k] = k * cap + m - 1
         self.length[k] = s[-1]
         self.prog[k] = k * cap
-        self.docks.head_for(k, target)
 
     def _grow(self, grow: int) -> None:
         """Make every path row ``grow`` points longer (padded with its last point)."""

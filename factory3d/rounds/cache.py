@@ -1,7 +1,7 @@
 """An exact memo of physics rounds: look a round up instead of simulating it, same bits.
 
 Every round starts with every AMR docked in its bay at rest (:meth:`PhysicsRunner.dock`), so
-its :class:`~factory3d.physics.RoundResult` is a pure function of
+its :class:`~factory3d.fleet.errand.RoundResult` is a pure function of
 
 * the **model digest** (:func:`model_digest`): the compiled MuJoCo model (floor plan, AMRs,
   drive, timestep, in MuJoCo's binary form), the source of the modules whose constants and
@@ -40,6 +40,8 @@ import mujoco
 import numba
 import numpy as np
 
+from factory3d.fleet.errand import RoundResult
+
 __all__ = [
     "CACHE_ENV",
     "CACHE_FILE",
@@ -58,21 +60,8 @@ CACHE_FILE = "physics-rounds.sqlite"
 SCHEMA = 1  # bump when the stored format of a RoundResult changes
 APP = "qmarl-factory physics rounds"
 MEMORY_LIMIT = 200_000  # results kept in the per-process dict (oldest dropped first)
-_SOURCES = (
-    "physics.py",
-    "fleet.py",
-    "traffic.py",
-    "safety.py",
-    "docks.py",
-    "kinematics.py",
-    "numerics.py",
-    "drives.py",
-    "planner.py",
-    "scenario.py",
-    "scenario_parse.py",
-    "compose.py",
-    "roundcache.py",
-)
+# the code that decides a round's result (paths relative to the package; a folder: its *.py)
+_SOURCES = ("numerics.py", "floorplan", "fleet", "rounds")
 _ARRAYS = (
     "travel_time",
     "distance",
@@ -119,12 +108,21 @@ def model_digest(model: mujoco.MjModel, drive: str) -> str:
     buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
     mujoco.mj_saveModel(model, None, buf)
     h.update(buf.tobytes())
-    here = Path(__file__).resolve().parent
-    for name in _SOURCES:
-        h.update(name.encode() + b"\0" + (here / name).read_bytes())
+    for name, text in _source_files():
+        h.update(name.encode() + b"\0" + text)
     facts = [APP, SCHEMA, version, mujoco.__version__, np.__version__, numba.__version__, drive]
     h.update(json.dumps(facts).encode())
     return h.hexdigest()
+
+
+def _source_files() -> list[tuple[str, bytes]]:
+    """``(path, bytes)`` of every source file in ``_SOURCES``, in a fixed order."""
+    root = Path(__file__).resolve().parents[1]
+    files = []
+    for name in _SOURCES:
+        path = root / name
+        files += sorted(path.glob("*.py")) if path.is_dir() else [path]
+    return [(f.relative_to(root).as_posix(), f.read_bytes()) for f in files]
 
 
 def errand_key(errands: Sequence) -> str:
@@ -148,8 +146,6 @@ def _encode(result) -> str:
 
 
 def _decode(text: str, n: int):
-    from factory3d.physics import RoundResult
-
     d = json.loads(text)
     arrays = {}
     for k in _ARRAYS:

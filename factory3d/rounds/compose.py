@@ -2,7 +2,7 @@
 
 Each AMR is ``assets/mjcf/amr.xml`` attached to the floor plan in its own namespace
 (``amr_0/``, ``amr_1/``, ...), as dm_control's composer does with entities. The drive model
-(:mod:`factory3d.drives`: ``wheels`` or ``planar``) sets the time step and gives each copy its
+(:mod:`factory3d.fleet.drives`: ``wheels`` or ``planar``) sets the time step and gives each copy its
 base joints and actuators.
 
 Collision bits after composition: floor 1; static obstacles and chassis 2; wheels and casters 1
@@ -18,9 +18,9 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from factory3d.drives import Drive, drive_model
 from factory3d.errors import ScenarioError
-from factory3d.scenario import ASSETS, Scenario
+from factory3d.fleet.drives import Drive, drive_model
+from factory3d.floorplan.scenario import ASSETS, Scenario
 
 __all__ = ["FactoryModel", "amr_colors", "compose"]
 

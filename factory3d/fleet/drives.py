@@ -7,9 +7,9 @@
   the chassis still collides with obstacles and other robots (dt = 10 ms, control at 4 Hz,
   several times cheaper).
 
-A :class:`Drive` says how to build the robot's joints and actuators (:mod:`factory3d.compose`),
+A :class:`Drive` says how to build the robot's joints and actuators (:mod:`factory3d.rounds.compose`),
 how to read a pose from and write a pose into ``qpos``, how to turn unicycle commands
-``(v, omega)`` into actuator controls, and which health checks apply (:mod:`factory3d.physics`).
+``(v, omega)`` into actuator controls, and which health checks apply (:mod:`factory3d.rounds.physics`).
 :func:`drive_model` is the one place a drive name is validated.
 """
 
@@ -53,7 +53,7 @@ class Drive:
 
     def actuate(self, ctrl: np.ndarray, fm, v: np.ndarray, omega: np.ndarray, yaw: np.ndarray):
         """Write the controls realising forward speed ``v`` and yaw rate ``omega`` (per AMR)
-        into ``ctrl``; ``fm`` is the :class:`~factory3d.compose.FactoryModel`."""
+        into ``ctrl``; ``fm`` is the :class:`~factory3d.rounds.compose.FactoryModel`."""
         raise NotImplementedError
 
     def off_floor(self, qpos: np.ndarray, pose_idx: np.ndarray) -> np.ndarray | None:

@@ -1,7 +1,7 @@
 """How one AMR moves along a path: the speed profile, free-flow times and pure pursuit.
 
 Everything here is about a single robot and a planner path (an ``(n, 2)`` array of points
-``spacing`` apart); the fleet controller (:mod:`factory3d.fleet`) applies it to all robots at
+``spacing`` apart); the fleet controller (:mod:`factory3d.fleet.controller`) applies it to all robots at
 once. The reference time ``tau_ref`` of the delay utility (eq. 3 with physics, see
 ``docs/model.md``) is the free-flow time of the reference trip.
 """
@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
+from factory3d.floorplan.scenario import Scenario
 from factory3d.numerics import cmul, kernel, moving_average, np_max, np_min, np_sign
-from factory3d.scenario import Scenario
 
 __all__ = [
     "ACCEL",

@@ -1,9 +1,9 @@
 """Physics rounds: drive every AMR through its errand in MuJoCo and measure the trip.
 
-:class:`PhysicsRunner` owns the compiled model (:mod:`factory3d.compose`), the drive model
-(:mod:`factory3d.drives`) and the MuJoCo state: it docks the robots in their bays, hands a
-round to the fleet controller (:mod:`factory3d.fleet`), applies its controls, steps MuJoCo,
-checks the state's health and memoises rounds (:mod:`factory3d.roundcache`).
+:class:`PhysicsRunner` owns the compiled model (:mod:`factory3d.rounds.compose`), the drive model
+(:mod:`factory3d.fleet.drives`) and the MuJoCo state: it docks the robots in their bays, hands a
+round to the fleet controller (:mod:`factory3d.fleet.controller`), applies its controls, steps MuJoCo,
+checks the state's health and memoises rounds (:mod:`factory3d.rounds.cache`).
 
 The controller runs at ``control_hz``; between control ticks MuJoCo steps in C
 (``mj_step(..., nstep)``), so the Python cost is paid once per tick, not once per step.
@@ -21,14 +21,15 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from factory3d.compose import FactoryModel, compose
-from factory3d.drives import drive_model
 from factory3d.errors import PhysicsError
-from factory3d.fleet import Errand, FleetRound, RoundResult, Stop, has_events
-from factory3d.kinematics import CRUISE, free_flow_time, reference_time, speed_profile
+from factory3d.fleet.controller import FleetRound
+from factory3d.fleet.drives import drive_model
+from factory3d.fleet.errand import Errand, RoundResult, Stop, has_events
+from factory3d.fleet.kinematics import CRUISE, free_flow_time, reference_time, speed_profile
+from factory3d.floorplan.scenario import Scenario, Station
 from factory3d.numerics import kernel
-from factory3d.roundcache import RoundCache, errand_key, model_digest
-from factory3d.scenario import Scenario, Station
+from factory3d.rounds.cache import RoundCache, errand_key, model_digest
+from factory3d.rounds.compose import FactoryModel, compose
 
 __all__ = [
     "CRUISE",
@@ -88,7 +89,7 @@ class PhysicsRunner:
         self.reported: set[str] = set()  # keys of the rounds whose events were reported
         self.replay_events = False  # re-simulate a cached round with events to report them
         self.timeout = float(scenario.constants["round_timeout"])
-        # exact memo of rounds (factory3d.roundcache); None simulates every round
+        # exact memo of rounds (factory3d.rounds.cache); None simulates every round
         self.cache: RoundCache | None = None
         self.last_cached = False  # whether the last round came from the cache
         self.rounds_simulated = self.rounds_cached = 0  # how rounds were computed (for logs)

@@ -1,6 +1,6 @@
 """Safety envelopes: no command may move a robot into space another robot may still need.
 
-The fleet's yielding rules (:mod:`factory3d.traffic`) decide who should go; this layer makes
+The fleet's yielding rules (:mod:`factory3d.fleet.traffic`) decide who should go; this layer makes
 sure that whatever they decide, robots never touch. Every control tick each robot's **plan** is
 its command for the next tick followed by braking to a stop at the controller's deceleration
 limit (curvature kept), predicted as a unicycle and sampled ``SUBSTEPS`` times per tick. Its
@@ -32,9 +32,9 @@ import math
 
 import numpy as np
 
-from factory3d.kinematics import CRUISE
+from factory3d.fleet.kinematics import CRUISE
+from factory3d.floorplan.stations import AMR_HALF, AMR_RADIUS
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min, np_sign
-from factory3d.scenario import AMR_HALF, AMR_RADIUS
 
 __all__ = ["SafetyEnvelope", "footprint_gap"]
 

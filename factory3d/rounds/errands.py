@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory3d.physics import Errand, PhysicsRunner, Stop
+from factory3d.rounds.physics import Errand, PhysicsRunner, Stop
 
 __all__ = ["jam_errands", "random_errands"]
 

@@ -1,4 +1,4 @@
-"""The factory environment's configuration: every knob of :class:`~factory3d.env.FactoryEnv`
+"""The factory environment's configuration: every knob of :class:`~factory3d.env.factory_env.FactoryEnv`
 (defaults: the paper's Table II), checked with a one-line error naming the field."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from factory3d import logistics as L
+from factory3d.env import logistics as L
 from factory3d.errors import ScenarioError
 
 __all__ = ["FactoryConfig"]
@@ -54,7 +54,7 @@ class FactoryConfig:
     per distinct round, to draw its debug image (off: only rounds this process simulates get
     one; a cached one is logged with its cause and looked up, never simulated again)"""
     physics_cache: str | None = None
-    """exact memo of physics rounds (:mod:`factory3d.roundcache`): an SQLite file path;
+    """exact memo of physics rounds (:mod:`factory3d.rounds.cache`): an SQLite file path;
     None: ``$QMARL_PHYSICS_CACHE``, else the user cache dir
     (``$XDG_CACHE_HOME/qmarl-factory/physics-rounds.sqlite``); ``"off"``: simulate every
     round and never touch the disk"""
