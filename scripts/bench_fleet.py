@@ -10,7 +10,9 @@ versions of the controller) drive the same errands; ``--save FILE`` keeps every 
         [--workers 2] [--save now.json] [--baseline before.json]
 
 A configuration is ``plan:drive:amrs[:rounds[:first]]`` (its own round count overrides
-``--rounds``; ``first``: the index of its first round, to run a long configuration in parts).
+``--rounds``; ``first``: the index of its first round, to run a long configuration in parts);
+``rounds`` = ``all`` drives every joint errand of the env's decision space instead (round ``i``
+is ``FactoryEnv.joint_errand(i)``: ``(2 M)^N`` rounds, 4,096 on the default plan).
 """
 
 from __future__ import annotations
@@ -33,14 +35,18 @@ DEFAULT_CONFIGS = (
 )
 
 
-def _run_share(job: tuple[str, str, int, list[int], int]) -> list[dict]:
+def _run_share(job: tuple[str, str, int, list[int], int, bool]) -> list[dict]:
     """Simulate the rounds ``indices`` of one configuration (in a worker process)."""
-    plan, drive, n, indices, seed = job
+    plan, drive, n, indices, seed, space = job
     sc = factory3d.load_scenario(plan, n_amrs=n)
     runner = PhysicsRunner(sc, drive=drive)
+    env = factory3d.make_env(plan, n_amrs=n, drive=drive, physics_cache="off") if space else None
     out = []
     for i in indices:
-        errands = random_errands(sc, runner, np.random.default_rng([seed, i]))
+        if env is not None:
+            errands = env.joint_errands(*env.joint_errand(i))
+        else:
+            errands = random_errands(sc, runner, np.random.default_rng([seed, i]))
         t0 = time.perf_counter()
         res = runner.run_round(errands)
         out.append(
@@ -61,10 +67,16 @@ def _run_share(job: tuple[str, str, int, list[int], int]) -> list[dict]:
 def measure(config: str, rounds: int, workers: int, seed: int) -> tuple[str, list[dict]]:
     parts = config.split(":")
     plan, drive, n = parts[0], parts[1], int(parts[2])
-    rounds = int(parts[3]) if len(parts) > 3 else rounds
+    space = len(parts) > 3 and parts[3] == "all"
+    if space:
+        rounds = factory3d.make_env(
+            plan, n_amrs=n, drive=drive, physics_cache="off"
+        ).n_joint_errands
+    else:
+        rounds = int(parts[3]) if len(parts) > 3 else rounds
     first = int(parts[4]) if len(parts) > 4 else 0
     shares = [list(range(first + w, first + rounds, workers)) for w in range(workers)]
-    jobs = [(plan, drive, n, s, seed) for s in shares if s]
+    jobs = [(plan, drive, n, s, seed, space) for s in shares if s]
     if workers > 1:
         with mp.get_context("spawn").Pool(len(jobs)) as pool:
             results = [r for share in pool.map(_run_share, jobs) for r in share]
@@ -89,7 +101,8 @@ def summary(rows: list[dict]) -> dict:
 
 
 def travel_cost(rows: list[dict], base: list[dict]) -> str:
-    """Mean per-AMR travel time now / baseline, on the rounds neither timed out."""
+    """Mean per-AMR travel time now / baseline, on the rounds neither timed out, and the
+    median over those rounds of each round's change (its mean over AMRs)."""
     before = {r["round"]: r for r in base if not r["timed_out"]}
     pairs = [
         (np.mean(r["travel"]), np.mean(before[r["round"]]["travel"]))
@@ -99,7 +112,11 @@ def travel_cost(rows: list[dict], base: list[dict]) -> str:
     if not pairs:
         return "-"
     now, then = (statistics.mean(p[i] for p in pairs) for i in (0, 1))
-    return f"{then:.1f} -> {now:.1f} s ({now / then - 1:+.1%}, {len(pairs)} rounds)"
+    median = statistics.median(a / b - 1 for a, b in pairs)
+    return (
+        f"{then:.1f} -> {now:.1f} s ({now / then - 1:+.1%}; median round {median:+.2%}; "
+        f"{len(pairs)} rounds)"
+    )
 
 
 def print_row(name: str, rows: list[dict], base: dict) -> None:

@@ -136,7 +136,7 @@ class FactoryEnv(ParallelEnv):
         dest, level, qc = decoded.T
         self.current_errand = (dest, qc)
         try:
-            result = self.physics.run_round(self._errands(dest, qc), self._frame_callback)
+            result = self.physics.run_round(self.joint_errands(dest, qc), self._frame_callback)
         except PhysicsError as exc:
             path = self._debug_image("fault", list(range(self.n)))
             raise PhysicsError(f"{exc}; debug image {path}" if path else str(exc)) from None
@@ -199,7 +199,7 @@ class FactoryEnv(ParallelEnv):
 
     def round_key(self, dest, qc) -> str:
         """The physics cache's key of joint errand ``(dest, qc)`` (see ``PhysicsRunner``)."""
-        return self.physics.round_key(self._errands(np.asarray(dest), np.asarray(qc)))
+        return self.physics.round_key(self.joint_errands(np.asarray(dest), np.asarray(qc)))
 
     def run_errand(self, dest, qc) -> tuple[RoundResult, bool]:
         """Drive one joint errand (through the physics cache, as ``step`` does) without
@@ -209,7 +209,7 @@ class FactoryEnv(ParallelEnv):
             raise ActionError(f"need {self.n} destinations and {self.n} QC flags")
         if not ((0 <= dest) & (dest < self.m)).all() or not np.isin(qc, (0, 1)).all():
             raise ActionError(f"destinations must be in [0, {self.m}) and QC flags 0 or 1")
-        result = self.physics.run_round(self._errands(dest, qc))
+        result = self.physics.run_round(self.joint_errands(dest, qc))
         return result, self.physics.last_cached
 
     # -- actions ----------------------------------------------------------------------------
@@ -255,7 +255,9 @@ class FactoryEnv(ParallelEnv):
             out[k] = self._split(int(a))
         return out
 
-    def _errands(self, dest: np.ndarray, qc: np.ndarray) -> list[Errand]:
+    def joint_errands(self, dest, qc) -> list[Errand]:
+        """One :class:`Errand` per AMR k: [QC bay, defect point if ``qc[k]``], the dock of
+        warehouse ``dest[k]``, its home bay: the stops of one decision (docs/model.md)."""
         sc, c = self.scenario, self.scenario.constants
         out = []
         for k in range(self.n):

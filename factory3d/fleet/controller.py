@@ -11,6 +11,9 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
 * **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`).
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
+* **Detours** -- a robot in a cycle of robots waiting for each other, or one that has made no
+  progress for ``JAM_TIME`` outside a dock queue, is replanned around the robots near it
+  (:mod:`factory3d.fleet.detours`).
 * **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
   ``timeout_cause`` naming the robots still out and what they were waiting for.
 """
@@ -21,9 +24,10 @@ import math
 
 import numpy as np
 
+from factory3d.fleet.detours import detour
 from factory3d.fleet.docks import QUEUE_RADIUS, DockQueues
 from factory3d.fleet.errand import Errand, RoundResult
-from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, speed_profile, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
 from factory3d.fleet.traffic import Traffic
 from factory3d.floorplan.stations import Station
@@ -34,6 +38,7 @@ __all__ = ["FleetRound"]
 STOP_TOL = 0.08  # m, arrival tolerance at a station (of the remaining path)
 ARRIVE_NEAR = 0.12  # m from a station within which a robot that has slowed down has arrived
 ARRIVE_CHECK = 0.25  # m of path left from which arrival is checked
+ARRIVE_REACH = 0.5  # m from its path's end beyond which a robot has not arrived
 NEAR_END, QUEUEING = 1, 2  # flags of a control tick (see _track)
 CREEP = 0.12  # m/s, the slowest speed when closing the last centimetres to a stop
 HEALTH_EVERY = 5  # control ticks between full health checks
@@ -41,6 +46,12 @@ LOOK_WINDOW = 12  # path points ahead of the last progress point searched for th
 ALIGN_GAIN = 2.0  # 1/s: yaw rate per radian of misalignment while dwelling at a station
 ALIGN_TOL = 0.02  # rad of misalignment left alone
 DRIVE, DWELL, DONE = 0, 1, 2  # phases of a robot
+JAM_EVERY = 4  # control ticks between checks for jammed robots
+JAM_TIME = 6.0  # s a driving robot outside a dock queue may make no progress before it detours
+PROGRESS = 0.3  # m of its path a robot must cover to count as progressing
+NEAR_JAM = 6.0  # m: robots this close to one that detours wait for its detour
+DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
+DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -155,7 +166,15 @@ class FleetRound:
         self.here: list[Station] = list(runner.homes)
         self.order: dict[str, list[int]] = {}  # station -> robots in the order they docked
         self.docks = DockQueues(runner.shared, n)
-        self.traffic = Traffic(n, runner.scenario.planner.grid, runner.tick)
+        self.planner = runner.scenario.planner
+        self.traffic = Traffic(n, self.planner.grid, runner.tick)
+        self.traffic.detour = self._detour
+        self.z = np.zeros(n, complex)  # the robots' positions (the run loop's array)
+        self.mark_left = np.zeros(n)  # what a robot had left to drive when it last progressed
+        self.mark_time = np.zeros(n)  # ... and when (sim s)
+        self.detour_due = np.full(n, math.inf)  # when a robot's detour must have progressed
+        self.detour_from = np.zeros(n, complex)  # where the robot stood when it began
+        self.no_detour_until = np.zeros(n)  # sim s before which a robot gets no detour
         self.safety = SafetyEnvelope(n, runner.tick, ACCEL * runner.tick)
         self.traffic.vetoes = self.safety.vetoed_by  # (updated in place every tick)
         self.dv_max, self.per_m = ACCEL * runner.tick, 1 / self.spacing
@@ -215,6 +234,50 @@ class FleetRound:
         self.last[k] = k * cap + m - 1
         self.length[k] = s[-1]
         self.prog[k] = k * cap
+        self.mark_left[k], self.mark_time[k] = s[-1], self.runner.sim_time
+
+    def _detour(self, k: int) -> bool:
+        """Replan robot k's leg around the robots near it (:func:`detour`); whether it did."""
+        now = self.runner.sim_time
+        if not self.moving[k] or now < self.no_detour_until[k]:
+            return False
+        pts = detour(
+            self.planner, self.z[k], self.path_xy[self.prog[k] : self.last[k] + 1],
+            np.delete(self.z, k),
+        )  # fmt: skip
+        if pts is None:
+            return False
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, speed_profile(pts))
+        if self.detour_due[k] == math.inf:  # (a replanned detour keeps the first one's due)
+            self.detour_due[k], self.detour_from[k] = now + DETOUR_PATIENCE, self.z[k]
+        return True
+
+    def _check_jams(self) -> None:
+        """Detour robots that drive (outside a dock queue) but made no ``PROGRESS`` along
+        their path for ``JAM_TIME``, highest index first; the robots near one that detours
+        wait for it. A robot that has not moved ``PROGRESS`` from where its detour began
+        within ``DETOUR_PATIENCE`` (it cannot turn into it, say, with another robot at its
+        side) gets no detour for ``DETOUR_PAUSE``, so back-offs get their turn."""
+        now = self.runner.sim_time
+        # what is left to drive: the path beyond the progress point, and the way back to it
+        # (a robot that reversed is behind it)
+        left = self.length - self.path_s.take(self.prog) + np.abs(self.z - self.path_xy[self.prog])
+        due = now >= self.detour_due
+        if _any(due):
+            failed = due & (np.abs(self.z - self.detour_from) < PROGRESS)
+            self.no_detour_until = np.where(failed, now + DETOUR_PAUSE, self.no_detour_until)
+            self.detour_due[due] = math.inf
+        reset = (left < self.mark_left - PROGRESS) | ~self.moving | self.docks.queued()
+        self.mark_left = np.where(reset, left, self.mark_left)
+        self.mark_time = np.where(reset, now, self.mark_time)
+        for k in np.flatnonzero(now - self.mark_time > JAM_TIME)[::-1]:
+            if now - self.mark_time[k] <= JAM_TIME:
+                continue  # another robot's detour restarted its clock
+            # a detour, else (no way round) reversing out of the way; either way the robots
+            # near it wait for it to play out
+            if self._detour(int(k)) or self.traffic.back_off(int(k), self.z, self.h, now):
+                self.mark_time[np.abs(self.z - self.z[k]) < NEAR_JAM] = now
 
     def _grow(self, grow: int) -> None:
         """Make every path row ``grow`` points longer (padded with its last point)."""
@@ -235,7 +298,7 @@ class FleetRound:
         runner, n = self.runner, self.n
         next_frame = runner.sim_time
         pose = runner.poses()
-        z = pose[:, 0] + 1j * pose[:, 1]
+        z = self.z = pose[:, 0] + 1j * pose[:, 1]  # updated in place every tick
         timed_out = False
         ticks = 0
         while True:
@@ -258,6 +321,8 @@ class FleetRound:
             ticks += 1
             if ticks % HEALTH_EVERY == 0:
                 runner.check_health()
+            if ticks % JAM_EVERY == 0 and n > 1:
+                self._check_jams()
             if runner.data.ncon:
                 self._count_contacts()
             pose = runner.poses()
@@ -303,7 +368,10 @@ class FleetRound:
         if close is not None and _any(close):
             end = self.path_xy.take(self.last)
             near = np.abs(z - end) < ARRIVE_NEAR
-            at_end = close & ((remaining < STOP_TOL) | (near & (np.abs(self.v_cmd) < 0.15)))
+            # (the path's end within reach: a robot that reversed out of a jam may lag behind
+            # its progress point)
+            done = (remaining < STOP_TOL) & (np.abs(z - end) < ARRIVE_REACH)
+            at_end = close & (done | (near & (np.abs(self.v_cmd) < 0.15)))
             for k in np.flatnonzero(at_end):
                 stop = self.errands[k].stops[self.stop_idx[k]]
                 self.phase[k] = DWELL

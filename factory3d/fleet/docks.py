@@ -95,6 +95,13 @@ class DockQueues:
                 self.occupant[st] = -1
                 self.occupied.discard(st)
 
+    def queued(self) -> np.ndarray:
+        """Which robots wait in a station's queue (not yet granted its dock)."""
+        out = np.zeros(self.target.size, dtype=bool)
+        for q in self.queues:
+            out[q] = True
+        return out & ~self.granted
+
     def describe(self, k: int) -> str | None:
         """'queued (position p) for' if robot ``k`` waits in a queue, else None."""
         q = self.target[k]

@@ -5,9 +5,10 @@ sure that whatever they decide, robots never touch. Every control tick each robo
 its command for the next tick followed by braking to a stop at the controller's deceleration
 limit (curvature kept), predicted as a unicycle and sampled ``SUBSTEPS`` times per tick. Its
 **fallback** is braking now. A plan is accepted only if its footprints (the 0.9 m x 0.6 m
-chassis, each half extent grown by ``MARGIN``) overlap, at the same sampled instants, with no
-other robot's accepted plan nor with the fallback of any robot not yet decided; robots are
-decided in priority order (``order``), and a robot whose plan fails brakes.
+chassis, each half extent grown by ``MARGIN``) come closer than ``LAG`` times the pair's
+speeds (the actuators' lag: a robot told to brake rolls on for a moment), at the same sampled
+instants, to no other robot's accepted plan nor to the fallback of any robot not yet decided;
+robots are decided in priority order (``order``), and a robot whose plan fails brakes.
 
 Why that never ends in a touch (up to the prediction error the margin covers): a robot's
 fallback this tick is the continuation of the plan it was granted last tick, which was checked
@@ -39,6 +40,9 @@ from factory3d.numerics import cabs, cmul, kernel, np_max, np_min, np_sign
 __all__ = ["SafetyEnvelope", "footprint_gap"]
 
 MARGIN = 0.03  # m added to each half extent of a footprint (a gap of 2 x MARGIN is kept)
+# s of motion the actuators lag behind a command: a pair keeps a further gap of LAG times the
+# sum of their speeds (a robot commanded to brake still rolls on for a moment)
+LAG = 0.05
 SUBSTEPS = 2  # sampled instants per control tick
 TOP_SPEED = CRUISE  # m/s, the fastest commanded speed: sizes the horizon
 
@@ -157,7 +161,8 @@ def _envelope(
             if not close[i, j]:
                 continue
             now = footprint_gap(pos[0, i, 0], head[0, i, 0], pos[0, j, 0], head[0, j, 0], a0, a1)
-            limit = np_min(now - 1e-3, 0.0)
+            lag = LAG * (np_max(abs(v[i]), abs(v_now[i])) + np_max(abs(v[j]), abs(v_now[j])))
+            limit = np_min(now - 1e-3, lag)
             for r in range(2):
                 for s in range(1, samples):
                     gap = footprint_gap(
@@ -198,10 +203,11 @@ class SafetyEnvelope:
         self.half = (AMR_HALF[0] + MARGIN, AMR_HALF[1] + MARGIN)
         # footprints whose centres are further apart than this cannot overlap (twice the
         # circumscribed radius, and a centimetre that no rounding error comes near)
-        self.contact = 2 * math.hypot(*self.half) + 0.01
+        # (plus the largest lag gap, which pairs that close must keep)
+        self.contact = 2 * math.hypot(*self.half) + 0.01 + 2 * LAG * TOP_SPEED
         # robots further apart than this cannot meet within the horizon
         reach = TOP_SPEED * tick * self.ticks
-        self.near = 2 * (reach + AMR_RADIUS + MARGIN * math.sqrt(2))
+        self.near = 2 * (reach + AMR_RADIUS + MARGIN * math.sqrt(2) + LAG * TOP_SPEED)
         self.w_cmd = np.zeros(n)  # last applied yaw rate
         self.vetoed_by = np.zeros((n, n), dtype=bool)  # [i, j]: i braked for j last tick
         self.vetoed = False  # whether anybody braked last tick

@@ -2,9 +2,11 @@
 
 An AMR stops when another lies in the corridor ahead of it (sized by both footprints and its
 speed), and gives way to a lower-index AMR whose predicted track comes too close. Robots that
-wait for each other in a cycle are found on the wait-for graph; the highest index with room
-behind it reverses briefly (or one behind the cycle does), and if none can, the lowest index
-gets the right of way, stopping only when about to touch.
+wait for each other in a cycle are found on the wait-for graph; the highest index that can be
+detoured around the others (``Traffic.detour``, the controller's
+:mod:`~factory3d.fleet.detours`) is, else the highest index with room behind it reverses
+briefly and waits while the others pass (or one behind the cycle does), and if none can, the
+lowest index gets the right of way, stopping only when about to touch.
 
 Positions ``z`` and headings ``h`` are complex numbers (x + iy, e^{i yaw}), one per robot.
 """
@@ -28,6 +30,7 @@ BACKOFF_SPEED = 0.25  # m/s
 BLOCKED_LONG = 1.0  # s stopped by others after which the wait-for graph is searched for cycles
 STALL_MEMORY = 5.0  # s a robot whose back-off the safety envelope stopped is not asked again
 STUCK_LONG = 3.0  # s blocked in a cycle nobody can back out of before right of way is given
+PASS_TIME = 4.0  # s a robot that backed out of a jam waits, the others having right of way
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -183,11 +186,15 @@ class Traffic:
         self.blocked_for = np.zeros(n)
         self.backing = np.zeros(n)
         self.right_of_way = np.zeros(n)
+        self.hold_until = np.zeros(n)  # a robot that backed out of a jam waits until then
         self.vetoes = np.zeros((n, n), dtype=bool)  # [i, j]: i's safety envelope met j's
         self.vetoed = False  # whether ``vetoes`` has any entry
         self.stalled_until = np.zeros(n)  # sim time until which a robot is not asked to back
         self.until = 0.0  # no robot backs off or has the right of way after this sim time
         self.by_index = np.arange(n)
+        # detour(k) -> bool: replan robot k around the others (set by the controller); tried
+        # on a cycle before anybody backs off
+        self.detour = None
         # the yield check's outputs, overwritten every tick
         self.stop, self.touching = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self.waits_for, self.v_out = np.zeros((n, n), dtype=bool), np.zeros(n)
@@ -238,15 +245,20 @@ class Traffic:
         if _any(back):
             back &= self.room_behind(z, h)
             self.backing = np.where(back, self.backing, np.minimum(self.backing, now))
+        hold = (self.hold_until > now) & ~back
+        stop = stop | hold
         v_des = np.where(back, -BACKOFF_SPEED, np.where(stop, 0.0, v_des))
         return v_des, stop | back
 
     def _break_deadlocks(self, waits_for: np.ndarray, z, h, moving, now: float) -> None:
-        """In every cycle of robots waiting for each other, the highest index that is driving
-        and has room behind it reverses for ``BACKOFF_TIME`` (or, if none has, the highest of
-        the robots waiting behind the cycle); if none can, the lowest index gets the right of
-        way for as long (it stops only when about to touch). A robot whose last back-off the
-        safety envelope stopped is passed over for ``STALL_MEMORY``, so another one tries."""
+        """In every cycle of robots waiting for each other, the highest index that a detour
+        takes around the others drives it (then the robots behind the cycle, highest first);
+        without one, the highest index that is driving and has room behind it makes room
+        (:meth:`_make_room`: it reverses for ``BACKOFF_TIME`` and waits while the others pass;
+        or, if none has room, the highest of the robots waiting behind the cycle does); if
+        none can, the lowest index gets the right of way for ``BACKOFF_TIME`` (it stops only
+        when about to touch). A robot whose last back-off the safety envelope stopped is
+        passed over for ``STALL_MEMORY``, so another one tries."""
         reach = np.empty_like(waits_for)
         if not _deadlocked(waits_for, self.blocked_for, self.backing, now, reach):
             return
@@ -263,11 +275,15 @@ class Traffic:
             upstream = [
                 int(j) for j in np.flatnonzero(reach[:, members].any(axis=1)) if j not in members
             ]
-            for j in sorted(members, reverse=True) + sorted(upstream, reverse=True):
+            order = sorted(members, reverse=True) + sorted(upstream, reverse=True)
+            if self.detour is not None:
+                took = next((j for j in order if moving[j] and self.detour(j)), None)
+                if took is not None:
+                    self.blocked_for[members] = 0.0
+                    continue
+            for j in order:
                 if can_back[j]:
-                    self.backing[j] = now + BACKOFF_TIME
-                    self.blocked_for[j] = 0.0
-                    self.until = max(self.until, now + BACKOFF_TIME)
+                    self._make_room(j, [m for m in members if m != j], now)
                     break
             else:  # nobody can reverse: the first of them drives on, stopping only at contact
                 j = members[0]
@@ -275,6 +291,30 @@ class Traffic:
                     self.right_of_way[j] = now + BACKOFF_TIME
                     self.blocked_for[j] = 0.0
                     self.until = max(self.until, now + BACKOFF_TIME)
+
+    def back_off(self, k: int, z: np.ndarray, h: np.ndarray, now: float) -> bool:
+        """Make robot k back out of the way of the robots it waits for
+        (:meth:`_make_room`) if it has room behind it and its last back-off was not stopped;
+        whether it does."""
+        if max(self.backing[k], self.stalled_until[k], self.right_of_way[k]) > now:
+            return False  # (already backing, stalled, or the one the others make room for)
+        if not self.room_behind(z, h)[k]:
+            return False
+        self._make_room(k, np.flatnonzero(self.waits_for[k]).tolist(), now)
+        return True
+
+    def _make_room(self, k: int, others: list[int], now: float) -> None:
+        """Robot k reverses for ``BACKOFF_TIME`` and then waits for ``PASS_TIME`` while
+        ``others`` have the right of way (they go first, stopping only at a touch, and the
+        safety envelope decides them first), so they pass instead of everybody driving back
+        into the same jam."""
+        passed = now + BACKOFF_TIME + PASS_TIME
+        self.backing[k] = now + BACKOFF_TIME
+        self.hold_until[k] = passed
+        self.blocked_for[k] = 0.0
+        if others:
+            self.right_of_way[others] = np.maximum(self.right_of_way[others], passed)
+        self.until = max(self.until, passed)
 
     def room_behind(self, z: np.ndarray, h: np.ndarray) -> np.ndarray:
         """Robots that can reverse: no obstacle and no other robot just behind them."""

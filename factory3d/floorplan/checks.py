@@ -12,9 +12,9 @@ import numpy as np
 
 from factory3d.errors import ScenarioError
 from factory3d.floorplan.planner import RoutePlanner
-from factory3d.floorplan.stations import AMR_HALF, Station
+from factory3d.floorplan.stations import AMR_HALF, AMR_RADIUS, APPROACH, Station
 
-__all__ = ["FloorPlan", "validate_geometry"]
+__all__ = ["FloorPlan", "one_lane_stretches", "validate_geometry"]
 
 
 class FloorPlan(Protocol):
@@ -26,6 +26,10 @@ class FloorPlan(Protocol):
 
 
 SPAWN_GAP = 2 * AMR_HALF[1] + 0.3  # m between spawn poses: two parked AMRs side by side
+# m beside a route where another AMR's centre must fit to pass one standing on it: the two
+# footprints' circumscribed radii and a margin (the fleet controller's detour clearance)
+PASS_OFFSET = 2 * AMR_RADIUS + 0.2
+STATION_LANE = APPROACH + 0.5  # m at both ends of a leg that are a station's own lane
 
 
 def validate_geometry(s: FloorPlan, where: str) -> None:
@@ -90,3 +94,53 @@ def _check_reachable(s: FloorPlan, where: str) -> None:
             raise ScenarioError(
                 f"{where}: station {st.name!r}: no drivable path back from its exit"
             )
+
+
+def one_lane_stretches(s: FloorPlan, legs: list[tuple[Station, Station, np.ndarray]]) -> list[str]:
+    """Warnings for the stretches of the AMRs' routes too narrow for one AMR to pass another
+    that stands on the route: nowhere ``PASS_OFFSET`` to either side of the route is drivable,
+    over more than an AMR's length, outside the stations' own drive-through lanes. Two AMRs
+    that meet head-on there can resolve the jam only by one of them reversing out (the fleet
+    controller's detours need the room), and a queue that backs up into one blocks everybody
+    behind it. ``legs``: (from, to, path (k, 2)) of every route the fleet drives."""
+    planner = s.planner
+    grid = planner.grid
+    found: dict[tuple[int, int], list] = {}
+    for a, b, path in legs:
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg)])
+        tangent = np.gradient(path, axis=0)
+        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+        side = [path + sgn * PASS_OFFSET * normal for sgn in (1.0, -1.0)]
+        passable = np.zeros(len(path), dtype=bool)
+        for pts in side:
+            inside = (
+                (pts[:, 0] >= grid.x0)
+                & (pts[:, 0] <= grid.x0 + grid.nx * grid.res)
+                & (pts[:, 1] >= grid.y0)
+                & (pts[:, 1] <= grid.y0 + grid.ny * grid.res)
+            )
+            passable |= inside & planner.drivable[grid.cells(pts)]
+        lanes = (arc < STATION_LANE) | (arc > arc[-1] - STATION_LANE)
+        narrow = ~passable & ~lanes
+        for start, end in _runs(narrow):
+            if arc[end] - arc[start] < 2 * AMR_HALF[0]:
+                continue
+            mid = path[(start + end) // 2]
+            key = (int(round(mid[0])), int(round(mid[1])))
+            entry = found.setdefault(key, [arc[end] - arc[start], mid, []])
+            entry[0] = max(entry[0], arc[end] - arc[start])
+            entry[2].append(f"{a.name} -> {b.name}")
+    return [
+        f"one-lane stretch of {length:.1f} m at ({mid[0]:.1f}, {mid[1]:.1f}) on "
+        f"{len(routes)} route(s) ({', '.join(routes[:3])}{', ...' if len(routes) > 3 else ''}): "
+        "an AMR cannot pass another there; a jam resolves only by reversing"
+        for length, mid, routes in found.values()
+    ]
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) indices of the runs of True in a 1-D mask."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1, strict=True))

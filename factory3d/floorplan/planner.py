@@ -35,6 +35,8 @@ __all__ = ["Footprint", "OccupancyGrid", "RoutePlanner", "path_length"]
 
 FLOOR_EDGE = -2
 FREE = -1
+BLOCKED_COST = 1e6  # cost of a step into a blocked cell (path_around): never taken below limit
+START_REACH = 0.6  # m from its start within which path_around finds its first usable cell
 
 
 @dataclass
@@ -226,8 +228,56 @@ class RoutePlanner:
         pts[0], pts[-1] = a, b
         return pts
 
-    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
-        """Greedy line-of-sight shortening that keeps the path's own minimum clearance.
+    def path_around(self, a, b, blocked: np.ndarray, limit: float) -> np.ndarray | None:
+        """A shortened grid path (k, 2) from point ``a`` to point ``b`` through drivable cells
+        that are not ``blocked`` (a (ny, nx) mask, e.g. cells near other robots), or None if
+        none costs less than ``limit`` (the Dijkstra cost, metres weighted by clearance).
+
+        ``a`` may lie in a cell that is not drivable (a robot leaving a bay's lane): the path
+        starts at the nearest usable cell within ``START_REACH``."""
+        g = self.grid
+        free = self.drivable & ~blocked
+        t = self._node(b)
+        if not free.flat[t]:
+            return None
+        s = self._nearest_free(a, free)
+        if s is None:
+            return None
+        graph = self.graph
+        data = graph.data.copy()
+        data[blocked.ravel()[graph.indices]] = BLOCKED_COST  # edges into blocked cells
+        masked = csr_matrix((data, graph.indices, graph.indptr), shape=graph.shape)
+        dist, pred = dijkstra(masked, indices=s, return_predecessors=True, limit=limit)
+        if not dist[t] < limit:
+            return None
+        nodes = [t]
+        while nodes[-1] != s:
+            nodes.append(pred[nodes[-1]])
+        j, i = np.divmod(np.asarray(nodes[::-1]), g.nx)
+        pts = np.column_stack([g.x0 + (i + 0.5) * g.res, g.y0 + (j + 0.5) * g.res])
+        pts = np.vstack([np.asarray(a, float)[None], pts])
+        pts[-1] = b
+        return self._shortcut(pts, free)
+
+    def _nearest_free(self, p, free: np.ndarray) -> int | None:
+        """The node of the ``free`` cell nearest to point ``p`` within ``START_REACH``."""
+        g = self.grid
+        j, i = g.cell(p)
+        r = int(math.ceil(START_REACH / g.res))
+        j0, i0 = max(0, j - r), max(0, i - r)
+        window = free[j0 : j + r + 1, i0 : i + r + 1]
+        jj, ii = np.nonzero(window)
+        if not len(jj):
+            return None
+        d2 = (jj + j0 - j) ** 2 + (ii + i0 - i) ** 2
+        k = int(np.argmin(d2))
+        if d2[k] * g.res * g.res > START_REACH * START_REACH:
+            return None
+        return int((jj[k] + j0) * g.nx + ii[k] + i0)
+
+    def _shortcut(self, pts: np.ndarray, drivable: np.ndarray | None = None) -> np.ndarray:
+        """Greedy line-of-sight shortening that keeps the path's own minimum clearance (over
+        ``drivable`` cells, the planner's own by default).
 
         From each kept point, the farthest visible later point is found by doubling the jump
         and then bisecting (visibility along a grid path is nearly monotone), so a path of k
@@ -237,7 +287,9 @@ class RoutePlanner:
         last = len(pts) - 1
 
         def visible(k: int, m: int) -> bool:
-            return self._segment_drivable(pts[k], pts[m], min(clear[k : m + 1].min(), 1.4))
+            return self._segment_drivable(
+                pts[k], pts[m], min(clear[k : m + 1].min(), 1.4), drivable
+            )
 
         out, k = [pts[0]], 0
         while k < last:
@@ -257,11 +309,10 @@ class RoutePlanner:
             k = best
         return np.asarray(out)
 
-    def _segment_drivable(self, a, b, min_clearance: float) -> bool:
+    def _segment_drivable(self, a, b, min_clearance: float, drivable=None) -> bool:
         cells = self.grid.cells(self.grid.segment(a, b))
-        return bool(
-            self.drivable[cells].all() and (self.grid.clearance[cells] >= min_clearance).all()
-        )
+        free = self.drivable if drivable is None else drivable
+        return bool(free[cells].all() and (self.grid.clearance[cells] >= min_clearance).all())
 
     def resample(self, pts: np.ndarray, keep_corners: bool = False) -> np.ndarray:
         """Points every ``spacing`` metres along the polyline ``pts`` (also its own corners,

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from factory3d.errors import ScenarioError
-from factory3d.floorplan.checks import validate_geometry
+from factory3d.floorplan.checks import one_lane_stretches, validate_geometry
 from factory3d.floorplan.parse import parse_mjcf
 from factory3d.floorplan.planner import Footprint, OccupancyGrid, RoutePlanner
 from factory3d.floorplan.stations import AMR_HALF, AMR_RADIUS, CONSTANTS, KEEPOUT, Station
@@ -127,6 +127,22 @@ class Scenario:
             raise ScenarioError(f"{self.path}: no drivable path from {where} to station {b.name!r}")
         pts = np.vstack([start[:-1], mid, [b.pos]]) if len(start) > 1 else np.vstack([mid, [b.pos]])
         return self.planner.drive_path(pts)
+
+    def errand_legs(self) -> list[tuple[Station, Station]]:
+        """Every leg an errand drives (bay -> [QC bay -> defect point] -> warehouse -> bay),
+        for the first ``n_amrs`` bays."""
+        legs = [(self.qc, self.defect)]
+        for home in self.spawns[: self.n_amrs]:
+            legs.append((home, self.qc))
+            for w in self.warehouses:
+                legs += [(home, w), (w, home)]
+        legs += [(self.defect, w) for w in self.warehouses]
+        return legs
+
+    def jam_warnings(self) -> list[str]:
+        """What can be told from the plan alone about jams the fleet cannot resolve: the
+        one-lane stretches of its routes (:func:`~factory3d.floorplan.checks.one_lane_stretches`)."""
+        return one_lane_stretches(self, [(a, b, self.leg(a, b)) for a, b in self.errand_legs()])
 
     def summary(self) -> dict:
         return {

@@ -51,4 +51,9 @@ def check(args: argparse.Namespace) -> int:
         print(f"  {st.kind:9s} {st.name:10s} at ({st.pos[0]:6.2f}, {st.pos[1]:6.2f}){extra}")
     print(f"  reachable station pairs: {pairs}/{total}")
     print(f"  tau_ref (bay -> nearest warehouse -> bay, free flow): {tau_ref:.1f} s")
+    warnings = sc.jam_warnings()
+    for w in warnings:
+        print(f"  warning: {w}")
+    if not warnings:
+        print("  jams: every route has room for one AMR to pass another")
     return 0

@@ -1,0 +1,131 @@
+"""Fleets that always finish: detours around the robots in the way, on the jams the reactive
+rules alone left until the time-out, and the static warning for one-lane stretches."""
+
+import numpy as np
+import pytest
+from plan_helpers import mutated_plan
+
+import factory3d.fleet.controller as controller
+from factory3d import Errand, PhysicsRunner, Stop, load_scenario
+from factory3d.fleet.detours import CLEAR, detour
+from factory3d.fleet.traffic import Traffic
+
+# default plan, planar, 6 AMRs: with yielding and back-offs alone this joint errand timed out
+# after 600 s (amr_2 heading east out of its bay to the QC bay and amr_4 heading west to W1
+# met head-on north of the bays, backed off and met again, until the time-out)
+HEAD_ON = "W1>spawn:0|W1>spawn:1|qc>defect>W1>spawn:2|W2>spawn:3|W1>spawn:4|W1>spawn:5"
+
+
+def _errands(sc, runner, text: str) -> list[Errand]:
+    c = sc.constants
+    by_name = {s.name: s for s in [*sc.warehouses, sc.qc, sc.defect, *runner.homes]}
+    dwell = {"qc": c["dwell_qc"], "defect": c["dwell_qc"]}
+    return [
+        Errand([Stop(by_name[s], dwell.get(s, c["dwell_dock"])) for s in part.split(">")])
+        for part in text.split("|")
+    ]
+
+
+def _straight(x0, x1, y=0.0, step=0.2):
+    xs = np.arange(x0, x1 + 1e-9, step)
+    return xs + 1j * y
+
+
+def test_detour_goes_around_a_robot_on_the_path_and_rejoins_it():
+    planner = load_scenario("lcd_factory").planner
+    path = _straight(4.5, 11.0, y=4.0)  # open floor of Site B, north of the module assembly
+    other = np.array([7.5 + 4.0j])
+    pts = detour(planner, path[0], path, other)
+    assert pts is not None
+    z = pts[:, 0] + 1j * pts[:, 1]
+    assert abs(z[0] - path[0]) < 1e-9 and abs(z[-1] - path[-1]) < 1e-9
+    assert np.abs(z - other[0]).min() >= CLEAR - 0.05  # keeps clear of the robot in the way
+    assert np.abs(z.imag - 4.0).max() > 1.0  # ... by leaving the straight line
+    assert np.all(planner.drivable[planner.grid.cells(pts)])
+    length = np.abs(np.diff(z)).sum()
+    assert length < 1.3 * (path[-1] - path[0]).real  # a short way round, not a tour
+
+
+def test_no_detour_when_nobody_is_in_the_way_or_somebody_stands_at_the_end():
+    planner = load_scenario("lcd_factory").planner
+    path = _straight(4.5, 11.0, y=4.0)
+    assert detour(planner, path[0], path, np.array([7.5 + 7.5j])) is None  # 3.5 m aside
+    assert detour(planner, path[0], path, np.array([path[-1]])) is None  # at the path's end
+    assert detour(planner, path[0], path, np.array([], complex)) is None
+
+
+def test_detour_never_asks_a_robot_to_move_closer_to_the_one_beside_it():
+    planner = load_scenario("lcd_factory").planner
+    path = _straight(4.5, 11.0, y=4.0)
+    here, other = path[0], path[0] + 0.9  # nose to nose, 0.9 m apart: closer than CLEAR
+    pts = detour(planner, here, path, np.array([other]))
+    assert pts is not None
+    z = pts[:, 0] + 1j * pts[:, 1]
+    assert np.abs(z - other).min() >= 0.9 - 0.15 - 0.1  # (the start cell's rounding)
+
+
+def _run(monkeypatch, use_detours: bool, timeout: float = 200.0):
+    sc = load_scenario("lcd_factory")
+    runner = PhysicsRunner(sc, drive="planar")
+    runner.timeout = timeout
+    planned = []
+
+    def counted(*args):
+        pts = detour(*args) if use_detours else None
+        planned.append(pts is not None)
+        return pts
+
+    monkeypatch.setattr(controller, "detour", counted)
+    return runner.run_round(_errands(sc, runner, HEAD_ON)), planned
+
+
+def test_a_head_on_jam_that_used_to_time_out_finishes_by_a_detour(monkeypatch):
+    res, planned = _run(monkeypatch, use_detours=True)
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0
+    assert sum(planned) >= 1  # a detour resolved it
+    assert res.sim_time < 120  # a minute and a half of driving, not ten minutes
+
+
+def test_without_detours_the_jam_resolves_by_one_robot_making_room(monkeypatch):
+    # the old back-off (reverse for 1.5 s, then everybody drives on) livelocked here; making
+    # room reverses and then waits while the others, given the right of way, pass
+    made_room = []
+    make_room = Traffic._make_room
+
+    def counted(self, k, others, now):
+        made_room.append((k, list(others)))
+        make_room(self, k, others, now)
+
+    monkeypatch.setattr(Traffic, "_make_room", counted)
+    res, planned = _run(monkeypatch, use_detours=False)
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0
+    assert planned and not any(planned)  # detours were asked for, and none was planned
+    assert (4, [2]) in made_room  # amr_4 backed out of the way of amr_2, which went first
+
+
+def test_scenario_check_warns_about_a_one_lane_corridor(tmp_path):
+    # a wall from x = -12.2 to the partition cuts the south-west corner (W1, the QC bay, the
+    # defect point) off the bays but for a 1.5 m gap beside W1's rack: one AMR wide
+    wall = '<geom name="jam_wall" class="wall" pos="-6.1 -3.2 1" size="6.1 0.1 1"/>\n    '
+    anchor = "<!-- quality control"
+    sc = load_scenario(str(mutated_plan(tmp_path, anchor, wall + anchor)))
+    where = [_location(w) for w in sc.jam_warnings()]
+    assert any(abs(x + 13.0) < 1.0 and abs(y + 3.2) < 1.0 for x, y in where), where
+    assert all(
+        abs(x + 13.0) >= 1.0 or abs(y + 3.2) >= 1.0
+        for x, y in map(_location, load_scenario("lcd_factory").jam_warnings())
+    )
+
+
+def _location(warning: str) -> tuple[float, float]:
+    x, y = warning.split(" at (")[1].split(")")[0].split(", ")
+    return float(x), float(y)
+
+
+@pytest.mark.parametrize("name", ["lcd_factory", "lcd_factory_xl"])
+def test_built_in_plans_have_only_short_one_lane_stretches(name):
+    for w in load_scenario(name).jam_warnings():
+        length = float(w.split("of ")[1].split(" m")[0])
+        assert length < 2.5, w
