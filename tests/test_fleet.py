@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from factory3d import PhysicsRunner, load_scenario
-from factory3d.fleet.safety import SafetyEnvelope, footprint_gap
+from factory3d.fleet.safety import LAG, SafetyEnvelope, footprint_gap
 from factory3d.rounds.errands import jam_errands, random_errands
 
 
@@ -306,9 +306,12 @@ def _filter_numpy(env, z, yaw, v, omega, v_now, order):
     head = np.exp(1j * yaw[idx])
     gap = _separation_numpy(z[idx, None], head[:, None], z[None, idx], head[None, :], env.half)
 
+    speed = np.maximum(np.abs(v[idx]), np.abs(v_now[idx]))
+    lag = LAG * (speed[:, None] + speed[None, :])  # the gap the actuators' lag needs
+
     def conflicts(pa, ha, pb, hb):
         sep = _separation_numpy(pa[:, None], ha[:, None], pb[None], hb[None], env.half)
-        return (sep.min(axis=2) < np.minimum(gap - 1e-3, 0.0)) & pair
+        return (sep.min(axis=2) < np.minimum(gap - 1e-3, lag)) & pair
 
     cc, cb = conflicts(cp, ch, cp, ch), conflicts(cp, ch, bp, bh)
     granted = np.ones(len(idx), dtype=bool)
