@@ -129,3 +129,16 @@ def test_built_in_plans_have_only_short_one_lane_stretches(name):
     for w in load_scenario(name).jam_warnings():
         length = float(w.split("of ")[1].split(" m")[0])
         assert length < 2.5, w
+
+
+def test_qmarl_scenario_check_prints_the_one_lane_warnings(tmp_path, capsys):
+    from qmarl.cli import main
+
+    wall = '<geom name="jam_wall" class="wall" pos="-6.1 -3.2 1" size="6.1 0.1 1"/>\n    '
+    anchor = "<!-- quality control"
+    plan = mutated_plan(tmp_path, anchor, wall + anchor)
+    assert main(["scenario", "check", str(plan)]) == 0
+    out = capsys.readouterr().out
+    assert f"{plan}: valid" in out
+    warnings = [line for line in out.splitlines() if line.strip().startswith("warning:")]
+    assert any("at (-13.0, -3.7)" in w and "reversing" in w for w in warnings), warnings
