@@ -20,7 +20,6 @@ import numpy as np
 
 from factory3d.floorplan.planner import RoutePlanner
 from factory3d.floorplan.stations import AMR_RADIUS
-from factory3d.numerics import moving_average
 
 __all__ = ["CLEAR", "detour"]
 
@@ -55,7 +54,6 @@ def detour(
     if not len(clear):
         return None
     rejoin = in_way[-1] + int(clear[0])
-    grid = planner.grid
     blocked = _blocked(planner, here, others)
     target = np.array([path[rejoin].real, path[rejoin].imag])
     start = np.array([here.real, here.imag])
@@ -68,7 +66,15 @@ def detour(
         return None
     rest = np.column_stack([path[rejoin + 1 :].real, path[rejoin + 1 :].imag])
     pts = planner.resample(np.vstack([way, rest]))  # evenly spaced: the look-ahead counts points
-    return _round(pts, planner.drivable & ~blocked, grid, keep_end=arc[-1] - arc[rejoin])
+    # corners rounded except at the start, along the leg's untouched end (its station
+    # segments) and wherever rounding would leave the drivable cells clear of the others
+    return planner.round_corners(
+        pts,
+        SMOOTH,
+        keep_start=0.3,
+        keep_end=arc[-1] - arc[rejoin],
+        free=planner.drivable & ~blocked,
+    )
 
 
 def _blocked(planner: RoutePlanner, here: complex, others: np.ndarray) -> np.ndarray:
@@ -88,19 +94,3 @@ def _blocked(planner: RoutePlanner, here: complex, others: np.ndarray) -> np.nda
         d2 = (xs[None, :] - z.real) ** 2 + (ys[:, None] - z.imag) ** 2
         blocked[j0:j1, i0:i1] |= d2 < r * r
     return blocked
-
-
-def _round(pts: np.ndarray, free: np.ndarray, grid, keep_end: float) -> np.ndarray:
-    """Corners rounded by a short moving average, except the start, the leg's untouched end
-    (``keep_end`` m: its station segments) and wherever rounding would leave the ``free``
-    cells (drivable, outside the stations' lanes, clear of the other robots)."""
-    if len(pts) < SMOOTH + 2:
-        return pts
-    half = SMOOTH // 2
-    padded = np.pad(pts, ((half, half), (0, 0)), mode="edge")
-    smooth = np.column_stack([moving_average(padded[:, i], SMOOTH) for i in (0, 1)])
-    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-    fixed = (s < 0.3) | (s > s[-1] - keep_end)
-    cells = grid.cells(smooth)
-    fixed |= ~free[cells]
-    return np.where(fixed[:, None], pts, smooth)

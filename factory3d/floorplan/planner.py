@@ -328,10 +328,16 @@ class RoutePlanner:
         return np.column_stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])])
 
     def round_corners(
-        self, pts: np.ndarray, window: int = 15, keep_start: float = 0.5, keep_end: float = 1.1
+        self,
+        pts: np.ndarray,
+        window: int = 15,
+        keep_start: float = 0.5,
+        keep_end: float = 1.1,
+        free: np.ndarray | None = None,
     ) -> np.ndarray:
         """Moving-average corner rounding, keeping the straight station segments at both ends
-        (the drive-in whole, so AMRs dock aligned) and every point that would lose clearance."""
+        (the drive-in whole, so AMRs dock aligned) and every point that would lose clearance
+        (or, given a ``free`` mask of cells, leave it)."""
         if len(pts) < window + 2:
             return pts
         half = window // 2
@@ -339,7 +345,10 @@ class RoutePlanner:
         smooth = np.column_stack([moving_average(padded[:, i], window) for i in (0, 1)])
         s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
         fixed = (s < keep_start) | (s > s[-1] - keep_end)
-        fixed |= self.grid.clearance_at(smooth) <= self.grid.inflation
+        if free is None:
+            fixed |= self.grid.clearance_at(smooth) <= self.grid.inflation
+        else:
+            fixed |= ~free[self.grid.cells(smooth)]
         return np.where(fixed[:, None], pts, smooth)
 
     def drive_path(self, pts: np.ndarray) -> np.ndarray:
