@@ -2,7 +2,7 @@
      Frame: x forward, y left, z up; the origin is on the floor between the two driven wheels.
      Collision uses primitives only. contype/conaffinity bits: 1 = floor contact (wheels, casters),
      2 = bodies that must not touch (chassis vs. obstacles and other robots). The factory composer
-     (factory3d/compose.py) attaches N copies, each in its own namespace, and for the `planar`
+     (factory3d/rounds/compose.py) attaches N copies, each in its own namespace, and for the `planar`
      drive model swaps the free joint for planar slide/slide/hinge joints. -->
 <mujoco model="amr">
   <default>
