@@ -10,7 +10,7 @@ import factory3d
 ROOT = Path(factory3d.__file__).resolve().parent
 # bottom to top; a module may import from its own layer and the layers before it
 LAYERS = ("core", "floorplan", "fleet", "rounds", "render", "env")
-CORE = {"factory3d.errors", "factory3d.numerics"}
+CORE = {"factory3d.errors", "factory3d.numerics", "factory3d.palette"}
 
 
 def _modules() -> dict[str, Path]:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import factory3d
+from factory3d.palette import amr_colors
 from factory3d.render import gl
-from factory3d.rounds.compose import amr_colors
 
 
 def _render_in_subprocess(backend: str, tmp_path) -> np.ndarray:

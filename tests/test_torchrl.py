@@ -15,10 +15,13 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 pytestmark = pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
 
 
-@pytest.mark.parametrize("scenario,n_amrs", [("lcd_factory", 3), ("lcd_factory_xl", 5)])
-def test_pettingzoo_wrapper_groups_the_fleet_as_one_amr_group(scenario, n_amrs):
+@pytest.mark.parametrize(
+    "scenario,n_amrs,drive",
+    [("lcd_factory", 3, "planar"), ("lcd_factory_xl", 5, "planar"), ("lcd_factory", 6, "abstract")],
+)
+def test_pettingzoo_wrapper_groups_the_fleet_as_one_amr_group(scenario, n_amrs, drive):
     env = factory3d.make_env(
-        scenario, n_amrs=n_amrs, episode_rounds=3, drive="planar", physics_cache="off", seed=0
+        scenario, n_amrs=n_amrs, episode_rounds=3, drive=drive, physics_cache="off", seed=0
     )
     agents = list(env.possible_agents)
     wrapped = PettingZooWrapper(env=env, return_state=True, categorical_actions=True, seed=0)

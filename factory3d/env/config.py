@@ -10,7 +10,16 @@ from pathlib import Path
 from factory3d.env import logistics as L
 from factory3d.errors import ScenarioError
 
-__all__ = ["FactoryConfig"]
+__all__ = ["DRIVES", "READINGS", "FactoryConfig"]
+
+DRIVES = ("planar", "wheels", "abstract")
+# the modelling choices where the paper can be read more than one way (docs/model.md), first
+# the default
+READINGS = {
+    "observation": ("full", "paper"),
+    "precision_utility": ("shifted", "paper"),
+    "balance_units": ("capacity", "kg"),
+}
 
 
 @dataclass
@@ -22,7 +31,8 @@ class FactoryConfig:
     n_amrs: int | None = None
     """AMRs (None: the floor plan's ``n_amrs``)"""
     drive: str = "planar"
-    """physics drive model: 'planar' (cheap) or 'wheels' (wheel-ground contact)"""
+    """the round model: 'planar' (cheap physics), 'wheels' (wheel-ground contact) or
+    'abstract' (the paper's own factory: one time step per round, eq. 3's delay, no MuJoCo)"""
     seed: int | None = None
     """seed of the environment's random draws (intake, outflow, precision, initial loads)"""
     quantity_levels: int = 2
@@ -37,6 +47,16 @@ class FactoryConfig:
     """reward weight of the AMR load-balance utility"""
     w_W: float = 10.0
     """reward weight of the warehouse load-balance utility"""
+    observation: str = "full"
+    """what the learner sees: 'full' (z adds the load's precision and t / T, s adds the delays,
+    mean precision and t / T) or 'paper' (Table II's sizes: z = index bits, own load, warehouse
+    loads; s = AMR and warehouse loads)"""
+    precision_utility: str = "shifted"
+    """eq. 2's reading: 'shifted' (u^q = precision - 1 <= 0, so that r <= 0) or 'paper'
+    (u^q = precision, as printed)"""
+    balance_units: str = "capacity"
+    """eqs. 4-5's amounts: 'capacity' (over- and underflow / capacity: one full load costs 1)
+    or 'kg' (the amounts themselves, as printed)"""
     episode_rounds: int | None = None
     """rounds per episode (None: the floor plan's ``episode_rounds``, 30)"""
     precisions: tuple[float, ...] = L.DEFAULT_PRECISIONS
@@ -60,8 +80,13 @@ class FactoryConfig:
     round and never touch the disk"""
 
     def validate(self) -> None:
-        if self.drive not in ("planar", "wheels"):
-            raise ScenarioError(f"drive must be 'planar' or 'wheels', got {self.drive!r}")
+        if self.drive not in DRIVES:
+            raise ScenarioError(f"drive must be one of {', '.join(DRIVES)}, got {self.drive!r}")
+        for name, choices in READINGS.items():
+            if getattr(self, name) not in choices:
+                raise ScenarioError(
+                    f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}"
+                )
         if not (isinstance(self.quantity_levels, int) and 1 <= self.quantity_levels <= 16):
             raise ScenarioError(
                 f"quantity_levels must be an integer in [1, 16], got {self.quantity_levels!r}"

@@ -5,6 +5,10 @@ warehouse ``i``, conveyed quantity level ``p``, quality-control request ``q``), 
 errand (bay -> [QC bay -> defect point] -> warehouse dock -> bay), driven in MuJoCo, and the
 measured trips feed the logistics model of :mod:`factory3d.env.logistics`. What the learner sees
 (observations, state, infos) is built by :mod:`factory3d.env.observation`.
+
+With ``drive = "abstract"`` the same env is the paper's own factory: no floor plan geometry,
+no MuJoCo (not even imported), a round is one time step and the delay utility exactly eq. 3
+(:mod:`factory3d.rounds.abstract`).
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ from factory3d.env import observation as O
 from factory3d.env.config import FactoryConfig
 from factory3d.env.observation import DELAY_SCALE
 from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
+from factory3d.fleet.errand import Errand, RoundResult, Stop
+from factory3d.floorplan.numbers import FactoryNumbers
 from factory3d.floorplan.scenario import BUILTIN, Scenario
-from factory3d.rounds.cache import RoundCache
-from factory3d.rounds.physics import Errand, PhysicsRunner, RoundResult, Stop
+from factory3d.rounds.abstract import AbstractRounds
 
 __all__ = ["DELAY_SCALE", "TABLE4", "FactoryConfig", "FactoryEnv", "make_env"]
 
@@ -71,12 +76,14 @@ class FactoryEnv(ParallelEnv):
     def __init__(self, config: FactoryConfig | None = None):
         self.config = cfg = config or FactoryConfig()
         cfg.validate()
+        self.abstract = cfg.drive == "abstract"
         path = cfg.scenario if cfg.scenario not in BUILTIN else None
-        self.scenario = (
-            Scenario.from_mjcf(Path(path), n_amrs=cfg.n_amrs)
-            if path
-            else Scenario.builtin(cfg.scenario, n_amrs=cfg.n_amrs)
-        )
+        if self.abstract:  # the paper's own factory: the plan's numbers, no geometry or MuJoCo
+            self.scenario = FactoryNumbers.load(cfg.scenario, cfg.n_amrs)
+        elif path:
+            self.scenario = Scenario.from_mjcf(Path(path), n_amrs=cfg.n_amrs)
+        else:
+            self.scenario = Scenario.builtin(cfg.scenario, n_amrs=cfg.n_amrs)
         sc = self.scenario
         self.n, self.m = sc.n_amrs, sc.n_warehouses
         self.horizon = cfg.episode_rounds or int(sc.constants["episode_rounds"])
@@ -86,15 +93,15 @@ class FactoryEnv(ParallelEnv):
         self.possible_agents = [f"amr_{k}" for k in range(self.n)]
         self.agents: list[str] = []
         self.render_mode = cfg.render_mode
-        self.physics = PhysicsRunner(
-            sc, drive=cfg.drive, frame_interval=cfg.frame_interval if cfg.render_mode else None
-        )
-        self.physics.cache = RoundCache.open(cfg.physics_cache, self.physics.digest, self.n)
+        # the round model: MuJoCo rounds through their cache, or the paper's one time step
+        self.physics = AbstractRounds(self.n) if self.abstract else self._physics_runner(cfg)
         self.tau_ref = self.physics.tau_ref()
-        obs_dim = self.bits + 1 + self.m + 2
+        paper = cfg.observation == "paper"  # Table II's sizes: z = (bits, c^A, c^W), s = (c^A, c^W)
+        obs_dim = self.bits + 1 + self.m + (0 if paper else 2)
+        state_dim = self.n + self.m if paper else 2 * self.n + self.m + 2
         self._obs_space = spaces.Box(0.0, 1.0, shape=(obs_dim,), dtype=np.float32)
         self._act_space = spaces.Discrete(self.n_actions)
-        self.state_space = spaces.Box(0.0, 1.0, shape=(2 * self.n + self.m + 2,), dtype=np.float32)
+        self.state_space = spaces.Box(0.0, 1.0, shape=(state_dim,), dtype=np.float32)
         self._index_bits = O.index_bits(self.n, self.bits)
         self.c_amr_max = float(sc.constants["amr_capacity"])
         self.c_wh_max = np.array([w.capacity for w in sc.warehouses])
@@ -108,6 +115,20 @@ class FactoryEnv(ParallelEnv):
             self.physics.event_callback = self._physics_event
             self.physics.replay_events = cfg.debug_replay
         self._init_state()
+
+    def _physics_runner(self, cfg: FactoryConfig):
+        """The MuJoCo rounds of the floor plan, through the physics cache (imported here, so
+        that the abstract factory never loads MuJoCo)."""
+        from factory3d.rounds.cache import RoundCache
+        from factory3d.rounds.physics import PhysicsRunner
+
+        physics = PhysicsRunner(
+            self.scenario,
+            drive=cfg.drive,
+            frame_interval=cfg.frame_interval if cfg.render_mode else None,
+        )
+        physics.cache = RoundCache.open(cfg.physics_cache, physics.digest, self.n)
+        return physics
 
     # -- PettingZoo API ----------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -136,7 +157,10 @@ class FactoryEnv(ParallelEnv):
         dest, level, qc = decoded.T
         self.current_errand = (dest, qc)
         try:
-            result = self.physics.run_round(self.joint_errands(dest, qc), self._frame_callback)
+            if self.abstract:
+                result = self.physics.run_round(self.n)
+            else:
+                result = self.physics.run_round(self.joint_errands(dest, qc), self._frame_callback)
         except PhysicsError as exc:
             path = self._debug_image("fault", list(range(self.n)))
             raise PhysicsError(f"{exc}; debug image {path}" if path else str(exc)) from None
@@ -156,6 +180,8 @@ class FactoryEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The centralised critic's state ``s`` (see :mod:`factory3d.env.observation`)."""
+        if self.config.observation == "paper":
+            return O.paper_state(self.c_amr / self.c_amr_max, self.c_wh / self.c_wh_max)
         return O.state(
             self.c_amr / self.c_amr_max,
             self.last_delay,
@@ -197,8 +223,13 @@ class FactoryEnv(ParallelEnv):
         digits = np.array([(index // (2 * self.m) ** k) % (2 * self.m) for k in range(self.n)])
         return digits // 2, digits % 2
 
+    def _need_physics(self, what: str) -> None:
+        if self.abstract:
+            raise ActionError(f"{what}: the abstract factory has no errands or physics rounds")
+
     def round_key(self, dest, qc) -> str:
         """The physics cache's key of joint errand ``(dest, qc)`` (see ``PhysicsRunner``)."""
+        self._need_physics("round_key")
         return self.physics.round_key(self.joint_errands(np.asarray(dest), np.asarray(qc)))
 
     def run_errand(self, dest, qc) -> tuple[RoundResult, bool]:
@@ -258,6 +289,7 @@ class FactoryEnv(ParallelEnv):
     def joint_errands(self, dest, qc) -> list[Errand]:
         """One :class:`Errand` per AMR k: [QC bay, defect point if ``qc[k]``], the dock of
         warehouse ``dest[k]``, its home bay: the stops of one decision (docs/model.md)."""
+        self._need_physics("joint_errands")
         sc, c = self.scenario, self.scenario.constants
         out = []
         for k in range(self.n):
@@ -301,11 +333,12 @@ class FactoryEnv(ParallelEnv):
         self.c_amr, amr_over, _ = L.clip_load(remaining, 0.0, intake, self.c_amr_max)
         kept = intake - amr_over
         self.p_amr = L.mix_precision(remaining, prec, kept, p_new)
-        u_q = L.precision_utility(prec)
-        u_d = L.delay_utility(result.travel_time, self.tau_ref, qc, c["tau_qual"])
-        u_b = L.amr_balance_utility(amr_over, amr_under, self.c_amr_max)
-        u_w = L.warehouse_balance_utility(wh_over, wh_under, self.c_wh_max)
         cfg = self.config
+        u_q = L.precision_utility(prec, shifted=cfg.precision_utility == "shifted")
+        u_d = L.delay_utility(result.travel_time, self.tau_ref, qc, c["tau_qual"])
+        per_kg = cfg.balance_units == "kg"
+        u_b = L.amr_balance_utility(amr_over, amr_under, 1.0 if per_kg else self.c_amr_max)
+        u_w = L.warehouse_balance_utility(wh_over, wh_under, 1.0 if per_kg else self.c_wh_max)
         r = L.reward(u_q, u_d, u_b, u_w, cfg.w_d, cfg.w_b, cfg.w_W)
         self.last_delay = u_d
         metrics = {
@@ -352,6 +385,7 @@ class FactoryEnv(ParallelEnv):
             self.c_wh / self.c_wh_max,
             self.p_amr,
             self.t / self.horizon,
+            paper=self.config.observation == "paper",
         )
 
     def _infos(self, metrics: dict, result: RoundResult, done: bool) -> dict:
@@ -422,10 +456,26 @@ class FactoryEnv(ParallelEnv):
 
     def _get_renderer(self):
         if self._renderer is None:
-            from factory3d.render.renderer import FactoryRenderer
-
-            self._renderer = FactoryRenderer(self)
+            self._renderer = self.make_renderer()
         return self._renderer
+
+    def make_renderer(
+        self, width: int = 640, height: int = 480, camera: str = "overview", quality: str = "fast"
+    ):
+        """A renderer of this env: the 3-D :class:`~factory3d.render.renderer.FactoryRenderer`,
+        or the abstract factory's :class:`~factory3d.render.schematic.SchematicRenderer` (which
+        has one view: ``camera`` and ``quality`` do not apply and are refused if not default)."""
+        if self.abstract:
+            from factory3d.render.schematic import SchematicRenderer
+
+            if camera != "overview":
+                raise ScenarioError(
+                    f"camera {camera!r}: the abstract factory has only its schematic view"
+                )
+            return SchematicRenderer(self, width, height)
+        from factory3d.render.renderer import FactoryRenderer
+
+        return FactoryRenderer(self, width, height, camera, quality)
 
     # -- viewers ------------------------------------------------------------------------------
     def round_snapshot(self) -> dict:

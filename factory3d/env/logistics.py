@@ -72,10 +72,11 @@ def quality_control(load, precision, q):
     return load - defects, np.where(q, 1.0, precision), defects
 
 
-def precision_utility(precision):
+def precision_utility(precision, shifted: bool = True):
     """Eq. 2, shifted to be <= 0: ``u^q = TP / (TP + FP) - 1`` (the precision of the load the
-    AMR conveys, minus the best possible). The shift keeps ``r <= 0`` and leaves its gradient."""
-    return np.asarray(precision, float) - 1.0
+    AMR conveys, minus the best possible). The shift keeps ``r <= 0`` and leaves its gradient.
+    ``shifted=False``: eq. 2 as printed, ``u^q = TP / (TP + FP)`` (then ``r`` can be > 0)."""
+    return np.asarray(precision, float) - (1.0 if shifted else 0.0)
 
 
 def delay_utility(tau_trip, tau_ref, q, tau_qual):

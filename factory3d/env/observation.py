@@ -21,6 +21,7 @@ __all__ = [
     "episode_summary",
     "index_bits",
     "observations",
+    "paper_state",
     "round_infos",
     "state",
 ]
@@ -44,15 +45,18 @@ def observations(
     warehouse_fill: np.ndarray,
     precision: np.ndarray,
     progress: float,
+    paper: bool = False,
 ) -> dict[str, np.ndarray]:
     """Every agent's ``z^n`` (float32): index bits, own load / c^A_max, warehouse loads /
-    c^W_max, own load's precision, t / T."""
+    c^W_max, own load's precision, t / T; ``paper``: the first three only, the paper's
+    ``z^n = {n_2, c^{A,n}} u {c^{W,m}}`` (Table II: 6 entries for N = 6, M = 2)."""
     wh = warehouse_fill.astype(np.float32)
-    t = np.float32(progress)
+    extra = [] if paper else [np.float32(precision[k]) for k in range(len(agents))]
+    t = [] if paper else [np.float32(progress)]
     return {
-        agent: np.concatenate(
-            [bits[k], [np.float32(amr_fill[k])], wh, [np.float32(precision[k]), t]]
-        ).astype(np.float32)
+        agent: np.concatenate([bits[k], [np.float32(amr_fill[k])], wh, extra[k : k + 1], t]).astype(
+            np.float32
+        )
         for k, agent in enumerate(agents)
     }
 
@@ -70,6 +74,12 @@ def state(
     return np.concatenate([amr_fill, delay, warehouse_fill, [mean_precision, progress]]).astype(
         np.float32
     )
+
+
+def paper_state(amr_fill: np.ndarray, warehouse_fill: np.ndarray) -> np.ndarray:
+    """Table II's 8-entry state (N = 6, M = 2): AMR loads / c^A_max, warehouse loads / c^W_max.
+    (The text's ``s_t`` also lists the delays ``u^d``, which would make it 14.)"""
+    return np.concatenate([amr_fill, warehouse_fill]).astype(np.float32)
 
 
 def episode_summary(totals: dict, horizon: int, reward_total: float) -> dict:

@@ -19,7 +19,7 @@ from factory3d.floorplan.planner import Footprint
 from factory3d.floorplan.stations import CONSTANTS, MAX_EXTENT, STATION_KINDS, Station
 from factory3d.numerics import place
 
-__all__ = ["parse_mjcf"]
+__all__ = ["capacity", "check_n_amrs", "parse_mjcf", "read_constants"]
 
 
 @contextmanager
@@ -51,18 +51,7 @@ def parse_mjcf(path: Path, n_amrs: int | None) -> dict:
     footprints, names = _footprints(model, data, where)
     stations = _stations(model, data, where, constants, capacities)
     spawns = sorted(stations["spawn"], key=lambda s: _spawn_key(s.name))
-    if n_amrs is not None:
-        lo, hi = CONSTANTS["n_amrs"][1:3]
-        if not (isinstance(n_amrs, int | np.integer) and lo <= n_amrs <= hi):
-            raise ScenarioError(
-                f"{where}: n_amrs must be an integer in [{lo:g}, {hi:g}], got {n_amrs!r}"
-            )
-        constants["n_amrs"] = int(n_amrs)
-    if constants["n_amrs"] > len(spawns):
-        raise ScenarioError(
-            f"{where}: n_amrs = {int(constants['n_amrs'])} but the floor plan has only "
-            f"{len(spawns)} <site name='spawn:k'> poses"
-        )
+    check_n_amrs(constants, n_amrs, len(spawns), where)
     for kind in ("pickup", "qc", "defect"):
         if len(stations[kind]) > 1:
             raise ScenarioError(f"{where}: more than one <site name='{kind}'>")
@@ -79,6 +68,23 @@ def parse_mjcf(path: Path, n_amrs: int | None) -> dict:
         footprints=footprints,
         obstacle_names=names,
     )
+
+
+def check_n_amrs(constants: dict, n_amrs: int | None, n_spawns: int, where: str) -> None:
+    """Apply the ``n_amrs`` override to ``constants``; one line if it is out of range or more
+    than the floor plan's ``n_spawns`` spawn poses."""
+    if n_amrs is not None:
+        lo, hi = CONSTANTS["n_amrs"][1:3]
+        if not (isinstance(n_amrs, int | np.integer) and lo <= n_amrs <= hi):
+            raise ScenarioError(
+                f"{where}: n_amrs must be an integer in [{lo:g}, {hi:g}], got {n_amrs!r}"
+            )
+        constants["n_amrs"] = int(n_amrs)
+    if constants["n_amrs"] > n_spawns:
+        raise ScenarioError(
+            f"{where}: n_amrs = {int(constants['n_amrs'])} but the floor plan has only "
+            f"{n_spawns} <site name='spawn:k'> poses"
+        )
 
 
 def _load(path: Path):
@@ -134,7 +140,7 @@ def _stations(model, data, where: str, constants: dict, capacities: dict) -> dic
                 f"{where}: <site name='{full}'>: position is not finite or too large"
             )
         yaw = math.atan2(mat[1, 0], mat[0, 0])
-        cap = _capacity(label, capacities, constants, where) if kind == "warehouse" else 0.0
+        cap = capacity(label, capacities, constants, where) if kind == "warehouse" else 0.0
         stations[kind].append(Station(name, kind, pos, yaw, float(model.site_size[i][0]), cap))
     if capacities:
         extra = next(iter(capacities))
@@ -147,7 +153,9 @@ def _stations(model, data, where: str, constants: dict, capacities: dict) -> dic
     return stations
 
 
-def _capacity(label: str, capacities: dict, constants: dict, where: str) -> float:
+def capacity(label: str, capacities: dict, constants: dict, where: str) -> float:
+    """Warehouse ``label``'s capacity (its ``capacity:<label>`` numeric, else the default),
+    taken out of ``capacities``."""
     cap = capacities.pop(label, constants["warehouse_capacity"])
     if not (math.isfinite(cap) and cap > 0):
         raise ScenarioError(
@@ -162,14 +170,24 @@ def _spawn_key(name: str):
 
 
 def _constants(model, where: str) -> tuple[dict[str, float], dict[str, float]]:
+    items = []
+    for i in range(model.nnumeric):
+        adr, size = model.numeric_adr[i], model.numeric_size[i]
+        items.append(
+            (model.numeric(i).name, [float(v) for v in model.numeric_data[adr : adr + size]])
+        )
+    return read_constants(items, where)
+
+
+def read_constants(items, where: str) -> tuple[dict[str, float], dict[str, float]]:
+    """The scenario constants (defaults where absent) and the warehouse capacities of a floor
+    plan's ``<numeric name=... data=...>`` elements, given as ``(name, values)`` pairs; an
+    unknown name or a value out of range raises :class:`ScenarioError` naming the element."""
     constants = {k: float(v[0]) for k, v in CONSTANTS.items()}
     capacities: dict[str, float] = {}
-    for i in range(model.nnumeric):
-        name = model.numeric(i).name
-        adr, size = model.numeric_adr[i], model.numeric_size[i]
-        values = model.numeric_data[adr : adr + size]
+    for name, values in items:
         if name.startswith("capacity:"):
-            capacities[name.partition(":")[2]] = float(values[0]) if size else float("nan")
+            capacities[name.partition(":")[2]] = float(values[0]) if values else float("nan")
             continue
         if name not in CONSTANTS:
             raise ScenarioError(
@@ -177,7 +195,7 @@ def _constants(model, where: str) -> tuple[dict[str, float], dict[str, float]]:
                 f"(known: capacity:<warehouse>, {', '.join(CONSTANTS)})"
             )
         _, lo, hi, integer, _ = CONSTANTS[name]
-        v = float(values[0]) if size else float("nan")
+        v = float(values[0]) if values else float("nan")
         if not (math.isfinite(v) and lo <= v <= hi) or (integer and v != int(v)):
             kind = "an integer" if integer else "a number"
             raise ScenarioError(

@@ -11,7 +11,6 @@ Collision bits after composition: floor 1; static obstacles and chassis 2; wheel
 
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass
 
 import mujoco
@@ -21,15 +20,9 @@ from dm_control import mjcf
 from factory3d.errors import ScenarioError
 from factory3d.fleet.drives import Drive, drive_model
 from factory3d.floorplan.scenario import ASSETS, Scenario
+from factory3d.palette import amr_colors
 
-__all__ = ["FactoryModel", "amr_colors", "compose"]
-
-
-def amr_colors(n: int) -> np.ndarray:
-    """Distinct, saturated RGBA colours for n robots."""
-    return np.array(
-        [[*colorsys.hsv_to_rgb((0.07 + k / max(n, 1)) % 1, 0.85, 0.95), 1] for k in range(n)]
-    )
+__all__ = ["FactoryModel", "compose"]
 
 
 @dataclass

@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     i = ss.add_parser("info", help="where the cache is and how many rounds it holds")
     for q in (w, i):
         q.add_argument("--scenario", default="lcd_factory", help="floor plan name or MJCF path")
-        q.add_argument("--drive", default="planar", help="planar or wheels")
+        q.add_argument("--drive", default="planar", choices=["planar", "wheels"])
         q.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the plan's)")
         add_physics_cache_flag(q)
     w.add_argument("--workers", type=int, default=1, help="processes simulating (default 1)")

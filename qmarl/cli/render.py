@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="frames per simulated second instead of --speed (speed = fps / sim-fps)",
     )
     p.add_argument("--quality", choices=["fast", "high"], default="fast")
-    p.add_argument("--drive", choices=["planar", "wheels"], default=None)
+    p.add_argument("--drive", choices=["planar", "wheels", "abstract"], default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="the .mp4 file to write")
     p.add_argument("--frames", default=None, help="also write every frame as PNG into this folder")
@@ -63,11 +63,9 @@ def register_defaults(**values) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    import factory3d
-
     speed = _speed(args)
     env, policy = _env_and_policy(args, speed)
-    renderer = factory3d.FactoryRenderer(env, args.width, args.height, args.camera, args.quality)
+    renderer = env.make_renderer(args.width, args.height, args.camera, args.quality)
     env.set_renderer(renderer)
     video = _Video(Path(args.out), args.fps, args.frames)
     renderer.sink = video.append
@@ -80,9 +78,14 @@ def run(args: argparse.Namespace) -> int:
         raise
     finally:
         env.close()
+    what = (
+        f"{args.episodes * env.horizon} rounds of the abstract factory"
+        if env.abstract
+        else f"{simulated:.0f} s simulated, {speed:g}x"
+    )
     print(
         f"wrote {video.out}: {video.count} frames at {args.fps} fps ({video.count / args.fps:.1f} s "
-        f"of video of {simulated:.0f} s simulated, {speed:g}x) in {time.perf_counter() - t0:.1f} s"
+        f"of video of {what}) in {time.perf_counter() - t0:.1f} s"
     )
     return 0
 

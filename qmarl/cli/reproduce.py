@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ray-address", default=None, help="join an existing Ray cluster")
     p.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
     p.add_argument("--scenario", default="lcd_factory")
-    p.add_argument("--drive", choices=["planar", "wheels"], default="planar")
+    p.add_argument("--drive", choices=["planar", "wheels", "abstract"], default="planar")
     p.set_defaults(run=run)
 
 
