@@ -16,6 +16,11 @@ row (one thread, no debug images, alone). Warm the cache first (``qmarl physics 
 
     python scripts/bench_train.py [--config configs/proposed.toml] [--updates 50] [--repeats 3]
     python scripts/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
+    python scripts/bench_train.py --drives --updates 10   # the abstract factory vs the planar drive
+
+``--drives`` compares the environment time per training episode of the paper's abstract
+factory (``--drive abstract``) with the planar drive's on a warm cache, on a cold one (a fresh
+cache file) and with the cache off; the abstract factory with and without a cache.
 """
 
 from __future__ import annotations
@@ -104,6 +109,49 @@ def bench_training(args) -> None:
             )
 
 
+def bench_drives(args) -> None:
+    rows = [  # (drive, physics cache: warm = the user's, cold = a fresh file, or off)
+        ("planar", "warm"),
+        ("planar", "cold"),
+        ("planar", "off"),
+        ("abstract", "warm"),
+        ("abstract", "off"),
+    ]
+    print(
+        f"qmarl train --config {args.config} --updates {args.updates}, median of {args.repeats} "
+        "fresh processes; env [s] is the time spent stepping environments"
+    )
+    print("| drive | physics cache | wall [s] | env [s] | env per episode [ms] | env / first row |")
+    print("|---|---|---|---|---|---|")
+    first = None
+    with tempfile.TemporaryDirectory() as d:
+        for drive, cache in rows:
+            runs = []
+            for r in range(args.repeats):
+                out = Path(d) / f"{drive}-{cache}-{r}"
+                argv = ["train", "--config", args.config, "--updates", str(args.updates)]
+                argv += ["--drive", drive, "--out", str(out), "--force", "--quiet"]
+                if cache == "cold":
+                    argv += ["--physics-cache", str(Path(d) / f"cold{r}.sqlite")]
+                elif cache == "off":
+                    argv += ["--physics-cache", "off"]
+                runs.append(_finish(*_start(argv)))
+            m = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
+            episodes = args.updates * _envs(args.config)
+            first = first or m["env"]
+            print(
+                f"| {drive} | {cache} | {m['wall']:.1f} | {m['env']:.2f} | "
+                f"{1000 * m['env'] / episodes:.1f} | {m['env'] / first:.3f} |",
+                flush=True,
+            )
+
+
+def _envs(config: str) -> int:
+    from qmarl.config import load_config
+
+    return load_config(config).envs
+
+
 def bench_first_contact(args) -> None:
     """Start-up as a newcomer meets it: ``qmarl --help``, ``--version`` and a one-episode
     ``comp4`` run on a warm cache (medians of ``--repeats`` fresh processes)."""
@@ -130,9 +178,12 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--first-contact", action="store_true", help="start-up times instead")
+    ap.add_argument("--drives", action="store_true", help="abstract vs planar, cold and warm")
     args = ap.parse_args()
     if args.first_contact:
         bench_first_contact(args)
+    elif args.drives:
+        bench_drives(args)
     else:
         bench_training(args)
 

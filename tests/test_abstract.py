@@ -90,8 +90,10 @@ def test_readings_change_the_utilities_as_documented():
         _, _, _, _, infos = env.step({a: env.encode_action(0, 1, 0) for a in env.agents})
         return infos
 
-    base, literal, kg = round_terms(), round_terms(precision_utility="paper"), round_terms(
-        balance_units="kg"
+    base, literal, kg = (
+        round_terms(),
+        round_terms(precision_utility="paper"),
+        round_terms(balance_units="kg"),
     )
     for a in base:
         assert literal[a]["u_q"] == pytest.approx(base[a]["u_q"] + 1.0)  # eq. 2 unshifted

@@ -74,6 +74,26 @@ def test_quick_reproduction_writes_a_complete_report_and_resumes(tmp_path):
     } == stamps  # nothing re-ran
 
 
+def test_reproduction_runs_each_scheme_with_its_config_on_the_abstract_factory(tmp_path):
+    # --config tuned: every scheme's own configs/<scheme>.toml; paper: configs/paper.toml
+    for config, advantage in (("tuned", "gae"), ("paper", "td")):
+        out = tmp_path / config
+        r = _reproduce(out, "--drive", "abstract", "--config", config, "--experiments", "fig4")
+        assert r.returncode == 0, r.stderr[-3000:]
+        run_cfg = (out / "runs" / "comp3_s0" / "config.toml").read_text()
+        assert f'advantage = "{advantage}"' in run_cfg and 'drive = "abstract"' in run_cfg
+        results = json.loads((out / "results.json").read_text())
+        assert results["setting"] == {
+            "factory": "lcd_factory",
+            "drive": "abstract",
+            "config": config,
+        }
+        assert set(results["fig4_final"]) == {"proposed", "comp1", "comp2", "comp3", "comp4"}
+        assert results["fig4_final"]["comp4"]["paper"] == [-200.0, -200.0]
+        report = (out / "report.md").read_text()
+        assert f"config `{config}`" in report and "| comp4 | " in report and "| -200 |" in report
+
+
 @pytest.mark.slow
 def test_ray_backend_gives_the_same_numbers_as_local(tmp_path):
     pytest.importorskip("ray")

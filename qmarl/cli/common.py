@@ -21,6 +21,9 @@ RECORDED_ENV = (
     "w_b",
     "w_W",
     "precisions",
+    "observation",
+    "precision_utility",
+    "balance_units",
 )
 
 
@@ -30,7 +33,8 @@ def env_factory(cfg: TrainConfig, **extra):
 
     kwargs = dict(cfg.env)
     scenario = str(kwargs.pop("scenario", "lcd_factory"))
-    factory3d.load_scenario(scenario)  # fail early, with the scenario's own message
+    if kwargs.get("drive") != "abstract":  # (the abstract factory never compiles the plan)
+        factory3d.load_scenario(scenario)  # fail early, with the scenario's own message
     return functools.partial(factory3d.make_env, scenario, **(kwargs | extra))
 
 

@@ -25,15 +25,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ray-address", default=None, help="join an existing Ray cluster")
     p.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
     p.add_argument("--scenario", default="lcd_factory")
-    p.add_argument("--drive", choices=["planar", "wheels", "abstract"], default="planar")
+    p.add_argument(
+        "--drive",
+        choices=["planar", "wheels", "abstract"],
+        default=None,
+        help="planar (default), wheels, or abstract: the paper's own factory, no physics",
+    )
+    p.add_argument(
+        "--config",
+        default="paper",
+        help="paper (configs/paper.toml for every scheme: the paper's Algorithm 1 and Table II, "
+        "the default), tuned (each scheme's configs/<scheme>.toml) or a TOML file",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import factory3d
     from qmarl.cli.common import env_factory
-    from qmarl.config import TrainConfig
-    from qmarl.reproduce import FIG5_PHASE_ROUNDS, Profile, reproduce
+    from qmarl.reproduce import FIG5_PHASE_ROUNDS, SCHEME_ORDER, Profile, reproduce
 
     for key in ("seeds", "episodes", "eval_episodes", "rounds", "fig5_runs", "workers"):
         v = getattr(args, key)
@@ -51,16 +61,45 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         ray_address=args.ray_address,
     )
-    factory3d.load_scenario(args.scenario)
+    bases = _bases(args)
+    if bases[SCHEME_ORDER[0]].env.get("drive") != "abstract":
+        factory3d.load_scenario(args.scenario)  # fail early, with the scenario's own message
     schedule = factory3d.PrecisionSchedule.robustness(FIG5_PHASE_ROUNDS)
     results = reproduce(
         args.out,
         profile,
         env_fn=env_factory,
         fig5_options={"precision_schedule": schedule},
-        base=TrainConfig(env={"scenario": args.scenario, "drive": args.drive}),
+        base=bases,
+        setting={
+            "factory": args.scenario,
+            "drive": bases[SCHEME_ORDER[0]].env.get("drive", "planar"),
+            "config": args.config,
+        },
         command="qmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
         versions={"factory3d": factory3d.__version__},
     )
     print(f"wrote {args.out}/report.md and results.json in {results['wall_time_s'] / 60:.1f} min")
     return 0
+
+
+def _bases(args: argparse.Namespace) -> dict:
+    """Each scheme's training config: ``--config`` (paper, tuned or a file) with the command
+    line's scenario and drive."""
+    from qmarl.config import CONFIG_DIR, default_config_path, load_config
+    from qmarl.reproduce import SCHEME_ORDER
+
+    out = {}
+    for scheme in SCHEME_ORDER:
+        if args.config == "tuned":
+            path = default_config_path(scheme)
+        elif args.config == "paper":
+            path = CONFIG_DIR / "paper.toml"
+        else:
+            path = args.config
+        cfg = load_config(path)
+        cfg.env = (
+            cfg.env | {"scenario": args.scenario} | ({"drive": args.drive} if args.drive else {})
+        )
+        out[scheme] = cfg.validate(str(path))
+    return out

@@ -43,7 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="cpu or cuda")
     p.add_argument("--grad", help="backprop or parameter_shift (quantum circuits)")
-    p.add_argument("--drive", help="planar, wheels or abstract (the paper's own factory, no physics)")
+    p.add_argument(
+        "--drive", help="planar, wheels or abstract (the paper's own factory, no physics)"
+    )
     p.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the floor plan's)")
     p.add_argument("--episode-rounds", dest="episode_rounds", type=int, help="rounds per episode")
     p.add_argument("--out", default="runs/latest", help="run directory (default runs/latest)")

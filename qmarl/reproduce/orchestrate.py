@@ -25,16 +25,18 @@ def reproduce(
     profile: Profile,
     env_fn: Callable,
     fig5_options: dict,
-    base: TrainConfig | None = None,
+    base: TrainConfig | dict[str, TrainConfig] | None = None,
     command: str = "",
     versions: dict | None = None,
     log: Callable = print,
+    setting: dict | None = None,
 ) -> dict:
     """Run ``profile``'s experiments into ``out``; returns the results dictionary.
 
     ``env_fn(cfg, **overrides)`` builds the environment (the CLI supplies it), ``fig5_options``
     are the reset options of the robustness experiment (its precision schedule, in phases of
-    ``FIG5_PHASE_ROUNDS`` rounds), ``base`` the training config every run starts from.
+    ``FIG5_PHASE_ROUNDS`` rounds), ``base`` the training config every run starts from, or one
+    per scheme (``{scheme: TrainConfig}``: the tuned configs differ by scheme).
     """
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -48,6 +50,7 @@ def reproduce(
         "rounds": profile.rounds,
         "backend": profile.backend,
         "experiments": list(profile.experiments),
+        "setting": setting or {},
     }
     try:
         if profile.needs_runs:
@@ -56,6 +59,8 @@ def reproduce(
                 {"scheme": e["scheme"], "seed": e["seed"], "summary": e["summary"]} for e in evals
             ]
             results["table4"] = R.table4(evals)
+            if "fig4" in profile.experiments:
+                results["fig4_final"] = R.fig4_final(out, profile.seeds)
         if "fig5" in profile.experiments:
             results["fig5"] = _fig5(out, profile, runner, env_fn, fig5_options, log)
         if "fig6" in profile.experiments:
@@ -74,16 +79,19 @@ def reproduce(
     return results
 
 
-def run_config(base: TrainConfig, profile: Profile, scheme: str, seed: int) -> TrainConfig:
+def run_config(
+    base: TrainConfig | dict[str, TrainConfig], profile: Profile, scheme: str, seed: int
+) -> TrainConfig:
     """The validated training config of the (scheme, seed) run: the profile's training
     episodes as whole updates of ``base.envs`` episodes each (rounded up)."""
+    base = base[scheme] if isinstance(base, dict) else base
     rounds = {"episode_rounds": profile.rounds} if profile.rounds else {}
     updates = -(-profile.episodes // base.envs)
     changes = {"scheme": scheme, "seed": seed, "updates": updates}
     return TrainConfig(**(vars(base) | changes | {"env": base.env | rounds})).validate()
 
 
-def _train_runs(out: Path, profile: Profile, runner, env_fn, base: TrainConfig, log) -> list:
+def _train_runs(out: Path, profile: Profile, runner, env_fn, base, log) -> list:
     calls = [
         (
             vars(run_config(base, profile, scheme, seed)),

@@ -118,6 +118,36 @@ def fig5_summary(fig5: dict, phase_rounds: int) -> dict:
 
 
 # -- figures ---------------------------------------------------------------------------------
+# Fig. 4(a)'s final total rewards as the paper states them (§V-B): (low, high) of the range
+PAPER_FINAL_REWARD = {
+    "proposed": (-37.0, -37.0),
+    "comp1": (-240.0, -205.0),
+    "comp2": (-240.0, -205.0),
+    "comp3": (-47.0, -27.0),  # "similar performance to the proposed scheme (+-10)"
+    "comp4": (-200.0, -200.0),  # "the expected value of the total reward when a random walk"
+}
+FINAL_SHARE = 0.1  # the final value of a training curve: the mean of its last 10 % of updates
+
+
+def fig4_final(out: Path, seeds: int) -> dict:
+    """Per scheme: the final training total reward (mean of each run's last ``FINAL_SHARE`` of
+    updates), mean and 95 % CI across seeds, beside the paper's final value."""
+    from qmarl.runlog import RunDir
+
+    table = {}
+    for scheme in SCHEME_ORDER:
+        finals = []
+        for seed in range(seeds):
+            run = RunDir(out / "runs" / f"{scheme}_s{seed}")
+            if run.metrics.exists():
+                rows = [float(r["total_reward"]) for r in run.read_metrics()]
+                finals.append(float(np.mean(rows[-max(1, round(FINAL_SHARE * len(rows))) :])))
+        if finals:
+            mean, ci = confidence_interval(finals)
+            table[scheme] = {"mean": mean, "ci95": ci, "paper": PAPER_FINAL_REWARD[scheme]}
+    return table
+
+
 def figures(out: Path, results: dict, phase_rounds: int) -> None:
     """Write the PNG figures of every experiment in ``results`` into ``out``."""
     import matplotlib
@@ -152,16 +182,25 @@ def _fig4(out: Path, seeds: int) -> None:
             for seed in range(seeds):
                 run = RunDir(out / "runs" / f"{scheme}_s{seed}")
                 if run.metrics.exists():
-                    curves.append([float(r[key]) for r in run.read_metrics()])
+                    rows = run.read_metrics()
+                    curves.append([float(r[key]) for r in rows])
+                    episodes = [int(r["episodes"]) for r in rows]
             if not curves:
                 continue
             n = min(len(c) for c in curves)
             arr = np.asarray([c[:n] for c in curves])
-            x = np.arange(1, n + 1)
-            ax.plot(x, arr.mean(0), label=scheme)
-            ax.fill_between(x, arr.min(0), arr.max(0), alpha=0.2)
-        ax.set_title(TABLE4_LABELS.get(key, "(total) reward"), fontsize=9)
-        ax.set_xlabel("update")
+            x = np.asarray(episodes[:n])
+            (line,) = ax.plot(x, arr.mean(0), label=scheme, lw=1.0)
+            ax.fill_between(x, arr.min(0), arr.max(0), alpha=0.2, color=line.get_color())
+            if key == "total_reward":  # the paper's final value (a band where it gives a range)
+                lo, hi = PAPER_FINAL_REWARD[scheme]
+                ax.axhspan(lo, hi + 0.5, xmin=0.92, color=line.get_color(), alpha=0.6)
+        ax.set_title(
+            TABLE4_LABELS.get(key, "(total) reward")
+            + (" (bars at the right: the paper's final values)" if key == "total_reward" else ""),
+            fontsize=9,
+        )
+        ax.set_xlabel("training episode")
         ax.legend(fontsize=7)
         fig.tight_layout()
         _save(fig, out, f"fig4_{key}.png")
@@ -221,8 +260,12 @@ def report(results: dict, phase_rounds: int) -> str:
         "Versions: " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()),
         "",
     ]
+    if results.get("setting"):
+        lines += ["Setting: " + ", ".join(f"{k} `{v}`" for k, v in results["setting"].items()), ""]
     if "table4" in results:
         lines += _table4_md(results["table4"])
+    if results.get("fig4_final"):
+        lines += _final_md(results["fig4_final"])
     if "fig4" in results["experiments"]:
         lines += ["## Fig. 4: training curves (mean, band min..max across seeds)", ""]
         lines += [f"![{k}](fig4_{k}.png)" for k in ROWS] + [""]
@@ -231,6 +274,22 @@ def report(results: dict, phase_rounds: int) -> str:
     if "fig6" in results:
         lines += _fig6_md(results["fig6"])
     return "\n".join(lines) + "\n"
+
+
+def _final_md(final: dict) -> list[str]:
+    lines = [
+        "## Fig. 4(a): final training reward (mean of the last 10 % of updates; mean +- 95 % CI "
+        "across seeds) beside the paper's",
+        "",
+        "| scheme | ours | paper |",
+        "|---|---|---|",
+    ]
+    for scheme, row in final.items():
+        ci = "" if math.isnan(row["ci95"]) else f" +- {row['ci95']:.1f}"
+        lo, hi = row["paper"]
+        paper = f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}"
+        lines.append(f"| {scheme} | {row['mean']:.1f}{ci} | {paper} |")
+    return [*lines, ""]
 
 
 def _table4_md(table: dict) -> list[str]:
