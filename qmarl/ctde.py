@@ -82,8 +82,8 @@ class Trainer:
             self.pool = pool
             actor, critic, target = build_models(cfg, pool.sizes)
             self.actor, self.critic, self.target = actor, critic, target
-            n, o, _, a = pool.sizes
-            self.layout = FactoryLayout.from_sizes(n, o, a) if cfg.credit == "factors" else None
+            n, o, st, a = pool.sizes
+            self.layout = FactoryLayout.from_sizes(n, o, a, st) if cfg.credit == "factors" else None
             opt_a, opt_c = _optimizers(cfg, actor, critic)
             gen = torch.Generator().manual_seed(cfg.seed)
             policy = Policy(actor, cfg.device, gen)

@@ -43,17 +43,29 @@ class FactoryLayout:
     bits: int
     n_warehouses: int
     n_levels: int
+    full: bool = True
+    """the full observation (with precision and t / T); False: the paper's Table II sizes,
+    ``observation = "paper"`` (index bits, own load, warehouse loads)"""
 
     @classmethod
-    def from_sizes(cls, n_agents: int, n_obs: int, n_actions: int) -> FactoryLayout:
+    def from_sizes(
+        cls, n_agents: int, n_obs: int, n_actions: int, n_state: int | None = None
+    ) -> FactoryLayout:
+        """The layout whose sizes these are: the full observation (state ``2 N + M + 2``) or
+        the paper's (observation two entries fewer, state ``N + M``); the state size tells them
+        apart (without it, the full one where it fits)."""
         bits = max(1, math.ceil(math.log2(max(n_agents, 1))))
-        m = n_obs - bits - 3
-        if m < 1 or n_actions % (2 * m):
-            raise ConfigError(
-                f"observation size {n_obs} and {n_actions} actions for {n_agents} agents do not "
-                "follow the factory layout (index bits, own load, warehouse loads, precision, t/T)"
-            )
-        return cls(n_agents, bits, m, n_actions // (2 * m))
+        for full, extra in ((True, 3), (False, 1)):
+            m = n_obs - bits - extra
+            state_m = None if n_state is None else n_state - n_agents * (2 if full else 1)
+            if full and state_m is not None:
+                state_m -= 2
+            if m >= 1 and n_actions % (2 * m) == 0 and state_m in (None, m):
+                return cls(n_agents, bits, m, n_actions // (2 * m), full)
+        raise ConfigError(
+            f"observation size {n_obs} and {n_actions} actions for {n_agents} agents do not "
+            "follow the factory layout (index bits, own load, warehouse loads[, precision, t/T])"
+        )
 
     @property
     def own_load(self) -> int:
@@ -65,6 +77,10 @@ class FactoryLayout:
 
     @property
     def precision(self) -> int:
+        if not self.full:
+            raise ConfigError(
+                "the paper's observation (observation = 'paper') has no precision entry"
+            )
         return self.bits + 1 + self.n_warehouses
 
     @property
@@ -85,7 +101,7 @@ class FactoryLayout:
         choice of it depends on: the warehouse loads and the index bits (which AMR goes where),
         the AMR's own load (how much it can convey), the load's precision (whether QC pays)."""
         wh = list(range(self.warehouses.start, self.warehouses.stop))
-        return [wh + list(range(self.bits)), [self.own_load], [self.precision]]
+        return [wh + list(range(self.bits)), [self.own_load], [self.precision] if self.full else []]
 
     def lightcone_order(self, n_qubits: int, radius: int, readout: list[list[int]]) -> list[int]:
         """A wiring of the observation onto the qubits: ``order[q]`` is the entry encoded on

@@ -100,8 +100,8 @@ def _quantum_actor(
 ) -> QuantumActor:
     """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``,
     ``wiring`` of the observation onto the qubits)."""
-    n, o, _, a = sizes
-    layout = FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+    n, o, st, a = sizes
+    layout = FactoryLayout.from_sizes(n, o, a, st) if readout == "factored" else None
     return QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, wiring, grad=grad)
 
 
@@ -142,8 +142,8 @@ def _classical_layout(sizes: Sizes, readout: str) -> FactoryLayout | None:
     """The factored head's layout (``readout = "factored"``), None for one output per action."""
     if readout not in READOUTS:
         raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {readout!r}")
-    n, o, _, a = sizes
-    return FactoryLayout.from_sizes(n, o, a) if readout == "factored" else None
+    n, o, st, a = sizes
+    return FactoryLayout.from_sizes(n, o, a, st) if readout == "factored" else None
 
 
 def _comp2(
@@ -186,8 +186,8 @@ def _rule(
     p_max: float = 0.36,
     qc_below: float = 0.0,
 ):
-    n, o, _, a = sizes
-    return RuleActor(FactoryLayout.from_sizes(n, o, a), gain, p_min, p_max, qc_below), None
+    n, o, st, a = sizes
+    return RuleActor(FactoryLayout.from_sizes(n, o, a, st), gain, p_min, p_max, qc_below), None
 
 
 SCHEMES: dict[str, Scheme] = {

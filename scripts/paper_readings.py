@@ -11,6 +11,8 @@ Three parts, printed as markdown tables (and written as JSON with ``--json``):
    reading, 100 held-out episodes each: mean total reward with its 95 % interval.
 3. **The constants the paper does not give**: the random walk's total reward as the warehouse
    outflow (kg per round and warehouse) varies, the default reading.
+4. **How a quantity level maps to kilograms** (``p_min``, ``p_max``): the random walk and the
+   rule with 1-2, 10-30 (ours) and 1-30 LCDs of 6 kg per trip.
 
     python scripts/paper_readings.py --episodes 100 --json docs/reproduction/readings.json
 """
@@ -114,10 +116,28 @@ def part3(episodes: int, outflows: list[float]) -> list[dict]:
     return rows
 
 
+QUANTITIES = {
+    "1-2 LCDs": (6.0, 12.0),
+    "10-30 LCDs (ours)": (60.0, 180.0),
+    "1-30 LCDs": (6.0, 180.0),
+}
+
+
+def part4(episodes: int) -> list[dict]:
+    rows = []
+    for label, (lo, hi) in QUANTITIES.items():
+        env = {"drive": "abstract", "p_min": lo, "p_max": hi}
+        row = {"quantity": label, "p_min": lo, "p_max": hi}
+        for scheme in ("comp4", "rule"):
+            row[scheme] = evaluate(scheme, env, episodes)
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per cell")
-    p.add_argument("--outflows", default="100,200,300,400,500,600")
+    p.add_argument("--outflows", default="100,200,300,400,600,800")
     p.add_argument("--json", help="also write every number to this JSON file")
     args = p.parse_args(argv)
     from qmarl.runtime import configure_torch
@@ -125,6 +145,7 @@ def main(argv=None) -> int:
     configure_torch()
     res = {"part1": part1(), "part2": part2(args.episodes)}
     res["part3"] = part3(args.episodes, [float(v) for v in args.outflows.split(",")])
+    res["part4"] = part4(args.episodes)
 
     print("## 1. The paper's Table IV put into eq. 6 (paper: comp4 about -200, proposed -37)\n")
     print("| u^q (eq. 2) | eqs. 4-5 in | Table IV as | comp4 | proposed | proposed - comp4 |")
@@ -152,6 +173,15 @@ def main(argv=None) -> int:
         print(
             f"| {r['outflow_mean']:g} | {c['mean']:.1f} +- {c['ci95']:.1f} | "
             f"{c['warehouse_underflow']:.0f} |"
+        )
+    print("\n## 4. Quantity levels in kg (p_min, p_max; default reading)\n")
+    print("| quantity per trip | comp4 | rule | comp4 AMR underflow [kg/episode] |")
+    print("|---|---|---|---|")
+    for r in res["part4"]:
+        c, u = r["comp4"], r["rule"]
+        print(
+            f"| {r['quantity']} ({r['p_min']:g}-{r['p_max']:g} kg) | {c['mean']:.1f} +- "
+            f"{c['ci95']:.1f} | {u['mean']:.1f} +- {u['ci95']:.1f} | {c['amr_underflow']:.0f} |"
         )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -190,3 +191,25 @@ def test_cli_trains_evaluates_and_renders_the_abstract_factory(tmp_path, capsys)
     assert main(["render", str(run), "--out", str(video), "--rounds", "3"]) == 0
     assert video.stat().st_size > 1000
     assert "rounds of the abstract factory" in capsys.readouterr().out
+
+
+def test_the_learner_tells_the_paper_observation_from_the_full_one_by_the_state_size(tmp_path):
+    from qmarl.errors import ConfigError
+    from qmarl.layout import FactoryLayout
+
+    # 12 AMRs, 3 warehouses: the paper's z (4 + 1 + 3 = 8) is as long as a full z with one
+    # warehouse; the state (15 against 29) tells them apart
+    paper = FactoryLayout.from_sizes(12, 8, 12, 15)
+    assert (paper.full, paper.n_warehouses, paper.n_levels) == (False, 3, 2)
+    assert FactoryLayout.from_sizes(12, 10, 12, 29).full
+    with pytest.raises(ConfigError, match="no precision entry"):
+        _ = paper.precision
+    run = tmp_path / "paper_obs"
+    argv = ["train", "--scheme", "proposed", "--drive", "abstract", "--updates", "1"]
+    cfg = tmp_path / "paper_obs.toml"
+    cfg.write_text(
+        'extends = "%s"\n[env]\nobservation = "paper"\n'
+        % (Path(__file__).parents[1] / "configs" / "proposed.toml")
+    )
+    assert main([*argv, "--config", str(cfg), "--out", str(run), "--quiet"]) == 0
+    assert 'observation = "paper"' in (run / "config.toml").read_text()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -164,9 +165,15 @@ def figures(out: Path, results: dict, phase_rounds: int) -> None:
 def _save(fig, out: Path, name: str) -> None:
     import matplotlib.pyplot as plt
 
-    tmp = out / f".{name}.tmp.png"
-    fig.savefig(tmp, dpi=90)
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=90)
     plt.close(fig)
+    # a 64-colour palette: line plots lose nothing visible and shrink about 4x
+    img = Image.open(buf).convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+    tmp = out / f".{name}.tmp.png"
+    img.save(tmp, optimize=True)
     tmp.replace(out / name)
 
 
@@ -177,7 +184,7 @@ def _fig4(out: Path, seeds: int) -> None:
 
     for key in ROWS:
         fig, ax = plt.subplots(figsize=(6, 3.6))
-        for scheme in SCHEME_ORDER:
+        for k, scheme in enumerate(SCHEME_ORDER):
             curves = []
             for seed in range(seeds):
                 run = RunDir(out / "runs" / f"{scheme}_s{seed}")
@@ -190,14 +197,17 @@ def _fig4(out: Path, seeds: int) -> None:
             n = min(len(c) for c in curves)
             arr = np.asarray([c[:n] for c in curves])
             x = np.asarray(episodes[:n])
-            (line,) = ax.plot(x, arr.mean(0), label=scheme, lw=1.0)
-            ax.fill_between(x, arr.min(0), arr.max(0), alpha=0.2, color=line.get_color())
-            if key == "total_reward":  # the paper's final value (a band where it gives a range)
+            w = max(1, n // 50)  # the mean across seeds, smoothed over 2 % of the run
+            smooth = np.convolve(arr.mean(0), np.ones(w) / w, mode="valid")
+            (line,) = ax.plot(x[w - 1 :], smooth, label=scheme, lw=1.2)
+            ax.fill_between(x, arr.min(0), arr.max(0), alpha=0.15, color=line.get_color())
+            if key == "total_reward":  # the paper's final value (a bar where it gives a range)
                 lo, hi = PAPER_FINAL_REWARD[scheme]
-                ax.axhspan(lo, hi + 0.5, xmin=0.92, color=line.get_color(), alpha=0.6)
+                xs = x[-1] * (1.03 + 0.025 * k)
+                ax.plot([xs, xs], [lo, hi], color=line.get_color(), lw=3, marker="_", ms=8)
         ax.set_title(
             TABLE4_LABELS.get(key, "(total) reward")
-            + (" (bars at the right: the paper's final values)" if key == "total_reward" else ""),
+            + (" (right: the paper's final values)" if key == "total_reward" else ""),
             fontsize=9,
         )
         ax.set_xlabel("training episode")
@@ -267,7 +277,10 @@ def report(results: dict, phase_rounds: int) -> str:
     if results.get("fig4_final"):
         lines += _final_md(results["fig4_final"])
     if "fig4" in results["experiments"]:
-        lines += ["## Fig. 4: training curves (mean, band min..max across seeds)", ""]
+        lines += [
+            "## Fig. 4: training curves (mean across seeds, smoothed over 2 % of the run; band min..max)",
+            "",
+        ]
         lines += [f"![{k}](fig4_{k}.png)" for k in ROWS] + [""]
     if "fig5" in results:
         lines += _fig5_md(results["fig5"], phase_rounds)
