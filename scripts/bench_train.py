@@ -16,7 +16,7 @@ row (one thread, no debug images, alone). Warm the cache first (``qmarl physics 
 
     python scripts/bench_train.py [--config configs/proposed.toml] [--updates 50] [--repeats 3]
     python scripts/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
-    python scripts/bench_train.py --drives --updates 10   # the abstract factory vs the planar drive
+    python scripts/bench_train.py --drives --updates 50   # the abstract factory vs the planar drive
 
 ``--drives`` compares the environment time per training episode of the paper's abstract
 factory (``--drive abstract``) with the planar drive's on a warm cache, on a cold one (a fresh
@@ -118,18 +118,26 @@ def bench_drives(args) -> None:
         ("abstract", "off"),
     ]
     print(
-        f"qmarl train --config {args.config} --updates {args.updates}, median of {args.repeats} "
-        "fresh processes; env [s] is the time spent stepping environments"
+        f"qmarl train --config {args.config} --updates {args.updates} ({args.cold_updates} with "
+        f"the physics simulated), median of {args.repeats} fresh processes; env [s] is the time "
+        "spent stepping environments"
     )
-    print("| drive | physics cache | wall [s] | env [s] | env per episode [ms] | env / first row |")
+    print(
+        "| drive | physics cache | wall [s] | env [s] | env per episode [ms] | per episode / first row |"
+    )
     print("|---|---|---|---|---|---|")
     first = None
     with tempfile.TemporaryDirectory() as d:
         for drive, cache in rows:
             runs = []
+            updates = (
+                args.cold_updates
+                if cache in ("cold", "off") and drive != "abstract"
+                else args.updates
+            )
             for r in range(args.repeats):
                 out = Path(d) / f"{drive}-{cache}-{r}"
-                argv = ["train", "--config", args.config, "--updates", str(args.updates)]
+                argv = ["train", "--config", args.config, "--updates", str(updates)]
                 argv += ["--drive", drive, "--out", str(out), "--force", "--quiet"]
                 if cache == "cold":
                     argv += ["--physics-cache", str(Path(d) / f"cold{r}.sqlite")]
@@ -137,11 +145,12 @@ def bench_drives(args) -> None:
                     argv += ["--physics-cache", "off"]
                 runs.append(_finish(*_start(argv)))
             m = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
-            episodes = args.updates * _envs(args.config)
-            first = first or m["env"]
+            episodes = updates * _envs(args.config)
+            per = m["env"] / episodes
+            first = first or per
             print(
                 f"| {drive} | {cache} | {m['wall']:.1f} | {m['env']:.2f} | "
-                f"{1000 * m['env'] / episodes:.1f} | {m['env'] / first:.3f} |",
+                f"{1000 * per:.1f} | {per / first:.3f} |",
                 flush=True,
             )
 
@@ -179,6 +188,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--first-contact", action="store_true", help="start-up times instead")
     ap.add_argument("--drives", action="store_true", help="abstract vs planar, cold and warm")
+    ap.add_argument("--cold-updates", type=int, default=5, help="--drives: updates of cold rows")
     args = ap.parse_args()
     if args.first_contact:
         bench_first_contact(args)

@@ -59,8 +59,7 @@ class SchematicRenderer(Panel):
     def frame(self, env=None, camera=None) -> np.ndarray:
         env = env or self.env
         snap = env.round_snapshot()
-        if snap["round"] == 1:
-            self.clock_base = 0.0
+        self.clock_base = float(env.t)  # one time step per finished round
         self.label_boxes = []
         pil = Image.new("RGB", (self.width, self.height), PANEL_BG)
         draw = ImageDraw.Draw(pil)
@@ -71,8 +70,7 @@ class SchematicRenderer(Panel):
         return self.last
 
     def finish_round(self, round_time: float) -> None:
-        """Count the round's time step and show the decided round for ``round_frames`` frames."""
-        self.clock_base += float(round_time) or 1.0
+        """Show the decided round for ``round_frames`` frames."""
         if self.sink is not None:
             img = self.frame(self.env)
             for _ in range(self.round_frames):

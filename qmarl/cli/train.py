@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"done: {len(rows)} updates, {last['episodes']} training episodes in {args.out}; "
             f"last total reward {float(last['total_reward']):.2f}; "
-            f"time env {t['env']:.1f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.1f} s, "
-            f"update {t['update']:.1f} s"
+            f"time env {t['env']:.2f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.2f} s, "
+            f"update {t['update']:.2f} s"
         )
     return 130 if trainer.stopped_by else 0

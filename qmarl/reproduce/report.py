@@ -164,7 +164,6 @@ def figures(out: Path, results: dict, phase_rounds: int) -> None:
 
 def _save(fig, out: Path, name: str) -> None:
     import matplotlib.pyplot as plt
-
     from PIL import Image
 
     buf = io.BytesIO()
