@@ -160,8 +160,11 @@ class PrecisionSchedule:
         )
 
     def draw(self, rng: np.random.Generator, round_index: int, n: int) -> np.ndarray:
-        ps = [p for r, p in self.phases if r <= round_index][-1]
-        return rng.choice(np.asarray(ps), size=n)
+        # ps[rng.integers(len(ps))] is exactly what rng.choice(ps) draws, without its overhead
+        if not hasattr(self, "_arrays"):
+            self._arrays = [(r, np.asarray(ps)) for r, ps in self.phases]
+        ps = next(a for r, a in reversed(self._arrays) if r <= round_index)
+        return ps[rng.integers(0, len(ps), size=n)]
 
     def draw_initial(self, rng: np.random.Generator, n: int) -> np.ndarray:
         ps = np.asarray(self.phases[0][1])

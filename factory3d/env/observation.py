@@ -50,15 +50,15 @@ def observations(
     """Every agent's ``z^n`` (float32): index bits, own load / c^A_max, warehouse loads /
     c^W_max, own load's precision, t / T; ``paper``: the first three only, the paper's
     ``z^n = {n_2, c^{A,n}} u {c^{W,m}}`` (Table II: 6 entries for N = 6, M = 2)."""
-    wh = warehouse_fill.astype(np.float32)
-    extra = [] if paper else [np.float32(precision[k]) for k in range(len(agents))]
-    t = [] if paper else [np.float32(progress)]
-    return {
-        agent: np.concatenate([bits[k], [np.float32(amr_fill[k])], wh, extra[k : k + 1], t]).astype(
-            np.float32
-        )
-        for k, agent in enumerate(agents)
-    }
+    n = len(agents)
+    cols = [
+        bits,
+        np.asarray(amr_fill, np.float32)[:, None],
+        np.broadcast_to(np.asarray(warehouse_fill, np.float32), (n, len(warehouse_fill))),
+    ]
+    if not paper:
+        cols += [np.asarray(precision, np.float32)[:, None], np.full((n, 1), progress, np.float32)]
+    return dict(zip(agents, np.concatenate(cols, axis=1), strict=True))
 
 
 def state(
@@ -116,28 +116,34 @@ def round_infos(
     }
     if episode is not None:
         factory["episode"] = episode
-    pa = per_agent
+    pa = {k: v.tolist() for k, v in per_agent.items()}  # one conversion per array, not per entry
+    precision = (100 * per_agent["precision"]).tolist()
+    travel, dist, wait = (
+        a.tolist() for a in (result.travel_time, result.distance, result.wait_time)
+    )
+    robots, obstacles = result.robot_contacts.tolist(), result.obstacle_contacts.tolist()
+    timed_out = result.timed_out.tolist()
     return {
         agent: {
-            "load": float(pa["load"][k]),
-            "precision": float(100 * pa["precision"][k]),
-            "delivered": float(pa["delivered"][k]),
-            "amr_overflow": float(pa["overflow"][k]),
-            "amr_underflow": float(pa["underflow"][k]),
-            "destination": warehouses[int(pa["destination"][k])],
-            "quantity": float(pa["quantity"][k]),
-            "qc": int(pa["qc"][k]),
-            "u_q": float(pa["u_q"][k]),
-            "u_d": float(pa["u_d"][k]),
-            "u_b": float(pa["u_b"][k]),
-            "reward_share": float(pa["reward_share"][k]),
-            "reward_terms": dict(zip(REWARD_TERMS, map(float, pa["reward_terms"][k]), strict=True)),
-            "travel_time": float(result.travel_time[k]),
-            "distance": float(result.distance[k]),
-            "wait_time": float(result.wait_time[k]),
-            "robot_contacts": int(result.robot_contacts[k]),
-            "obstacle_contacts": int(result.obstacle_contacts[k]),
-            "timed_out": bool(result.timed_out[k]),
+            "load": pa["load"][k],
+            "precision": precision[k],
+            "delivered": pa["delivered"][k],
+            "amr_overflow": pa["overflow"][k],
+            "amr_underflow": pa["underflow"][k],
+            "destination": warehouses[pa["destination"][k]],
+            "quantity": pa["quantity"][k],
+            "qc": pa["qc"][k],
+            "u_q": pa["u_q"][k],
+            "u_d": pa["u_d"][k],
+            "u_b": pa["u_b"][k],
+            "reward_share": pa["reward_share"][k],
+            "reward_terms": dict(zip(REWARD_TERMS, pa["reward_terms"][k], strict=True)),
+            "travel_time": travel[k],
+            "distance": dist[k],
+            "wait_time": wait[k],
+            "robot_contacts": robots[k],
+            "obstacle_contacts": obstacles[k],
+            "timed_out": timed_out[k],
             "factory": factory,
         }
         for k, agent in enumerate(agents)
