@@ -1,0 +1,159 @@
+"""Noisy circuits by density matrix: noise 0 is the noiseless simulator, each channel does what
+its formula says, and the paper's actor and critic agree with Qiskit Aer's density-matrix
+simulator under every channel."""
+
+import math
+
+import pytest
+import torch
+
+from qmarl.quantum.circuit import Circuit
+from qmarl.quantum.density import density_probs, readout_confusion, simulate_density
+from qmarl.quantum.noise import PRESETS, NoiseModel
+from qmarl.quantum.paper import paper_circuit
+
+F64 = torch.float64
+
+
+def _z(probs: torch.Tensor, n: int) -> torch.Tensor:
+    """<Z_q> for every qubit (qubit 0 the most significant bit) from basis probabilities."""
+    idx = torch.arange(2**n)
+    signs = torch.stack([1 - 2 * ((idx >> (n - 1 - q)) & 1) for q in range(n)], 1).to(F64)
+    return probs @ signs
+
+
+def _paper(kind: str, batch: int = 3, seed: int = 0):
+    vqc = paper_circuit(kind, seed=seed, dtype=F64)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(batch, vqc.n_inputs, generator=g, dtype=F64)
+    theta = (torch.rand(vqc.n_params, generator=g, dtype=F64) - 0.5) * 4 * math.pi
+    return vqc, x, theta
+
+
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+def test_noise_zero_is_the_noiseless_simulator(kind):
+    vqc, x, theta = _paper(kind)
+    exact = vqc.probs(x, theta[None], "reference")[0]
+    assert torch.allclose(density_probs(vqc.circuit(), x, theta, NoiseModel()), exact, atol=1e-12)
+
+
+def test_each_channel_follows_its_formula():
+    a = 0.7
+    one = Circuit(1).add("ry", 0, param=a)
+    z = lambda noise: float(_z(density_probs(one, None, None, noise), 1)[0, 0])  # noqa: E731
+    assert z(NoiseModel(p1=0.1)) == pytest.approx(0.9 * math.cos(a), abs=1e-12)
+    assert z(NoiseModel(readout=0.05)) == pytest.approx(0.9 * math.cos(a), abs=1e-12)
+    # T1 / T2 over one gate: populations relax by exp(-t/T1), coherences by exp(-t/T2)
+    t, t1, t2 = 1e-6, 5e-6, 3e-6
+    plus = Circuit(1).add("ry", 0, param=math.pi / 2)
+    rho = simulate_density(plus, None, None, NoiseModel(t1=t1, t2=t2, gate_time_1q=t))[0]
+    assert float(rho[1, 1].real) == pytest.approx(0.5 * math.exp(-t / t1), abs=1e-12)
+    assert float(abs(rho[0, 1])) == pytest.approx(0.5 * math.exp(-t / t2), abs=1e-12)
+    # two-qubit depolarizing mixes the pair: a Bell pair's <Z0 Z1> = 1 shrinks to 1 - p2
+    bell = Circuit(2).add("h", 0).add("cnot", 0, 1)
+    p = density_probs(bell, None, None, NoiseModel(p2=0.2))[0]
+    assert float(p[0] + p[3] - p[1] - p[2]) == pytest.approx(0.8, abs=1e-12)
+
+
+def test_readout_confusion_flips_each_bit_independently():
+    probs = torch.tensor([[1.0, 0, 0, 0]], dtype=F64)  # |00>
+    out = readout_confusion(probs, 0.1, 2)[0]
+    assert torch.allclose(out, torch.tensor([0.81, 0.09, 0.09, 0.01], dtype=F64), atol=1e-15)
+
+
+def test_gradients_flow_through_the_noisy_circuit_and_match_finite_differences():
+    vqc, x, theta = _paper("actor", batch=2)
+    theta = theta[:10].clone().requires_grad_(True)
+    small = Circuit(8)
+    small.ops = [
+        op
+        for op in vqc.circuit().ops
+        if op.param is None or op.param[0] != "theta" or op.param[1] < 10
+    ]
+    noise = PRESETS["nisq"]
+    loss = _z(density_probs(small, x, theta, noise), 8).sum()
+    (grad,) = torch.autograd.grad(loss, theta)
+    eps = 1e-6
+    for i in (0, 4, 9):
+        d = torch.zeros_like(theta)
+        d[i] = eps
+        with torch.no_grad():
+            hi = _z(density_probs(small, x, theta + d, noise), 8).sum()
+            lo = _z(density_probs(small, x, theta - d, noise), 8).sum()
+        assert float(grad[i]) == pytest.approx(float(hi - lo) / (2 * eps), abs=1e-7)
+
+
+def test_noise_models_parse_and_refuse_bad_rates():
+    assert NoiseModel.parse("nisq") == PRESETS["nisq"]
+    m = NoiseModel.parse("low,readout=0.05")
+    assert m.readout == 0.05 and m.p2 == PRESETS["low"].p2
+    assert NoiseModel.parse("p1=1e-3") == NoiseModel(p1=1e-3)
+    assert NoiseModel().is_noiseless and not PRESETS["low"].is_noiseless
+    for text, why in (
+        ("loud", "unknown noise preset"),
+        ("p1=2", "probability"),
+        ("p3=0.1", "key=value"),
+        ("p1=x", "not a number"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            NoiseModel.parse(text)
+    with pytest.raises(ValueError, match="exceeds 2 t1"):
+        NoiseModel(t1=1e-6, t2=3e-6)
+
+
+def _aer_z(qasm: str, noise: NoiseModel, n: int) -> torch.Tensor:
+    """<Z_q> of every qubit from Qiskit Aer's density-matrix simulator with the same noise."""
+    from qiskit import QuantumCircuit
+    from qiskit_aer import AerSimulator
+    from qiskit_aer.noise import NoiseModel as AerNoise
+    from qiskit_aer.noise import (
+        amplitude_damping_error,
+        depolarizing_error,
+        pauli_error,
+        phase_damping_error,
+    )
+
+    qc = QuantumCircuit.from_qasm_str(qasm.replace("measure q -> c;\n", ""))
+    qc.remove_final_measurements(inplace=True)
+    for q in range(n):
+        qc.id(q)  # readout error, as a bit flip before the measurement
+    qc.save_density_matrix()
+    model = AerNoise(basis_gates=["rx", "ry", "rz", "cz", "id"])
+
+    def relax(two: bool):
+        gamma, lam = noise.damping(two)
+        return amplitude_damping_error(gamma).compose(phase_damping_error(lam))
+
+    one = depolarizing_error(noise.p1, 1).compose(relax(False))
+    two = depolarizing_error(noise.p2, 2).compose(relax(True).tensor(relax(True)))
+    model.add_all_qubit_quantum_error(one, ["rx", "ry", "rz"])
+    model.add_all_qubit_quantum_error(two, ["cz"])
+    flip = pauli_error([("X", noise.readout), ("I", 1 - noise.readout)])
+    model.add_all_qubit_quantum_error(flip, ["id"])
+    sim = AerSimulator(method="density_matrix", noise_model=model, fusion_enable=False)
+    rho = sim.run(qc).result().data()["density_matrix"]
+    probs = torch.tensor(rho.probabilities(), dtype=F64)  # qiskit: qubit 0 least significant
+    idx = torch.arange(2**n)
+    return torch.stack([(probs * (1 - 2 * ((idx >> q) & 1))).sum() for q in range(n)])
+
+
+CHANNELS = {
+    "depolarizing": NoiseModel(p1=3e-3, p2=3e-2),
+    "relaxation": NoiseModel(t1=50e-6, t2=40e-6, gate_time_1q=1e-6, gate_time_2q=4e-6),
+    "readout": NoiseModel(readout=0.04),
+    "all (nisq)": PRESETS["nisq"],
+}
+
+
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+@pytest.mark.parametrize("channel", list(CHANNELS))
+def test_qiskit_aer_density_matrix_agrees(kind, channel):
+    pytest.importorskip("qiskit_aer", reason="pip install -c constraints.txt -e '.[dev]'")
+    noise = CHANNELS[channel]
+    vqc, x, theta = _paper(kind, batch=2, seed=3)
+    vqc.theta.data.copy_(theta)
+    ours = _z(density_probs(vqc.circuit(), x, theta, noise), 8)
+    for b in range(x.shape[0]):
+        aer = _aer_z(vqc.to_qasm(x[b]), noise, 8)
+        assert (ours[b] - aer).abs().max() <= 1e-6
+        assert (ours[b] - aer).abs().max() <= 1e-9  # float64 on both sides: far below the 1e-6
