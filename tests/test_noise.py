@@ -30,11 +30,28 @@ def _paper(kind: str, batch: int = 3, seed: int = 0):
     return vqc, x, theta
 
 
+CHANNELS = {
+    "depolarizing": NoiseModel(p1=3e-3, p2=3e-2),
+    "relaxation": NoiseModel(t1=50e-6, t2=40e-6, gate_time_1q=1e-6, gate_time_2q=4e-6),
+    "readout": NoiseModel(readout=0.04),
+    "all (nisq)": PRESETS["nisq"],
+}
+
+
 @pytest.mark.parametrize("kind", ["actor", "critic"])
 def test_noise_zero_is_the_noiseless_simulator(kind):
     vqc, x, theta = _paper(kind)
     exact = vqc.probs(x, theta[None], "reference")[0]
     assert torch.allclose(density_probs(vqc.circuit(), x, theta, NoiseModel()), exact, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+def test_fused_superoperators_match_the_gate_by_gate_reference(kind):
+    vqc, x, theta = _paper(kind, batch=1, seed=1)
+    for noise in (PRESETS["nisq"], NoiseModel()):  # every channel at once, and none
+        fused = density_probs(vqc.circuit(), x, theta, noise, "fused")
+        ref = density_probs(vqc.circuit(), x, theta, noise, "reference")
+        assert (fused - ref).abs().max() <= 1e-12
 
 
 def test_each_channel_follows_its_formula():
@@ -99,6 +116,8 @@ def test_noise_models_parse_and_refuse_bad_rates():
             NoiseModel.parse(text)
     with pytest.raises(ValueError, match="exceeds 2 t1"):
         NoiseModel(t1=1e-6, t2=3e-6)
+    with pytest.raises(ValueError, match="fused or reference"):
+        density_probs(Circuit(1), None, None, NoiseModel(), "fast")
 
 
 def _aer_z(qasm: str, noise: NoiseModel, n: int) -> torch.Tensor:
@@ -135,14 +154,6 @@ def _aer_z(qasm: str, noise: NoiseModel, n: int) -> torch.Tensor:
     probs = torch.tensor(rho.probabilities(), dtype=F64)  # qiskit: qubit 0 least significant
     idx = torch.arange(2**n)
     return torch.stack([(probs * (1 - 2 * ((idx >> q) & 1))).sum() for q in range(n)])
-
-
-CHANNELS = {
-    "depolarizing": NoiseModel(p1=3e-3, p2=3e-2),
-    "relaxation": NoiseModel(t1=50e-6, t2=40e-6, gate_time_1q=1e-6, gate_time_2q=4e-6),
-    "readout": NoiseModel(readout=0.04),
-    "all (nisq)": PRESETS["nisq"],
-}
 
 
 @pytest.mark.parametrize("kind", ["actor", "critic"])

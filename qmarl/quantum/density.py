@@ -18,7 +18,7 @@ from qmarl.quantum import gates as G
 from qmarl.quantum.circuit import Circuit, gate
 from qmarl.quantum.noise import NoiseModel
 
-__all__ = ["density_probs", "readout_confusion", "simulate_density"]
+__all__ = ["density_probs", "fused_density", "readout_confusion", "simulate_density"]
 
 
 def _rows(rho: torch.Tensor, u: torch.Tensor, wires: tuple[int, ...], n: int) -> torch.Tensor:
@@ -123,10 +123,137 @@ def readout_confusion(probs: torch.Tensor, flip: float, n: int) -> torch.Tensor:
     return t.reshape(*lead, 2**n)
 
 
-def density_probs(
+# -- the fused path: superoperators ---------------------------------------------------------
+# A channel on k qubits is a (4^k, 4^k) superoperator on the row-major vec of its 2^k x 2^k block:
+# vec(A X B) = (A kron B^T) vec(X), so rho -> U rho U^dagger is kron(U, conj(U)).
+
+
+def _sup_unitary(u: torch.Tensor) -> torch.Tensor:
+    """``kron(U, conj U)`` for ``(k, k)`` or ``(B, k, k)`` ``U``."""
+    k = u.shape[-1]
+    out = u[..., :, None, :, None] * u.conj()[..., None, :, None, :]
+    return out.reshape(*u.shape[:-2], k * k, k * k)
+
+
+def _sup_depolarize(p: float, k: int, dtype, device) -> torch.Tensor:
+    d = 2**k
+    eye = torch.eye(d, dtype=dtype, device=device).reshape(-1)
+    return (1 - p) * torch.eye(d * d, dtype=dtype, device=device) + p * torch.outer(eye, eye) / d
+
+
+def _sup_relax(gamma: float, lam: float, dtype, device) -> torch.Tensor:
+    out = torch.eye(4, dtype=dtype, device=device)
+    for kraus in (
+        [[[1, 0], [0, math.sqrt(1 - gamma)]], [[0, math.sqrt(gamma)], [0, 0]]],
+        [[[1, 0], [0, math.sqrt(1 - lam)]], [[0, 0], [0, math.sqrt(lam)]]],
+    ):
+        ks = torch.tensor(kraus, dtype=dtype, device=device)
+        out = _sup_unitary(ks).sum(0) @ out
+    return out
+
+
+def _sup_pair(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The two-qubit superoperator of one-qubit superoperators ``a`` (first wire) and ``b``, on
+    the vec of the 4 x 4 block with index ``(r_a r_b, c_a c_b)``."""
+    a4 = a.reshape(*a.shape[:-2], 2, 2, 2, 2)  # (r_a', c_a', r_a, c_a)
+    b4 = b.reshape(*b.shape[:-2], 2, 2, 2, 2)
+    full = torch.einsum("...wxyz,...WXYZ->...wWxXyYzZ", a4, b4)
+    return full.reshape(*full.shape[:-8], 16, 16)
+
+
+def _apply_sup(rho: torch.Tensor, s: torch.Tensor, wires: tuple[int, ...], n: int):
+    """A superoperator on ``wires`` (the first wire its high bit) applied to ``rho``."""
+    b, d = rho.shape[0], rho.shape[1]
+    k = len(wires)
+    t = rho.reshape(b, *([2] * (2 * n)))
+    src = [1 + w for w in wires] + [1 + n + w for w in wires]
+    dst = list(range(2 * n + 1 - 2 * k, 2 * n + 1))
+    t = torch.movedim(t, src, dst)
+    shape = t.shape
+    t = t.reshape(b, -1, 4**k)
+    t = t @ s.transpose(-1, -2)
+    return torch.movedim(t.reshape(shape), dst, src).reshape(b, d, d)
+
+
+def fused_density(
     circuit: Circuit, x: torch.Tensor | None, theta: torch.Tensor | None, noise: NoiseModel
 ) -> torch.Tensor:
-    """Measured basis probabilities ``(B, 2^n)``: the noisy state's diagonal, then readout."""
-    rho = simulate_density(circuit, x, theta, noise)
+    """:func:`simulate_density`, computed with superoperators: the gates and channels on one
+    qubit between two-qubit gates are multiplied into one 4 x 4 superoperator (per sample where
+    an input sets an angle), which the next two-qubit gate on that qubit absorbs into its
+    16 x 16 one; the first ones build the initial product state directly. The paper's circuits
+    then cost one pass over ``rho`` per CZ and one per qubit at the end, instead of about ten
+    per gate."""
+    ref = x if x is not None else theta
+    real = ref.dtype if ref is not None else torch.float64
+    device = ref.device if ref is not None else None
+    c = G.complex_dtype_for(real)
+    b = x.shape[0] if x is not None else 1
+    n = circuit.n_qubits
+    circuit._real = real
+    after1 = _sup_depolarize(noise.p1, 1, c, device)
+    after1 = _sup_relax(*noise.damping(False), c, device) @ after1
+    relax2 = _sup_relax(*noise.damping(True), c, device)
+    after2 = _sup_pair(relax2, relax2) @ _sup_depolarize(noise.p2, 2, c, device)
+    pending: list[torch.Tensor | None] = [None] * n
+    rho = None  # built from the first superoperators once a two-qubit gate needs it
+
+    def start() -> torch.Tensor:
+        zero = torch.tensor([1, 0, 0, 0], dtype=c, device=device)
+        out = None
+        for q in range(n):
+            s = pending[q]
+            v = zero if s is None else s @ zero
+            m = v.reshape(-1, 2, 2).expand(b, 2, 2)
+            out = (
+                m
+                if out is None
+                else (out[:, :, None, :, None] * m[:, None, :, None, :]).reshape(
+                    b, out.shape[1] * 2, out.shape[2] * 2
+                )
+            )
+            pending[q] = None
+        return out
+
+    for op in circuit.ops:
+        g = gate(op.name)
+        angle = circuit._angle(op, x, theta) if g.takes_angle else None
+        u = g.unitary(op, angle, real, device)
+        if g.arity == 1:
+            q = op.wires[0]
+            s = after1 @ _sup_unitary(u)
+            pending[q] = s if pending[q] is None else s @ pending[q]
+            continue
+        if rho is None:
+            rho = start()
+        a, w = op.wires
+        eye = torch.eye(4, dtype=c, device=device)
+        before = _sup_pair(
+            pending[a] if pending[a] is not None else eye,
+            pending[w] if pending[w] is not None else eye,
+        )
+        pending[a] = pending[w] = None
+        rho = _apply_sup(rho, after2 @ _sup_unitary(u) @ before, op.wires, n)
+    if rho is None:
+        rho = start()
+    for q in range(n):
+        if pending[q] is not None:
+            rho = _apply_sup(rho, pending[q], (q,), n)
+    return rho
+
+
+def density_probs(
+    circuit: Circuit,
+    x: torch.Tensor | None,
+    theta: torch.Tensor | None,
+    noise: NoiseModel,
+    method: str = "fused",
+) -> torch.Tensor:
+    """Measured basis probabilities ``(B, 2^n)``: the noisy state's diagonal, then readout.
+    ``method``: ``"fused"`` (superoperators) or ``"reference"`` (gate by gate)."""
+    if method not in ("fused", "reference"):
+        raise ValueError(f"density method must be fused or reference, got {method!r}")
+    sim = fused_density if method == "fused" else simulate_density
+    rho = sim(circuit, x, theta, noise)
     probs = torch.diagonal(rho, dim1=-2, dim2=-1).real
     return readout_confusion(probs, noise.readout, circuit.n_qubits)
