@@ -37,6 +37,7 @@ from qmarl.nets import (
     RuleActor,
     VDNCritic,
 )
+from qmarl.quantum.noise import NoiseModel
 
 __all__ = ["SCHEMES", "Scheme", "get_scheme"]
 
@@ -95,14 +96,37 @@ class Scheme:
         return self.builder(tuple(sizes), seed, **extra, **opts)
 
 
+def _device(noise: str, shots: int) -> dict:
+    """The VQC options of a quantum device: ``noise`` (a preset or ``key=value`` rates,
+    :class:`qmarl.quantum.noise.NoiseModel`) and ``shots`` (0: exact expectations)."""
+    try:
+        model = NoiseModel.parse(noise)
+    except ValueError as exc:
+        raise ConfigError(f"noise {noise!r}: {exc}") from None
+    if shots < 0:
+        raise ConfigError(f"shots must be >= 0 (0: exact), got {shots}")
+    return {"noise": model, "shots": shots or None}
+
+
 def _quantum_actor(
-    sizes: Sizes, seed, grad, beta_actor, n_rotations, readout, wiring
+    sizes: Sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise="none", shots=0
 ) -> QuantumActor:
     """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``,
-    ``wiring`` of the observation onto the qubits)."""
+    ``wiring`` of the observation onto the qubits), on a device with ``noise`` and ``shots``."""
     n, o, st, a = sizes
     layout = FactoryLayout.from_sizes(n, o, a, st) if readout == "factored" else None
-    return QuantumActor(o, a, beta_actor, n_rotations, seed, readout, layout, wiring, grad=grad)
+    return QuantumActor(
+        o,
+        a,
+        beta_actor,
+        n_rotations,
+        seed,
+        readout,
+        layout,
+        wiring,
+        grad=grad,
+        **_device(noise, shots),
+    )
 
 
 def _proposed(
@@ -116,9 +140,21 @@ def _proposed(
     n_rotations: int = 54,
     readout: str = "paper",
     wiring: str = "natural",
+    noise: str = "none",
+    shots: int = 0,
 ):
-    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
-    critic = QuantumCritic(sizes[2], beta_critic, n_rotations, seed + 1, value_terms, grad=grad)
+    actor = _quantum_actor(
+        sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
+    )
+    critic = QuantumCritic(
+        sizes[2],
+        beta_critic,
+        n_rotations,
+        seed + 1,
+        value_terms,
+        grad=grad,
+        **_device(noise, shots),
+    )
     return actor, critic
 
 
@@ -133,8 +169,12 @@ def _comp1(
     readout: str = "paper",
     wiring: str = "natural",
     critic_hidden: int = 3,
+    noise: str = "none",
+    shots: int = 0,
 ):
-    actor = _quantum_actor(sizes, seed, grad, beta_actor, n_rotations, readout, wiring)
+    actor = _quantum_actor(
+        sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
+    )
     return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)
 
 

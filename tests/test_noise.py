@@ -168,3 +168,50 @@ def test_qiskit_aer_density_matrix_agrees(kind, channel):
         aer = _aer_z(vqc.to_qasm(x[b]), noise, 8)
         assert (ours[b] - aer).abs().max() <= 1e-6
         assert (ours[b] - aer).abs().max() <= 1e-9  # float64 on both sides: far below the 1e-6
+
+
+def test_a_noisy_vqc_outputs_the_density_matrix_expectations_and_both_gradients_agree():
+    from qmarl.quantum.vqc import VQC
+
+    noise = PRESETS["nisq"]
+    kw = dict(encoding="angle", n_rotations=20, seed=2, dtype=F64)
+    clean = VQC(4, 4, **kw)
+    noisy = VQC(4, 4, noise=noise, **kw)
+    zero = VQC(4, 4, noise=NoiseModel(p1=0.0), **kw)  # rates 0: the noiseless path, same bits
+    x = torch.rand(3, 4, dtype=F64)
+    assert zero.noise is None and torch.equal(zero(x), clean(x))
+    probs = density_probs(noisy.circuit(), x, noisy.theta.detach(), noise)
+    assert torch.allclose(noisy(x), probs @ noisy.observable, atol=1e-12)
+    assert not torch.allclose(noisy(x), clean(x), atol=1e-3)
+    shift = VQC(4, 4, noise=noise, grad="parameter_shift", **kw)
+    (g_auto,) = torch.autograd.grad(noisy(x).sum(), noisy.theta)
+    (g_shift,) = torch.autograd.grad(shift(x).sum(), shift.theta)
+    assert torch.allclose(g_auto, g_shift, atol=1e-10)  # the shift rule holds under the channels
+
+
+def test_training_and_evaluation_run_on_a_noisy_device(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from qmarl.cli import main
+
+    cfg = tmp_path / "noisy.toml"
+    paper = Path(__file__).parents[1] / "configs" / "paper.toml"
+    cfg.write_text(
+        f'extends = "{paper}"\n[model.proposed]\nnoise = "nisq,readout=0.05"\nshots = 64\n'
+    )
+    run = tmp_path / "run"
+    argv = ["train", "--config", str(cfg), "--drive", "abstract", "--updates", "1"]
+    assert main([*argv, "--episode-rounds", "2", "--out", str(run), "--quiet"]) == 0
+    text = (run / "config.toml").read_text()
+    assert 'noise = "nisq,readout=0.05"' in text and "shots = 64" in text
+    capsys.readouterr()
+    args = ["evaluate", str(run), "--episodes", "1", "--mode", "greedy", "--json"]
+    assert main([*args, "--noise", "p1=0.01", "--shots", "16"]) == 0
+    device = json.loads(capsys.readouterr().out)["device"]
+    assert device["noise"]["p1"] == 0.01 and device["noise"]["p2"] == 0 and device["shots"] == 16
+    comp2 = tmp_path / "comp2"
+    base = ["train", "--scheme", "comp2", "--drive", "abstract", "--updates", "1", "--quiet"]
+    assert main([*base, "--out", str(comp2)]) == 0
+    assert main(["evaluate", str(comp2), "--episodes", "1", "--noise", "nisq"]) == 2
+    assert "need a quantum actor" in capsys.readouterr().err

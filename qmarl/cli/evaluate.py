@@ -32,6 +32,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--policy-url", default=None, help="fetch every action from a qmarl serve server"
     )
     p.add_argument("--token-file", default=None, help="bearer token for --policy-url")
+    p.add_argument(
+        "--noise",
+        default=None,
+        help="run the quantum actor on a noisy device: a preset (none, low, nisq) or rates "
+        "(p1=1e-3,p2=1e-2,t1=1e-4,t2=8e-5,gate_time_1q=5e-8,gate_time_2q=4e-7,readout=0.02)",
+    )
+    p.add_argument(
+        "--shots", type=int, default=None, help="estimate the actor's readout from N shots"
+    )
     add_physics_cache_flag(p)
     p.set_defaults(run=run)
 
@@ -45,9 +54,12 @@ def evaluate_run(
     policy_url: str | None = None,
     token: str | None = None,
     modes: tuple[str, ...] = ("greedy", "sampled"),
+    noise: str | None = None,
+    shots: int | None = None,
     **env_kwargs,
 ) -> dict:
-    """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all."""
+    """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all.
+    ``noise`` and ``shots`` put a quantum actor on a noisy device for this evaluation only."""
     from qmarl.cli.common import env_factory
     from qmarl.envpool import env_sizes
     from qmarl.evaluate import evaluate_policy, load_policy, summarize
@@ -60,6 +72,7 @@ def evaluate_run(
             env.close()
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
+    device_info = _on_device(actor, cfg.scheme, noise, shots)
     env_fn = env_factory(cfg, **env_kwargs)
     act_fn = remote_actions(policy_url, token, env_fn) if policy_url else None
     if act_fn is not None:
@@ -86,9 +99,34 @@ def evaluate_run(
         "scenario": cfg.scenario,
         "episodes": episodes,
         "modes": list(modes),
+        "device": device_info,
         "metrics": by_mode[modes[0]],
         "by_mode": by_mode,
     }
+
+
+def _on_device(actor, scheme: str, noise: str | None, shots: int | None) -> dict:
+    """Put ``actor``'s circuit on the device of ``noise`` and ``shots`` (the run's own device
+    when both are None); returns what it runs on."""
+    vqc = getattr(actor, "vqc", None)
+    if (noise is not None or shots is not None) and vqc is None:
+        raise QmarlError(f"--noise and --shots need a quantum actor; {scheme}'s is classical")
+    if vqc is None:
+        return {"noise": None, "shots": None}
+    if noise is not None:
+        from qmarl.quantum.noise import NoiseModel
+
+        try:
+            model = NoiseModel.parse(noise)
+        except ValueError as exc:
+            raise QmarlError(f"--noise {noise!r}: {exc}") from None
+        vqc.noise = None if model.is_noiseless else model
+    if shots is not None:
+        if shots < 1:
+            raise QmarlError(f"--shots must be >= 1, got {shots}")
+        vqc.shots = shots
+    model = vqc.noise
+    return {"noise": None if model is None else vars(model), "shots": vqc.shots}
 
 
 def remote_actions(url: str, token: str | None, env_fn):
@@ -119,6 +157,10 @@ def remote_actions(url: str, token: str | None, env_fn):
 def print_table(result: dict) -> None:
     where = "" if result["policy"] == "in-process" else f", actions from {result['policy']}"
     modes = result["modes"]
+    dev = result.get("device") or {}
+    if dev.get("noise") or dev.get("shots"):
+        noise = ", ".join(f"{k}={v:g}" for k, v in (dev["noise"] or {}).items() if v)
+        where += f", device: noise {noise or 'none'}, shots {dev['shots'] or 'exact'}"
     print(f"{result['scheme']} on {result['scenario']}: {result['episodes']} episodes{where}")
     head = "".join(f" {m + ' mean':>14s} {'std':>8s}" for m in modes)
     print(f"  {'metric':42s}{head}")
@@ -146,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
         policy_url=args.policy_url,
         token=read_token(args.token_file),
         modes=("greedy", "sampled") if args.mode == "both" else (args.mode,),
+        noise=args.noise,
+        shots=args.shots,
         **physics_cache_kwargs(args),
     )
     if args.json:

@@ -40,8 +40,10 @@ from torch import nn
 from qmarl.quantum.adjoint import AdjointExpectation, LayeredAdjoint
 from qmarl.quantum.ansatz import Ansatz
 from qmarl.quantum.circuit import Circuit
+from qmarl.quantum.density import density_probs
 from qmarl.quantum.encoding import Encoding
 from qmarl.quantum.measure import Readout, expectations, sample_expectations
+from qmarl.quantum.noise import NoiseModel
 from qmarl.quantum.statevector import basis_bits, product_state
 
 __all__ = ["VQC"]
@@ -85,6 +87,7 @@ class VQC(nn.Module):
         method: str = "auto",
         shots: int | None = None,
         dtype: torch.dtype = torch.float32,
+        noise: NoiseModel | None = None,
     ):
         super().__init__()
         if method not in METHODS:
@@ -99,6 +102,10 @@ class VQC(nn.Module):
         self.ansatz = Ansatz(n_qubits, n_rotations=n_rotations, depth=depth)
         self.readout = readout or Readout("z", qubits=list(range(n_qubits)))
         self.method, self.grad, self.shots = method, grad, shots
+        if shots is not None and shots < 1:
+            raise ValueError(f"shots must be >= 1 (None: exact), got {shots}")
+        # a noisy device (qmarl.quantum.noise): every forward is the exact density matrix
+        self.noise = None if noise is None or noise.is_noiseless else noise
         g = torch.Generator().manual_seed(seed)
         init = (
             torch.rand(self.ansatz.n_rotations, generator=g, dtype=torch.float64) * 2 - 1
@@ -228,7 +235,11 @@ class VQC(nn.Module):
         return method
 
     def probs(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
-        """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P)."""
+        """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P); with
+        ``noise``, those measured on the noisy device (readout error included)."""
+        if self.noise is not None:
+            c = self.circuit()
+            return torch.stack([density_probs(c, x, t, self.noise) for t in theta])
         method = self.resolve(x.shape[0], method)
         if method == "adjoint":
             if torch.is_grad_enabled() and (theta.requires_grad or x.requires_grad):
@@ -245,7 +256,7 @@ class VQC(nn.Module):
 
     def expectations(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
         """Exact outputs (S, B, n_out) for a parameter batch ``theta`` (S, P)."""
-        if self.resolve(x.shape[0], method) != "adjoint":
+        if self.noise is not None or self.resolve(x.shape[0], method) != "adjoint":
             return expectations(self.probs(x, theta, method), self.observable)
         return self._adjoint(x, theta, self.observable)
 
