@@ -64,17 +64,20 @@ def _depolarize(rho: torch.Tensor, p: float, wires: tuple[int, ...], n: int) -> 
     return (1 - p) * rho + p * mixed.reshape(b, d, d)
 
 
+def _damping_kraus(gamma: float, lam: float, dtype, device) -> list[torch.Tensor]:
+    """The Kraus operators ``(2, 2, 2)`` of amplitude damping ``gamma`` and of phase damping
+    ``lam``, in the order they act."""
+    amp = [[[1, 0], [0, math.sqrt(1 - gamma)]], [[0, math.sqrt(gamma)], [0, 0]]]
+    phase = [[[1, 0], [0, math.sqrt(1 - lam)]], [[0, 0], [0, math.sqrt(lam)]]]
+    return [torch.tensor(k, dtype=dtype, device=device) for k in (amp, phase)]
+
+
 def _relax(rho, gamma: float, lam: float, wire: int, n: int) -> torch.Tensor:
     """Amplitude damping ``gamma``, then phase damping ``lam``, on ``wire``."""
-    c = G.complex_dtype_for(rho.dtype)
-    if gamma > 0:
-        k0 = torch.tensor([[1, 0], [0, math.sqrt(1 - gamma)]], dtype=c, device=rho.device)
-        k1 = torch.tensor([[0, math.sqrt(gamma)], [0, 0]], dtype=c, device=rho.device)
-        rho = _kraus(rho, [k0, k1], wire, n)
-    if lam > 0:
-        k0 = torch.tensor([[1, 0], [0, math.sqrt(1 - lam)]], dtype=c, device=rho.device)
-        k1 = torch.tensor([[0, 0], [0, math.sqrt(lam)]], dtype=c, device=rho.device)
-        rho = _kraus(rho, [k0, k1], wire, n)
+    kraus = _damping_kraus(gamma, lam, rho.dtype, rho.device)
+    for rate, ops in zip((gamma, lam), kraus, strict=True):
+        if rate > 0:
+            rho = _kraus(rho, list(ops), wire, n)
     return rho
 
 
@@ -143,11 +146,7 @@ def _sup_depolarize(p: float, k: int, dtype, device) -> torch.Tensor:
 
 def _sup_relax(gamma: float, lam: float, dtype, device) -> torch.Tensor:
     out = torch.eye(4, dtype=dtype, device=device)
-    for kraus in (
-        [[[1, 0], [0, math.sqrt(1 - gamma)]], [[0, math.sqrt(gamma)], [0, 0]]],
-        [[[1, 0], [0, math.sqrt(1 - lam)]], [[0, 0], [0, math.sqrt(lam)]]],
-    ):
-        ks = torch.tensor(kraus, dtype=dtype, device=device)
+    for ks in _damping_kraus(gamma, lam, dtype, device):
         out = _sup_unitary(ks).sum(0) @ out
     return out
 
