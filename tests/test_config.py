@@ -21,6 +21,8 @@ def test_paper_toml_states_table_ii_and_switches_every_option_off():
         "n_rotations": 54,
         "readout": "paper",
         "wiring": "natural",
+        "noise": "none",  # "we assume that quantum noise is negligible"
+        "shots": 0,  # exact expectations
     }
     # the paper's values are also the code's defaults
     default = TrainConfig()
