@@ -40,9 +40,7 @@ class SchematicRenderer(Panel):
 
     clock_unit = "time steps"
 
-    def __init__(
-        self, env, width: int = 640, height: int = 480, round_frames: int = 10, **_ignored
-    ):
+    def __init__(self, env, width: int = 640, height: int = 480, round_frames: int = 10):
         if width < 16 or height < 16 or width > 4096 or height > 4096:
             raise ScenarioError(f"frame size must be within 16..4096 pixels, got {width}x{height}")
         if round_frames < 1:
