@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from qmarl.errors import QmarlError
 from qmarl.layout import REWARD_TERMS
 
 __all__ = ["EnvPool", "env_sizes"]
@@ -102,6 +103,15 @@ class EnvPool:
             proc.start()
             self._procs.append(proc)
             self._conns.append(parent)
+
+    def local_envs(self) -> list:
+        """The environments themselves, for a planner that looks ahead in them (``workers =
+        0`` only: a worker's environments live in its own process)."""
+        if self.workers:
+            raise QmarlError(
+                "a planner looks ahead in the environments themselves: it needs workers = 0"
+            )
+        return self._envs
 
     def _broadcast(self, cmd: str, per_env: list) -> list:
         if self.workers == 0:

@@ -209,6 +209,47 @@ class FactoryEnv(ParallelEnv):
             self._renderer.close()
             self._renderer = None
 
+    # -- look-ahead (planners) ----------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """Everything a round changes, as copies. ``restore(snapshot)`` puts the episode back
+        exactly (the same next draws, the same bits), so a planner can try actions with
+        ``step`` and undo them. A round's physics is a pure function of its errands (every
+        round starts docked), so nothing of the rounds' model is in it."""
+        return {
+            "t": self.t,
+            "agents": list(self.agents),
+            "c_amr": self.c_amr.copy(),
+            "p_amr": self.p_amr.copy(),
+            "c_wh": self.c_wh.copy(),
+            "last_delay": self.last_delay.copy(),
+            "reward_total": self._reward_total,
+            "round_reward": self._round_reward,
+            "episode": dict(self._episode),
+            "per_agent": getattr(self, "_per_agent", None),
+            "current_errand": self.current_errand,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def restore(self, snapshot: dict, seed: int | None = None) -> None:
+        """Return to ``snapshot``. With ``seed`` the draws from here on (outflow, intake,
+        precision) come from a generator seeded with it instead: a sampled future, not the
+        episode's own, which is what a planner that does not see the future may use."""
+        self.t = snapshot["t"]
+        self.agents = list(snapshot["agents"])
+        self.c_amr = snapshot["c_amr"].copy()
+        self.p_amr = snapshot["p_amr"].copy()
+        self.c_wh = snapshot["c_wh"].copy()
+        self.last_delay = snapshot["last_delay"].copy()
+        self._reward_total = snapshot["reward_total"]
+        self._round_reward = snapshot["round_reward"]
+        self._episode = dict(snapshot["episode"])
+        self._per_agent = snapshot["per_agent"]
+        self.current_errand = snapshot["current_errand"]
+        if seed is None:
+            self.rng.bit_generator.state = snapshot["rng"]
+        else:
+            self.rng = np.random.default_rng(seed)
+
     # -- joint errands (what the physics cache is keyed by) --------------------------------------
     @property
     def n_joint_errands(self) -> int:
