@@ -11,11 +11,21 @@ from __future__ import annotations
 import asyncio
 import hmac
 import math
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
+
+try:  # several times faster than json for these small bodies; json where it is missing
+    from orjson import dumps as _dumps
+    from orjson import loads as _loads
+except ImportError:  # pragma: no cover - orjson is in the serve extra
+    import json
+
+    def _dumps(obj) -> bytes:
+        return json.dumps(obj, separators=(",", ":")).encode()
+
+    _loads = json.loads
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -23,7 +33,7 @@ from pydantic import BaseModel, Field
 
 from qmarl.rollout import Policy
 
-__all__ = ["MicroBatcher", "create_app"]
+__all__ = ["FastPath", "MicroBatcher", "create_app", "shared_stats"]
 
 MAX_BODY_BYTES = 1 << 20
 
@@ -46,64 +56,104 @@ class ApiError(Exception):
 
 
 class MicroBatcher:
-    """Collects observations from concurrent requests and runs one forward per batch."""
+    """Collects observations from concurrent requests and runs one forward per batch.
 
-    def __init__(self, actor: torch.nn.Module, device: str, max_batch: int, max_wait_ms: float):
+    The first observation waiting starts a timer of ``max_wait_ms``; when it fires (or
+    ``max_batch`` observations wait) everything waiting is evaluated as one forward. No task
+    or queue per request: a submit is a list append and a future.
+
+    ``stats`` (optional) is a shared int64 array of ``3 x processes`` counters (requests,
+    batches, observations per server process, see :func:`shared_stats`), so ``/health`` of
+    any process behind one port reports the totals of all of them.
+    """
+
+    def __init__(
+        self,
+        actor: torch.nn.Module,
+        device: str,
+        max_batch: int,
+        max_wait_ms: float,
+        stats=None,
+        slot: int = 0,
+    ):
         self.max_batch, self.max_wait = max_batch, max_wait_ms / 1000.0
-        self.queue: asyncio.Queue | None = None
-        self.batches = 0
-        self.observations = 0
-        self.requests = 0  # answered /act and /act_batch requests (reported by /health)
+        self._pending: list[tuple[np.ndarray, asyncio.Future]] = []
+        self._pending_n = 0
+        self._timer: asyncio.TimerHandle | None = None
+        self._stats = stats if stats is not None else [0, 0, 0]
+        self._slot = 3 * slot
         # greedy answers (the random walk samples, seeded; see qmarl.rollout.Policy)
         self.policy = Policy(actor, device, torch.Generator().manual_seed(0))
+
+    def _total(self, k: int) -> int:
+        return int(sum(self._stats[k::3]))
+
+    @property
+    def requests(self) -> int:
+        """Answered /act and /act_batch requests (of every process sharing ``stats``)."""
+        return self._total(0)
+
+    @property
+    def batches(self) -> int:
+        return self._total(1)
+
+    @property
+    def observations(self) -> int:
+        return self._total(2)
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Actions and action probabilities pi for a batch of observations."""
         logits = self.policy.logits(obs)
         probs = torch.softmax(logits, dim=-1).cpu()
         actions = self.policy.choose(logits, greedy=True)
-        self.batches += 1
-        self.observations += len(obs)
+        self._stats[self._slot + 1] += 1
+        self._stats[self._slot + 2] += len(obs)
         return actions, probs.numpy()
 
+    def submit_nowait(self, obs: np.ndarray) -> asyncio.Future:
+        """Queue ``obs`` (B, O); the future resolves to its (actions, probabilities)."""
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._pending.append((obs, fut))
+        self._pending_n += len(obs)
+        if self._pending_n >= self.max_batch:
+            self._flush()
+        elif self._timer is None:
+            self._timer = loop.call_later(self.max_wait, self._flush)
+        return fut
+
     async def submit(self, obs: np.ndarray):
-        if self.queue is None:
-            self.queue = asyncio.Queue()
-            asyncio.get_running_loop().create_task(self._loop())
-        fut = asyncio.get_running_loop().create_future()
-        await self.queue.put((obs, fut))
-        result = await fut
-        self.requests += 1
+        result = await self.submit_nowait(obs)
+        self._stats[self._slot] += 1
         return result
 
-    async def _loop(self) -> None:
-        while True:
-            first = await self.queue.get()
-            items, n = [first], len(first[0])
-            deadline = time.perf_counter() + self.max_wait
-            while n < self.max_batch:
-                timeout = deadline - time.perf_counter()
-                if timeout <= 0:
-                    break
-                try:
-                    item = await asyncio.wait_for(self.queue.get(), timeout)
-                except TimeoutError:
-                    break
-                items.append(item)
-                n += len(item[0])
-            try:
-                actions, probs = self.forward(np.concatenate([o for o, _ in items]))
-                start = 0
-                for obs, fut in items:
-                    if not fut.done():
-                        fut.set_result(
-                            (actions[start : start + len(obs)], probs[start : start + len(obs)])
-                        )
-                    start += len(obs)
-            except Exception as exc:  # answer every waiting request, keep serving
-                for _, fut in items:
-                    if not fut.done():
-                        fut.set_exception(exc)
+    def _flush(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        items, self._pending, self._pending_n = self._pending, [], 0
+        if not items:
+            return
+        try:
+            obs = items[0][0] if len(items) == 1 else np.concatenate([o for o, _ in items])
+            actions, probs = self.forward(obs)
+        except Exception as exc:  # answer every waiting request, keep serving
+            for _, fut in items:
+                if not fut.done():
+                    fut.set_exception(exc)
+            return
+        start = 0
+        for o, fut in items:
+            if not fut.done():
+                fut.set_result((actions[start : start + len(o)], probs[start : start + len(o)]))
+            start += len(o)
+
+
+def shared_stats(processes: int):
+    """Counters that server processes forked from this one share (for :class:`MicroBatcher`)."""
+    import multiprocessing as mp
+
+    return mp.get_context("fork").RawArray("q", 3 * processes)
 
 
 def create_app(
@@ -115,18 +165,26 @@ def create_app(
     device: str = "cpu",
     max_batch: int = 1024,
     max_wait_ms: float = 2.0,
+    stats=None,
+    slot: int = 0,
 ) -> FastAPI:
-    """The FastAPI app serving ``actor``; ``meta`` is returned by ``GET /policy``."""
+    """The FastAPI app serving ``actor``; ``meta`` is returned by ``GET /policy``.
+
+    ``POST /act`` and ``/act_batch`` take a fast path (:class:`FastPath`) in front of FastAPI;
+    ``stats``/``slot``: shared counters of several server processes (:func:`shared_stats`)."""
     app = FastAPI(
         title="qmarl policy server",
         version=str(meta.get("version", "0")),
         description="Decentralised execution of a trained qmarl-factory policy: each AMR posts its observation, the server returns its action.",
     )
-    batcher = MicroBatcher(actor, device, max_batch, max_wait_ms)
+    batcher = MicroBatcher(actor, device, max_batch, max_wait_ms, stats, slot)
     app.state.batcher = batcher
     _add_guard(app, token)
     _add_error_handlers(app)
     check = _request_checker(meta, agents, max_batch)
+    # outermost of the middlewares: well-formed /act and /act_batch requests never reach the
+    # guard (a BaseHTTPMiddleware), the router or pydantic; everything else does
+    app.add_middleware(FastPath, batcher=batcher, check=check, decode=decode, token=token)
 
     def answer(a: int, p: np.ndarray) -> dict:
         return {"action": int(a), "decoded": decode(int(a)), "probabilities": [float(v) for v in p]}
@@ -153,16 +211,140 @@ def create_app(
     @app.get("/health")
     async def health() -> dict:
         """Requests answered, batched forwards run, observations served, mean batch size."""
-        mean = batcher.observations / batcher.batches if batcher.batches else 0.0
+        batches, observations = batcher.batches, batcher.observations
         return {
             "status": "ok",
             "requests": batcher.requests,
-            "batches": batcher.batches,
-            "observations": batcher.observations,
-            "mean_batch": mean,
+            "batches": batches,
+            "observations": observations,
+            "mean_batch": observations / batches if batches else 0.0,
+            "processes": len(batcher._stats) // 3,
+            "process_requests": list(batcher._stats[0::3]),
         }
 
     return app
+
+
+class FastPath:
+    """Pure-ASGI fast path for ``POST /act`` and ``/act_batch`` in front of the FastAPI app.
+
+    A request with a valid token, a ``Content-Length`` within the limit and a body of exactly
+    the documented shape that passes the same checks is answered here: one body parse, the
+    checks, a list append in the batcher, and the answer's bytes from a per-action prefix. Any
+    other request (a wrong token, an oversized or malformed body, a value the checks refuse,
+    anything unusual) goes to the FastAPI app unchanged, its body replayed, so every error is
+    the one the app gives. The answers are those of the app's own routes, field by field.
+    """
+
+    def __init__(self, app, batcher: MicroBatcher, check, decode, token: str | None):
+        self.app, self.batcher, self.check, self.decode = app, batcher, check, decode
+        self.auth = None if token is None else f"Bearer {token}".encode()
+        self._prefix: dict[int, bytes] = {}
+
+    def prefix(self, a: int) -> bytes:
+        """``{"action":a,"decoded":{...},"probabilities":`` of action ``a`` (cached)."""
+        p = self._prefix.get(a)
+        if p is None:
+            p = b'{"action":%d,"decoded":%s,"probabilities":' % (a, _dumps(self.decode(a)))
+            self._prefix[a] = p
+        return p
+
+    async def __call__(self, scope, receive, send):
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "POST"
+            or scope["path"]
+            not in (
+                "/act",
+                "/act_batch",
+            )
+        ):
+            return await self.app(scope, receive, send)
+        length, auth = None, b""
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                length = v
+            elif k == b"authorization":
+                auth = v
+        if (
+            length is None
+            or not length.isdigit()
+            or int(length) > MAX_BODY_BYTES
+            or (self.auth is not None and not hmac.compare_digest(auth, self.auth))
+        ):
+            return await self.app(scope, receive, send)
+        body, more = b"", True
+        while more:
+            msg = await receive()
+            if msg["type"] != "http.request":
+                return  # the client went away
+            body += msg.get("body", b"")
+            more = msg.get("more_body", False)
+        batch = scope["path"] == "/act_batch"
+        obs = self._parse(body, batch)
+        if obs is None:
+            return await self.app(scope, _replay(body, receive), send)
+        try:
+            actions, probs = await self.batcher.submit(obs)
+        except Exception:
+            return await _send(send, 500, b'{"detail":"internal error"}')
+        probs = probs.astype(np.float64)
+        parts = [
+            self.prefix(int(a)) + _dumps(p.tolist()) + b"}"
+            for a, p in zip(actions, probs, strict=True)
+        ]
+        payload = b'{"results":[' + b",".join(parts) + b"]}" if batch else parts[0]
+        await _send(send, 200, payload)
+
+    def _parse(self, body: bytes, batch: bool) -> np.ndarray | None:
+        """The checked observations of a well-formed body, or None (the app answers it)."""
+        try:
+            d = _loads(body)
+        except ValueError:
+            return None
+        if not isinstance(d, dict):
+            return None
+        if batch:
+            obs, names = d.get("observations"), d.get("agents")
+            if not isinstance(obs, list) or not all(_numbers(o) for o in obs):
+                return None
+            if names is not None and not (
+                isinstance(names, list) and all(type(n) is str for n in names)
+            ):
+                return None
+        else:
+            o, name = d.get("observation"), d.get("agent")
+            if not _numbers(o) or not (name is None or type(name) is str):
+                return None
+            obs, names = [o], None if name is None else [name]
+        try:
+            return self.check(obs, names)
+        except ApiError:
+            return None
+
+
+def _numbers(o) -> bool:
+    return isinstance(o, list) and all(type(v) is float or type(v) is int for v in o)
+
+
+def _replay(body: bytes, receive):
+    """An ASGI ``receive`` that yields ``body`` once, then listens to the real one."""
+    sent = False
+
+    async def replay():
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
+
+
+async def _send(send, status: int, payload: bytes) -> None:
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(payload))]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": payload})
 
 
 def _add_guard(app: FastAPI, token: str | None) -> None:

@@ -7,6 +7,9 @@ from pathlib import Path
 
 from qmarl.errors import QmarlError
 
+MAX_PROCESSES = 64
+MAX_RESTARTS = 10  # per server process, before qmarl serve gives up
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve a trained policy over HTTP to the AMRs")
@@ -21,6 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--max-batch", type=int, default=1024, help="largest batch of observations per forward"
     )
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait to fill a batch")
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help=f"server processes behind the one port (SO_REUSEPORT), each batching the requests "
+        f"of its connections; 1..{MAX_PROCESSES} (default 1)",
+    )
     p.set_defaults(run=run)
 
 
@@ -36,19 +46,13 @@ def read_token(path: str | None) -> str | None:
     return token
 
 
-def build_app(
-    run_dir: str,
-    device: str = "cpu",
-    token: str | None = None,
-    max_batch: int = 1024,
-    max_wait_ms: float = 2.0,
-):
+def load_served(run_dir: str, device: str = "cpu"):
+    """``(actor, meta, decode, agents)`` of a run directory: what :func:`create_app` serves."""
     from qmarl import __version__
     from qmarl.cli.common import env_factory
     from qmarl.evaluate import load_policy
     from qmarl.nets import count_parameters
     from qmarl.runlog import checkpoint_updates, load_checkpoint
-    from qmarl.serve import create_app
 
     cfg, actor = load_policy(run_dir, device=device)
     env = env_factory(cfg)()
@@ -74,9 +78,132 @@ def build_app(
         "parameters": count_parameters(actor),
         "circuit": actor.vqc.summary() if hasattr(actor, "vqc") else None,
     }
-    return create_app(
-        actor, meta, decode, list(env.possible_agents), token, device, max_batch, max_wait_ms
+    return actor, meta, decode, list(env.possible_agents)
+
+
+def build_app(
+    run_dir: str,
+    device: str = "cpu",
+    token: str | None = None,
+    max_batch: int = 1024,
+    max_wait_ms: float = 2.0,
+):
+    from qmarl.serve import create_app
+
+    actor, meta, decode, agents = load_served(run_dir, device)
+    return create_app(actor, meta, decode, agents, token, device, max_batch, max_wait_ms)
+
+
+def listen(host: str, port: int, reuse_port: bool):
+    """A listening TCP socket on ``host:port`` (SO_REUSEPORT: several may share the port)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise QmarlError(f"--host {host!r}: cannot resolve it ({exc.strerror})") from None
+    family, kind, proto, _, addr = infos[0]
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if reuse_port:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    try:
+        sock.bind(addr)
+        sock.listen(4096)
+    except OSError as exc:
+        sock.close()
+        raise QmarlError(f"cannot listen on {host}:{port} ({exc.strerror})") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def _serve(app, sock) -> None:
+    import gc
+
+    import uvicorn
+
+    config = uvicorn.Config(app, log_level="warning", limit_concurrency=2048)
+    # the objects built so far (torch, the factory, the app) live as long as the server: keep
+    # them out of the cyclic collector, whose full passes over them were the latency tail
+    gc.collect()
+    gc.freeze()
+    uvicorn.Server(config).run(sockets=[sock])
+
+
+def _serve_child(served, args, token, stats, slot, sock) -> None:
+    import signal
+
+    from qmarl.serve import create_app
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the supervisor's handler
+
+    actor, meta, decode, agents = served
+    app = create_app(
+        actor,
+        meta,
+        decode,
+        agents,
+        token,
+        args.device,
+        args.max_batch,
+        args.max_wait_ms,
+        stats=stats,
+        slot=slot,
     )
+    _serve(app, sock)
+
+
+def _supervise(served, args, token, socks) -> None:
+    """Fork one server process per socket; restart one that dies, stop all on SIGTERM/SIGINT."""
+    import multiprocessing as mp
+    import signal
+    import sys
+    from multiprocessing.connection import wait
+
+    from qmarl.serve import shared_stats
+
+    ctx = mp.get_context("fork")
+    stats = shared_stats(len(socks))
+
+    def start(k: int):
+        p = ctx.Process(target=_serve_child, args=(served, args, token, stats, k, socks[k]))
+        p.start()
+        return p
+
+    procs = {k: start(k) for k in range(len(socks))}
+    restarts = dict.fromkeys(procs, 0)
+    stopping = False
+
+    def stop(*_):
+        nonlocal stopping
+        stopping = True
+        for p in procs.values():
+            if p.is_alive():
+                p.terminate()
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        while not stopping:
+            wait([p.sentinel for p in procs.values()], timeout=1.0)
+            for k, p in list(procs.items()):
+                if stopping or p.is_alive():
+                    continue
+                if restarts[k] >= MAX_RESTARTS:
+                    stop()
+                    raise QmarlError(
+                        f"server process {k} exited with code {p.exitcode} after "
+                        f"{MAX_RESTARTS} restarts; stopped"
+                    )
+                restarts[k] += 1
+                print(f"server process {k} exited (code {p.exitcode}); restarted", file=sys.stderr)
+                procs[k] = start(k)
+    except KeyboardInterrupt:
+        stop()
+    finally:
+        for p in procs.values():
+            p.join(10)
+            if p.is_alive():
+                p.kill()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,14 +213,27 @@ def run(args: argparse.Namespace) -> int:
         raise QmarlError(
             "qmarl serve needs FastAPI and uvicorn: pip install 'qmarl-factory[serve]'"
         ) from None
+    del uvicorn
     if not 0 < args.port < 65536:
         raise QmarlError(f"--port must be in 1..65535, got {args.port}")
-    app = build_app(
-        args.run_dir, args.device, read_token(args.token_file), args.max_batch, args.max_wait_ms
-    )
+    if not 1 <= args.processes <= MAX_PROCESSES:
+        raise QmarlError(f"--processes must be in 1..{MAX_PROCESSES}, got {args.processes}")
+    token = read_token(args.token_file)
+    served = load_served(args.run_dir, args.device)
+    socks = [listen(args.host, args.port, args.processes > 1) for _ in range(args.processes)]
     print(
-        f"serving {args.run_dir} on http://{args.host}:{args.port} (POST /act, /act_batch; GET /policy, /health)",
+        f"serving {args.run_dir} on http://{args.host}:{args.port} with {args.processes} "
+        "process(es) (POST /act, /act_batch; GET /policy, /health)",
         flush=True,
     )
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", limit_concurrency=2048)
+    if args.processes == 1:
+        from qmarl.serve import create_app
+
+        actor, meta, decode, agents = served
+        app = create_app(
+            actor, meta, decode, agents, token, args.device, args.max_batch, args.max_wait_ms
+        )
+        _serve(app, socks[0])
+    else:
+        _supervise(served, args, token, socks)
     return 0
