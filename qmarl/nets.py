@@ -30,6 +30,7 @@ from qmarl.quantum import VQC, Readout, readout_for
 __all__ = [
     "ClassicalActor",
     "MLPCritic",
+    "PriorActor",
     "QuantumActor",
     "QuantumCritic",
     "RandomActor",
@@ -314,3 +315,42 @@ class RuleActor(nn.Module):
         logits = obs.new_full((obs.shape[0], m * levels * q), -1e9)
         logits[torch.arange(len(a)), a] = 0.0
         return logits
+
+
+PRIORS = ("none", "rule")
+
+
+class PriorActor(nn.Module):
+    """A learning actor with the hand rule as its prior (a residual policy):
+    ``logits(a | z) = base(a | z) + w * b(a | z)``, where ``b`` counts the factors of ``a``
+    (destination, quantity, QC) that agree with the rule's choice on ``z`` (one-hot on the rule's
+    action for the paper's joint readout). It adds no parameter: at ``w = 0`` it is the base
+    actor, and a large ``w`` starts near the rule, so what the base learns is a correction of
+    the rule. A factored base stays a product of three softmaxes. Every attribute the wrapper
+    does not have (``vqc``, ``factors``, ...) is the base actor's."""
+
+    def __init__(self, base: nn.Module, rule: RuleActor, weight: float):
+        super().__init__()
+        if not weight >= 0.0:
+            raise ConfigError(f"prior_weight must be >= 0, got {weight}")
+        self.base, self.rule, self.weight = base, rule, float(weight)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(super().__getattr__("base"), name)
+
+    def prior(self, obs: torch.Tensor) -> torch.Tensor:
+        """``b(a | z)`` (B, A): the rule's agreement with each action."""
+        chosen = torch.as_tensor(self.rule.choose(obs.detach().cpu().numpy()), device=obs.device)
+        factors = getattr(self.base, "factors", None)
+        if factors is None:
+            out = obs.new_zeros(obs.shape[0], math.prod(self.rule.layout.factors))
+            out[torch.arange(len(chosen)), chosen] = 1.0
+            return out
+        return factors.to(obs.dtype).T[chosen] @ factors.to(obs.dtype)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        logits = self.base(obs)
+        return logits + self.weight * self.prior(obs).to(logits.dtype)

@@ -150,6 +150,13 @@ def rollout(
     if on_reset is not None:
         on_reset(obs)
     act = remote if remote is not None else (lambda flat: policy.act(flat, greedy=greedy))
+    if remote is None and getattr(policy.actor, "plans", False):  # qmarl.planner
+        envs = pool.local_envs()
+
+        def act(flat: np.ndarray) -> np.ndarray:
+            obs = flat.reshape(pool.n_envs, pool.n_agents, -1)
+            return np.concatenate([policy.actor.plan(e, o) for e, o in zip(envs, obs, strict=True)])
+
     rounds: list[Round] = []
     done = np.zeros(pool.n_envs, bool)
     while not done.all():

@@ -8,6 +8,7 @@
 | comp3 | classical | classical, VDN | 20,952 + 19,993 = 40,945 |
 | comp4 | random walk | none | 0 |
 | rule | hand-written heuristic (:class:`qmarl.nets.RuleActor`) | none | 0 |
+| planner | look-ahead in the environment, the rule as base policy (:mod:`qmarl.planner`) | none | 0 |
 
 Those are the paper's networks (``configs/paper.toml``). The tuned configs (``credit =
 "factors"``, factored heads, comp1 ``critic_hidden = 2``) give proposed 54 + 54 = 108 (the
@@ -28,15 +29,18 @@ from torch import nn
 from qmarl.errors import ConfigError
 from qmarl.layout import FactoryLayout
 from qmarl.nets import (
+    PRIORS,
     READOUTS,
     ClassicalActor,
     MLPCritic,
+    PriorActor,
     QuantumActor,
     QuantumCritic,
     RandomActor,
     RuleActor,
     VDNCritic,
 )
+from qmarl.planner import PlannerActor
 from qmarl.quantum.noise import NoiseModel
 
 __all__ = ["SCHEMES", "Scheme", "get_scheme"]
@@ -108,6 +112,20 @@ def _device(noise: str, shots: int) -> dict:
     return {"noise": model, "shots": shots or None}
 
 
+def _rule_actor(sizes: Sizes) -> RuleActor:
+    """The hand rule with its default settings (the ``rule`` scheme's defaults)."""
+    n, o, st, a = sizes
+    return RuleActor(FactoryLayout.from_sizes(n, o, a, st), 10.0, 0.12, 0.36, 0.0)
+
+
+def _with_prior(actor: nn.Module, sizes: Sizes, prior: str, weight: float) -> nn.Module:
+    """``actor``, or with ``prior = "rule"`` the residual policy on the hand rule
+    (:class:`qmarl.nets.PriorActor`, weight ``prior_weight``)."""
+    if prior not in PRIORS:
+        raise ConfigError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    return actor if prior == "none" else PriorActor(actor, _rule_actor(sizes), weight)
+
+
 def _quantum_actor(
     sizes: Sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise="none", shots=0
 ) -> QuantumActor:
@@ -142,10 +160,13 @@ def _proposed(
     wiring: str = "natural",
     noise: str = "none",
     shots: int = 0,
+    prior: str = "none",
+    prior_weight: float = 2.0,
 ):
     actor = _quantum_actor(
         sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
     )
+    actor = _with_prior(actor, sizes, prior, prior_weight)
     critic = QuantumCritic(
         sizes[2],
         beta_critic,
@@ -171,10 +192,13 @@ def _comp1(
     critic_hidden: int = 3,
     noise: str = "none",
     shots: int = 0,
+    prior: str = "none",
+    prior_weight: float = 2.0,
 ):
     actor = _quantum_actor(
         sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
     )
+    actor = _with_prior(actor, sizes, prior, prior_weight)
     return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)
 
 
@@ -194,20 +218,31 @@ def _comp2(
     actor_hidden: int = 4,
     critic_hidden: int = 3,
     readout: str = "paper",
+    prior: str = "none",
+    prior_weight: float = 2.0,
 ):
     _, o, _, a = sizes
+    actor = ClassicalActor(o, a, [actor_hidden], seed, _classical_layout(sizes, readout))
     return (
-        ClassicalActor(o, a, [actor_hidden], seed, _classical_layout(sizes, readout)),
+        _with_prior(actor, sizes, prior, prior_weight),
         VDNCritic(o, [critic_hidden], seed + 1, value_terms),
     )
 
 
 def _comp3(
-    sizes: Sizes, seed: int, value_terms: int = 1, *, hidden: int = 136, readout: str = "paper"
+    sizes: Sizes,
+    seed: int,
+    value_terms: int = 1,
+    *,
+    hidden: int = 136,
+    readout: str = "paper",
+    prior: str = "none",
+    prior_weight: float = 2.0,
 ):
     _, o, _, a = sizes
+    actor = ClassicalActor(o, a, [hidden, hidden], seed, _classical_layout(sizes, readout))
     return (
-        ClassicalActor(o, a, [hidden, hidden], seed, _classical_layout(sizes, readout)),
+        _with_prior(actor, sizes, prior, prior_weight),
         VDNCritic(o, [hidden, hidden], seed + 1, value_terms),
     )
 
@@ -228,6 +263,18 @@ def _rule(
 ):
     n, o, st, a = sizes
     return RuleActor(FactoryLayout.from_sizes(n, o, a, st), gain, p_min, p_max, qc_below), None
+
+
+def _planner(
+    sizes: Sizes,
+    seed: int,
+    *,
+    samples: int = 2,
+    depth: int = 2,
+    passes: int = 1,
+    gamma: float = 0.99,
+):
+    return PlannerActor(_rule_actor(sizes), sizes[3], samples, depth, passes, gamma, seed), None
 
 
 SCHEMES: dict[str, Scheme] = {
@@ -267,6 +314,14 @@ SCHEMES: dict[str, Scheme] = {
             "hand-written heuristic on each AMR's own observation (a yardstick)",
             "none",
             _rule,
+            False,
+            learns=False,
+        ),
+        Scheme(
+            "planner",
+            "look-ahead in the environment with the rule as base policy (a ceiling)",
+            "none",
+            _planner,
             False,
             learns=False,
         ),

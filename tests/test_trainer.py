@@ -16,7 +16,15 @@ from qmarl.nets import count_parameters
 from qmarl.schemes import SCHEMES
 from qmarl.toy import TargetGame
 
-PAPER_COUNTS = {"proposed": 110, "comp1": 110, "comp2": 110, "comp3": 40_000, "comp4": 0, "rule": 0}
+PAPER_COUNTS = {
+    "proposed": 110,
+    "comp1": 110,
+    "comp2": 110,
+    "comp3": 40_000,
+    "comp4": 0,
+    "rule": 0,
+    "planner": 0,
+}
 
 
 def factory_fn(**kw):
@@ -58,9 +66,9 @@ def test_learner_reaches_90_percent_of_the_optimum_on_a_known_game(scheme, episo
 @pytest.mark.parametrize("scheme", sorted(SCHEMES))
 def test_each_scheme_trains_two_episodes_on_the_factory(tmp_path, scheme):
     cfg = TrainConfig(scheme=scheme, updates=2, seed=1)
-    rows = Trainer(
-        cfg, factory_fn(), out=tmp_path / scheme, log=lambda *a: None, progress=False
-    ).train()
+    # the planner looks ahead hundreds of rounds per round: on the abstract factory here
+    env_fn = factory_fn(drive="abstract") if scheme == "planner" else factory_fn()
+    rows = Trainer(cfg, env_fn, out=tmp_path / scheme, log=lambda *a: None, progress=False).train()
     assert len(rows) == 2 and all(r["total_reward"] <= 0 for r in rows)
     for f in ("config.toml", "metrics.csv", "checkpoint.pt", "curves.png"):
         assert (tmp_path / scheme / f).stat().st_size > 0

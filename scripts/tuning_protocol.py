@@ -1,0 +1,207 @@
+"""The fair tuning protocol of docs/learning.md ("Beating the rule"), as one resumable script.
+
+Every learning scheme gets the same candidate configurations (``CANDIDATES``: its tuned
+config with the options of each candidate on top). Phase ``tune`` trains each candidate on
+the tuning seeds and evaluates it greedy and sampled on held-out episodes; phase ``final``
+trains each scheme's chosen candidate (the best mean of greedy and sampled over the tuning
+seeds, or ``--choose scheme=candidate``) on seeds never looked at and evaluates it the same
+way, beside the references (``rule``, ``planner``, ``comp4``: evaluated, never trained).
+Every (scheme, candidate, seed) result is a JSON file under ``--out``; a rerun skips the ones
+that exist, so the protocol can be stopped and resumed, and every probe's row is kept.
+
+    python scripts/tuning_protocol.py tune --drive abstract --out runs/protocol/abstract
+    python scripts/tuning_protocol.py final --drive abstract --out runs/protocol/abstract
+    python scripts/tuning_protocol.py final --drive planar --out runs/protocol/planar \\
+        --choose-from runs/protocol/abstract
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learning_ablation import apply_overrides  # noqa: E402
+
+LEARNERS = ("proposed", "comp1", "comp2", "comp3")
+REFERENCES = ("comp4", "rule", "planner")
+# the same candidates for every learning scheme: (name, [--set overrides on its config])
+CANDIDATES = {
+    "tuned": [],
+    "prior1": ['model.prior="rule"', "model.prior_weight=1.0"],
+    "prior3": ['model.prior="rule"', "model.prior_weight=3.0"],
+}
+TUNING_SEEDS = (0, 1, 2)
+FINAL_SEEDS = (30, 31, 32, 33, 34)
+
+
+def task(args) -> dict:
+    """Train (learners) and evaluate one (scheme, candidate, seed); write its JSON."""
+    scheme, candidate, seed, drive, updates, episodes, path = args
+    from qmarl.runtime import configure_torch
+
+    configure_torch()
+    from qmarl.cli.common import env_factory, resolve_env
+    from qmarl.config import TrainConfig, load_config
+    from qmarl.ctde import Trainer, build_models
+    from qmarl.envpool import env_sizes
+    from qmarl.evaluate import evaluate_policy
+
+    t0 = time.perf_counter()
+    res = {"scheme": scheme, "candidate": candidate, "seed": seed, "drive": drive}
+    if scheme in LEARNERS:
+        sets = list(CANDIDATES[candidate])
+        sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
+        cfg = apply_overrides(load_config(f"configs/{scheme}.toml"), sets)
+        cfg.seed = seed
+        cfg = resolve_env(cfg)
+        trainer = Trainer(cfg, env_factory(cfg), out=path, log=lambda *a: None, progress=False)
+        rows = trainer.train(force=True)
+        res["curve"] = [r["total_reward"] for r in rows]
+        actor, modes = trainer.actor, ("greedy", "sampled")
+    else:
+        cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
+        probe = env_factory(cfg)()
+        actor, _, _ = build_models(cfg, env_sizes(probe))
+        probe.close()
+        # the random walk samples in both modes; rule and planner choose one action either way
+        modes = ("greedy",)
+    res["train_wall_s"] = time.perf_counter() - t0
+    for mode in modes:
+        eps = evaluate_policy(actor, env_factory(cfg), episodes, seed=seed, greedy=mode == "greedy")
+        res[mode] = float(np.mean([e["total_reward"] for e in eps]))
+        res[f"{mode}_table4"] = {
+            k: float(np.mean([e[k] for e in eps]))
+            for k in ("warehouse_underflow", "amr_overflow", "amr_underflow", "processing_time")
+        }
+    if "sampled" not in res:
+        res["sampled"], res["sampled_table4"] = res["greedy"], res["greedy_table4"]
+    res["wall_s"] = time.perf_counter() - t0
+    Path(path).mkdir(parents=True, exist_ok=True)
+    tmp = Path(path, "result.json.tmp")
+    tmp.write_text(json.dumps(res))
+    tmp.replace(Path(path, "result.json"))
+    return res
+
+
+def results(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/*/s*/result.json"))]
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    from qmarl.reproduce import confidence_interval
+
+    return confidence_interval(values)
+
+
+def choose(out: Path) -> dict[str, str]:
+    """Each learner's candidate with the best mean of greedy and sampled on the tuning seeds."""
+    best: dict[str, tuple[float, str]] = {}
+    for r in results(out):
+        if r["seed"] not in TUNING_SEEDS or r["scheme"] not in LEARNERS:
+            continue
+        best.setdefault(r["scheme"], {}).setdefault(r["candidate"], []).append(
+            (r["greedy"] + r["sampled"]) / 2
+        )
+    return {
+        s: max(c, key=lambda k: np.mean(c[k])) for s, c in best.items() if c
+    }  # type: ignore[arg-type]
+
+
+def table(out: Path, seeds: tuple[int, ...]) -> str:
+    rows = [r for r in results(out) if r["seed"] in seeds]
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["scheme"], r["candidate"]), []).append(r)
+    ref = {
+        s: np.mean([r["greedy"] for r in rs]) for (s, _), rs in groups.items() if s in REFERENCES
+    }
+    lines = [
+        "| scheme | candidate | seeds | greedy | sampled | normalised to rule (g / s) | "
+        "fraction to planner (g / s) | warehouse underflow kg (g) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (scheme, cand), rs in sorted(groups.items()):
+        cells = []
+        for mode in ("greedy", "sampled"):
+            m, h = mean_ci([r[mode] for r in rs])
+            cells.append(f"{m:.1f} +- {h:.1f}")
+        norm = frac = ""
+        if "comp4" in ref and "rule" in ref:
+            r4, rr = ref["comp4"], ref["rule"]
+            norm = " / ".join(
+                f"{(np.mean([r[m] for r in rs]) - r4) / (rr - r4):.2f}"
+                for m in ("greedy", "sampled")
+            )
+        if "comp4" in ref and "planner" in ref:
+            r4, rp = ref["comp4"], ref["planner"]
+            frac = " / ".join(
+                f"{(np.mean([r[m] for r in rs]) - r4) / (rp - r4):.2f}"
+                for m in ("greedy", "sampled")
+            )
+        under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
+        seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
+        lines.append(
+            f"| {scheme} | {cand} | {seeds_txt} | {cells[0]} | {cells[1]} | {norm} | {frac} | "
+            f"{under:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("phase", choices=("tune", "final", "table"))
+    p.add_argument("--drive", default="abstract", choices=("abstract", "planar", "wheels"))
+    p.add_argument("--out", required=True)
+    p.add_argument("--updates", type=int, default=500, help="x 2 environments = episodes")
+    p.add_argument("--episodes", type=int, default=None, help="held-out episodes per seed/mode")
+    p.add_argument("--schemes", default=",".join(LEARNERS + REFERENCES))
+    p.add_argument("--choose", action="append", default=[], help="scheme=candidate")
+    p.add_argument("--choose-from", default=None, help="another --out whose tuning decides")
+    p.add_argument("--workers", type=int, default=2)
+    args = p.parse_args(argv)
+    import factory3d  # noqa: F401  (GL backend before mujoco)
+
+    out = Path(args.out)
+    schemes = args.schemes.split(",")
+    if args.phase == "table":
+        for name, seeds in (("tuning", TUNING_SEEDS), ("final", FINAL_SEEDS)):
+            print(f"## {name} seeds {seeds}\n\n{table(out, seeds)}\n")
+        return 0
+    seeds = TUNING_SEEDS if args.phase == "tune" else FINAL_SEEDS
+    episodes = args.episodes or (50 if args.phase == "tune" else 100)
+    chosen = choose(Path(args.choose_from) if args.choose_from else out)
+    chosen |= dict(c.split("=") for c in args.choose)
+    tasks = []
+    for scheme in schemes:
+        if scheme in LEARNERS:
+            cands = list(CANDIDATES) if args.phase == "tune" else [chosen.get(scheme, "tuned")]
+        else:
+            cands = ["reference"]
+        for cand in cands:
+            for seed in seeds:
+                path = out / scheme / cand / f"s{seed}"
+                if not (path / "result.json").exists():
+                    tasks.append((scheme, cand, seed, args.drive, args.updates, episodes, str(path)))
+    print(f"{len(tasks)} task(s) to run; chosen: {chosen}", flush=True)
+    # the planner's evaluations are the longest tasks: start them first
+    tasks.sort(key=lambda t: t[0] != "planner")
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        for r in pool.imap_unordered(task, tasks):
+            print(
+                f"{r['scheme']:9s} {r['candidate']:9s} s{r['seed']:<3d} greedy {r['greedy']:7.1f}"
+                f" sampled {r['sampled']:7.1f} ({r['wall_s']:.0f} s)",
+                flush=True,
+            )
+    print(table(out, seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
