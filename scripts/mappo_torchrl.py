@@ -3,7 +3,8 @@
 What a TorchRL user would write (the library's multi-agent PPO recipe), on the same environment,
 episode budget and evaluation protocol as ``qmarl train`` + ``qmarl evaluate``:
 
-* environment: ``factory3d.make_env("lcd_factory")`` (6 AMRs, 30 rounds, planar drive) in
+* environment: ``factory3d.make_env("lcd_factory")`` (6 AMRs, 30 rounds, ``--drive``: planar by
+  default, ``abstract`` for the paper's own factory) in
   TorchRL's ``PettingZooWrapper(return_state=True, categorical_actions=True)``, which groups
   the fleet as one ``amr`` group; ``--envs`` copies in a ``SerialEnv``;
 * actor: one ``MultiAgentMLP`` (``share_params=True``, not centralised, 2 x 64, Tanh) giving
@@ -53,13 +54,13 @@ def mean_ci(values) -> tuple[float, float]:
     return float(v.mean()), float(T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
-def wrapped_env(scenario: str, seed: int, physics_cache: str | None):
+def wrapped_env(scenario: str, seed: int, physics_cache: str | None, drive: str = "planar"):
     """The factory in TorchRL's PettingZoo wrapper (one ``amr`` group)."""
     from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
     import factory3d
 
-    env = factory3d.make_env(scenario, seed=seed, physics_cache=physics_cache)
+    env = factory3d.make_env(scenario, seed=seed, physics_cache=physics_cache, drive=drive)
     return PettingZooWrapper(env=env, return_state=True, categorical_actions=True, seed=seed)
 
 
@@ -138,11 +139,13 @@ def train_one(args, seed: int, out: Path, log) -> dict:
     from qmarl.evaluate import evaluate_policy
 
     torch.manual_seed(seed)
-    rounds = factory3d.make_env(args.scenario, physics_cache="off").horizon
+    rounds = factory3d.make_env(args.scenario, physics_cache="off", drive="abstract").horizon
     envs = SerialEnv(
         args.envs,
         [
-            functools.partial(wrapped_env, args.scenario, seed * 1000 + i, args.physics_cache)
+            functools.partial(
+                wrapped_env, args.scenario, seed * 1000 + i, args.physics_cache, args.drive
+            )
             for i in range(args.envs)
         ],
     )
@@ -221,7 +224,9 @@ def train_one(args, seed: int, out: Path, log) -> dict:
     assert len(curve) == args.episodes, (len(curve), args.episodes)
 
     actor = GreedyOrSampledActor(actor_net)
-    env_fn = functools.partial(factory3d.make_env, args.scenario, physics_cache=args.physics_cache)
+    env_fn = functools.partial(
+        factory3d.make_env, args.scenario, physics_cache=args.physics_cache, drive=args.drive
+    )
     res = {
         "seed": seed,
         "train_wall_s": train_wall,
@@ -257,6 +262,9 @@ def train_one(args, seed: int, out: Path, log) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="lcd_factory")
+    p.add_argument(
+        "--drive", default="planar", choices=("abstract", "planar", "wheels"), help="round model"
+    )
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=300, help="training episodes, all envs")
@@ -322,7 +330,10 @@ def main(argv=None) -> int:
 
     n_par = summary["actor_parameters"] + summary["critic_parameters"]
     print()
-    print(f"MAPPO (TorchRL), {args.scenario}, {args.episodes} episodes, {len(results)} seeds")
+    print(
+        f"MAPPO (TorchRL), {args.scenario} ({args.drive}), {args.episodes} episodes, "
+        f"{len(results)} seeds"
+    )
     print("| | greedy | sampled | parameters (actor + critic) | wall / 100 episodes [s] |")
     print("|---|---|---|---|---|")
     for r in results:
