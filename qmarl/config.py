@@ -50,6 +50,13 @@ class TrainConfig:
     """K environments stepped in lockstep per update (the paper: 1)"""
     workers: int = 0
     """worker processes stepping the environments (0: in this process)"""
+    backend: str = "local"
+    """where the ``workers`` run: local (processes of this machine) or ray (Ray actors anywhere
+    in the cluster, the learner staying in this process; docs/distributed.md); the results are
+    the same bits either way"""
+    ray_address: str = ""
+    """the Ray cluster of backend ray: "" starts a local Ray instance, "auto" joins the one
+    ``ray start`` runs on this machine, "host:port" (or "ray://host:port") a cluster's head"""
     seed: int = 0
     """seed of every random draw of the run"""
     device: str = "cpu"
@@ -155,6 +162,17 @@ class TrainConfig:
             bad("credit", f"must be one of {', '.join(CREDITS)}, got {self.credit!r}")
         if self.credit in ("shares", "factors") and self.advantage != "gae":
             bad("credit", f"credit = {self.credit} needs advantage = gae")
+        if self.backend not in ("local", "ray"):
+            bad("backend", f"must be local or ray, got {self.backend!r}")
+        if self.backend == "ray" and self.workers < 1:
+            bad("workers", "backend = ray runs the environments in Ray workers: needs workers >= 1")
+        if self.ray_address and self.backend != "ray":
+            bad("ray_address", "is the cluster of backend = ray; set backend = ray too")
+        if self.ray_address and not _ray_address_ok(self.ray_address):
+            bad(
+                "ray_address",
+                f"must be auto, host:port or ray://host:port, got {self.ray_address!r}",
+            )
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             bad("device", f"must be cpu or cuda, got {self.device!r}")
         for key, lo in (
@@ -195,6 +213,15 @@ class TrainConfig:
             except ConfigError as exc:
                 raise ConfigError(f"{where}: {exc}") from None
         return self
+
+
+def _ray_address_ok(address: str) -> bool:
+    """``auto``, ``host:port`` or ``ray://host:port`` with a port in 1..65535."""
+    if address == "auto":
+        return True
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    ok = bool(sep and host) and not any(c.isspace() or c in "/@" for c in host)
+    return ok and port.isdigit() and 0 < int(port) < 65536
 
 
 def default_config_path(scheme: str) -> Path:

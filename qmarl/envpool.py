@@ -1,13 +1,19 @@
-"""K PettingZoo environments stepped in lockstep, in this process or in worker processes.
+"""K PettingZoo environments stepped in lockstep: in this process, in worker processes, or in
+Ray actors anywhere in a cluster.
 
 The learner sees environments only through this pool and the PettingZoo ``ParallelEnv`` API
 (plus ``state()`` for the centralised critic). Each environment is seeded explicitly at every
 reset, and the actions come from the learner, so results do not depend on the number of
-workers. Workers are daemon processes, closed with the pool (and killed with the parent).
+workers or where they run. Local workers are daemon processes, closed with the pool (and killed
+with the parent). Ray workers (``backend = "ray"``) are actors, spread over the cluster's nodes;
+one that dies is replaced and its environments rebuilt from their seeds by replaying the
+episode's actions (a round is a pure function of its input), so the run goes on with the same
+bits, or, after too many deaths, stops with a one-line :class:`QmarlError`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 from collections.abc import Callable
 
@@ -16,7 +22,11 @@ import numpy as np
 from qmarl.errors import QmarlError
 from qmarl.layout import REWARD_TERMS
 
-__all__ = ["EnvPool", "env_sizes"]
+__all__ = ["BACKENDS", "EnvPool", "env_sizes", "init_ray"]
+
+BACKENDS = ("local", "ray")
+RAY_RESTARTS = 3
+"""replacements of dead Ray workers per worker slot before a run stops"""
 
 
 def env_sizes(env) -> list[int]:
@@ -63,46 +73,229 @@ def _step(env, actions):
     )
 
 
+class _Envs:
+    """Some of the pool's environments, by index: the body of a worker (a process or an actor)."""
+
+    def __init__(self, env_fn, indices):
+        self.envs = {k: env_fn() for k in indices}
+
+    def reset(self, payload: dict) -> dict:
+        return {k: _reset(self.envs[k], *args) for k, args in payload.items()}
+
+    def step(self, payload: dict) -> dict:
+        return {k: _step(self.envs[k], actions) for k, actions in payload.items()}
+
+    def replay(self, history: dict) -> None:
+        """Rebuild each environment's state: its last reset, then every step since."""
+        for k, (args, steps) in history.items():
+            _reset(self.envs[k], *args)
+            for actions in steps:
+                _step(self.envs[k], actions)
+
+    def pid(self) -> int:
+        import os
+
+        return os.getpid()
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+def init_ray(address: str = "", num_cpus: int | None = None):
+    """The ``ray`` module, connected: to the running instance if this process has one, else to
+    the cluster at ``address`` (``auto``: the one ``ray start`` runs on this machine; ``host:port``
+    or ``ray://host:port``: its head), else a new local instance with ``num_cpus`` CPUs (its files
+    in a short temporary folder, removed at exit). Returns ``(ray, started)``."""
+    try:
+        import ray
+    except ImportError:
+        raise QmarlError(
+            "the ray backend needs Ray: pip install 'qmarl-factory[distributed]'"
+        ) from None
+    if ray.is_initialized():
+        return ray, False
+    import logging
+
+    opts = {"ignore_reinit_error": True, "log_to_driver": False, "include_dashboard": False}
+    opts["logging_level"] = logging.WARNING
+    if address:
+        _probe(address)
+        try:
+            ray.init(address=address, **opts)
+        except (ConnectionError, ValueError, RuntimeError, TimeoutError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise QmarlError(
+                f"--ray-address {address!r}: cannot join a Ray cluster there ({first})"
+            ) from None
+        return ray, True
+    import atexit
+    import shutil
+    import tempfile
+
+    temp = tempfile.mkdtemp(prefix="qmarl-ray-")  # Unix socket paths must stay short
+    atexit.register(shutil.rmtree, temp, True)
+    ray.init(num_cpus=num_cpus, _temp_dir=temp, **opts)
+    return ray, True
+
+
+def _probe(address: str, timeout: float = 5.0) -> None:
+    """Refuse a ``host:port`` nothing listens on in one line (Ray itself would retry for minutes)."""
+    import socket
+
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not port.isdigit():
+        raise QmarlError(f"--ray-address {address!r}: must be auto, host:port or ray://host:port")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise QmarlError(
+            f"--ray-address {address!r}: no Ray head answers there ({reason}); start one with "
+            "`ray start --head` or pass its address"
+        ) from None
+
+
+class _RayWorkers:
+    """The pool's workers as Ray actors (one CPU each, spread over the nodes)."""
+
+    def __init__(self, env_fn, groups: list[list[int]], address: str, restarts: int):
+        self.ray, self.started = init_ray(address, num_cpus=len(groups))
+        self.env_fn, self.groups, self.restarts_left = env_fn, groups, [restarts] * len(groups)
+        self.actor_class = self.ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_Envs)
+        self.actors = [self._spawn(g) for g in groups]
+        # per environment: its last reset's (seed, options) and the actions stepped since
+        self.history: dict[int, tuple[tuple, list]] = {}
+        self.replaced = 0  # dead workers replaced so far (a fact of how, logged, never a result)
+
+    def _spawn(self, group: list[int]):
+        return self.actor_class.remote(self.env_fn, group)
+
+    def call(self, cmd: str, per_env: list) -> dict:
+        refs = [
+            getattr(actor, cmd).remote({k: per_env[k] for k in group})
+            for actor, group in zip(self.actors, self.groups, strict=True)
+        ]
+        out: dict = {}
+        for w, ref in enumerate(refs):
+            try:
+                out.update(self.ray.get(ref))
+            except self.ray.exceptions.RayActorError as exc:
+                out.update(self._replace(w, cmd, per_env, exc))
+        for k, payload in enumerate(per_env):
+            if cmd == "reset":
+                self.history[k] = (payload, [])
+            else:
+                self.history[k][1].append(np.array(payload))
+        return out
+
+    def _replace(self, w: int, cmd: str, per_env: list, exc: Exception) -> dict:
+        """A new actor for dead worker ``w``: its environments rebuilt from their seeds, then
+        ``cmd`` run again; a :class:`QmarlError` once the slot has no restarts left."""
+        import logging
+
+        group = self.groups[w]
+        while True:
+            if self.restarts_left[w] <= 0:
+                cause = str(exc).strip().splitlines()[0] if str(exc).strip() else "no reason given"
+                raise QmarlError(
+                    f"Ray environment worker {w} (environments {group}) died ({cause}) with no "
+                    f"restarts left ({self.replaced} replaced in this run); stopped: the run's "
+                    "last checkpoint is intact, continue it with --resume"
+                )
+            self.restarts_left[w] -= 1
+            self.replaced += 1
+            logging.getLogger("qmarl").warning(
+                "Ray environment worker %d died; replaced, its environments rebuilt from their "
+                "seeds",
+                w,
+            )
+            with contextlib.suppress(Exception):
+                self.ray.kill(self.actors[w])
+            self.actors[w] = actor = self._spawn(group)
+            try:
+                history = {k: self.history[k] for k in group if k in self.history}
+                if cmd == "step" and history:
+                    self.ray.get(actor.replay.remote(history))
+                return self.ray.get(getattr(actor, cmd).remote({k: per_env[k] for k in group}))
+            except self.ray.exceptions.RayActorError as again:
+                exc = again
+
+    def pids(self) -> list[int]:
+        return self.ray.get([a.pid.remote() for a in self.actors])
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.ray.get([a.close.remote() for a in self.actors], timeout=30)
+        for actor in self.actors:
+            with contextlib.suppress(Exception):
+                self.ray.kill(actor)
+        self.actors = []
+
+
 def _worker(conn, env_fn, indices):
-    envs = {k: env_fn() for k in indices}
+    envs = _Envs(env_fn, indices)
     try:
         while True:
             cmd, payload = conn.recv()
-            if cmd == "reset":
-                conn.send({k: _reset(envs[k], *payload[k]) for k in indices})
-            elif cmd == "step":
-                conn.send({k: _step(envs[k], payload[k]) for k in indices})
+            if cmd in ("reset", "step"):
+                conn.send(getattr(envs, cmd)({k: payload[k] for k in indices}))
             elif cmd == "close":
                 break
     finally:
-        for env in envs.values():
-            env.close()
+        envs.close()
         conn.close()
 
 
 class EnvPool:
-    """``n_envs`` copies of ``env_fn()``; ``workers`` processes (0: all in this process)."""
+    """``n_envs`` copies of ``env_fn()``; ``workers`` processes (0: all in this process), or with
+    ``backend="ray"`` that many Ray actors (``ray_address``: see :func:`init_ray`); worker ``w``
+    steps environments ``w, w + workers, ...`` either way."""
 
-    def __init__(self, env_fn: Callable, n_envs: int, workers: int = 0):
-        self.n_envs = n_envs
+    def __init__(
+        self,
+        env_fn: Callable,
+        n_envs: int,
+        workers: int = 0,
+        backend: str = "local",
+        ray_address: str = "",
+        ray_restarts: int = RAY_RESTARTS,
+    ):
+        if backend not in BACKENDS:
+            raise QmarlError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        if backend == "ray" and workers < 1:
+            raise QmarlError("backend ray runs the environments in Ray workers: needs workers >= 1")
+        self.n_envs, self.backend = n_envs, backend
         probe = env_fn()
         self.agents = list(probe.possible_agents)
         self.sizes = env_sizes(probe)
         self.n_agents, self.obs_dim, self.state_dim, self.n_actions = self.sizes
         self.workers = min(workers, n_envs)
-        self._procs, self._conns = [], []
+        self._procs, self._conns, self._ray = [], [], None
         if self.workers == 0:
             self._envs = [probe] + [env_fn() for _ in range(n_envs - 1)]
             return
         probe.close()
+        groups = [list(range(w, n_envs, self.workers)) for w in range(self.workers)]
+        if backend == "ray":
+            self._ray = _RayWorkers(env_fn, groups, ray_address, ray_restarts)
+            return
         ctx = mp.get_context("fork")
-        for w in range(self.workers):
+        for idx in groups:
             parent, child = ctx.Pipe()
-            idx = list(range(w, n_envs, self.workers))
             proc = ctx.Process(target=_worker, args=(child, env_fn, idx), daemon=True)
             proc.start()
             self._procs.append(proc)
             self._conns.append(parent)
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the workers (Ray actors or local processes; empty without workers)."""
+        if self._ray is not None:
+            return self._ray.pids()
+        return [p.pid for p in self._procs]
 
     def local_envs(self) -> list:
         """The environments themselves, for a planner that looks ahead in them (``workers =
@@ -120,6 +313,9 @@ class EnvPool:
                 fn(env, *per_env[k]) if cmd == "reset" else fn(env, per_env[k])
                 for k, env in enumerate(self._envs)
             ]
+        if self._ray is not None:
+            out = self._ray.call(cmd, per_env)
+            return [out[k] for k in range(self.n_envs)]
         for conn in self._conns:
             conn.send((cmd, dict(enumerate(per_env))))
         out: dict = {}
@@ -147,6 +343,9 @@ class EnvPool:
         if self.workers == 0:
             for env in self._envs:
                 env.close()
+            return
+        if self._ray is not None:
+            self._ray.close()
             return
         for conn in self._conns:
             try:

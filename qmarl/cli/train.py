@@ -9,7 +9,7 @@ from qmarl.cli.common import add_physics_cache_flag
 from qmarl.config import TrainConfig, default_config_path, load_config
 from qmarl.errors import ConfigError
 
-FLAGS = ("scheme", "updates", "envs", "seed", "device", "grad", "workers")
+FLAGS = ("scheme", "updates", "envs", "seed", "device", "grad", "workers", "backend", "ray_address")
 ENV_FLAGS = ("scenario", "drive", "n_amrs", "episode_rounds")
 
 
@@ -40,6 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--envs", type=int, help="environments stepped in lockstep, K episodes per update"
     )
     p.add_argument("--workers", type=int, help="worker processes stepping environments (default 0)")
+    p.add_argument(
+        "--backend",
+        help="where the workers run: local (processes here, the default) or ray (Ray actors "
+        "anywhere in the cluster; same results)",
+    )
+    p.add_argument(
+        "--ray-address",
+        dest="ray_address",
+        metavar="ADDR",
+        help="Ray cluster of --backend ray: auto (the one `ray start` runs here) or host:port; "
+        "default: a local Ray instance",
+    )
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="cpu or cuda")
     p.add_argument("--grad", help="backprop or parameter_shift (quantum circuits)")
