@@ -1,4 +1,5 @@
-"""``qmarl physics warm|info``: fill the physics-round cache ahead of training, or inspect it."""
+"""``qmarl physics warm|info|merge``: fill the physics-round cache ahead of training, inspect
+it, or merge other nodes' caches into it (a cluster's nodes share their rounds)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,22 @@ MAX_WARM = 100_000  # joint errands warmed without --limit (the default plan has
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("physics", help="the physics-round cache: warm it, or show what it holds")
+    p = sub.add_parser(
+        "physics", help="the physics-round cache: warm it, show what it holds, merge others"
+    )
     ss = p.add_subparsers(dest="physics_command", metavar="ACTION", required=True)
     w = ss.add_parser("warm", help="simulate every joint errand of a floor plan into the cache")
     i = ss.add_parser("info", help="where the cache is and how many rounds it holds")
-    for q in (w, i):
+    m = ss.add_parser(
+        "merge",
+        help="copy the rounds of other caches (other nodes' files) into this one",
+        description="Copy into this cache every round of the given cache files that was "
+        "simulated for the same model digest (floor plan, drive, AMR count, controller code, "
+        "versions) and passes its checksum; rows of other digests and damaged rows are refused, "
+        "rows this cache has are kept. The other files are only read.",
+    )
+    m.add_argument("others", nargs="+", metavar="OTHER.sqlite", help="cache files to merge in")
+    for q in (w, i, m):
         q.add_argument("--scenario", default="lcd_factory", help="floor plan name or MJCF path")
         q.add_argument("--drive", default="planar", choices=["planar", "wheels"])
         q.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the plan's)")
@@ -27,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(run=warm)
     i.set_defaults(run=info)
+    m.set_defaults(run=merge)
 
 
 def _env_kwargs(args) -> dict:
@@ -158,3 +171,88 @@ def _drain(results, bar) -> int:
         if bar is not None:
             bar.update(1)
     return timeouts
+
+
+def _snapshot(other: str, into) -> None:
+    """A consistent copy of cache file ``other`` at ``into`` (SQLite's backup, read-only on
+    ``other``, safe while another process writes it); a :class:`QmarlError` if it is not SQLite."""
+    import sqlite3
+    from pathlib import Path
+
+    path = Path(other)
+    if not path.is_file():
+        raise QmarlError(f"{other}: no such cache file")
+    try:
+        src = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=60.0)
+        try:
+            with sqlite3.connect(into) as dst:
+                src.backup(dst)
+            dst.close()
+        finally:
+            src.close()
+    except sqlite3.Error as exc:
+        raise QmarlError(f"{other}: not a physics cache (SQLite says: {exc})") from None
+
+
+def merge(args: argparse.Namespace) -> int:
+    """Copy the verified rounds of ``args.others`` for this plan's model digest into the cache."""
+    import logging
+    import tempfile
+    from pathlib import Path
+
+    import factory3d
+
+    env = _open(args)
+    ours = env.physics.cache
+    try:
+        if ours.path is None:
+            raise QmarlError("the physics cache is in memory only (its file could not be used)")
+        for other in args.others:
+            if Path(other).resolve() == ours.path.resolve():
+                raise QmarlError(f"{other}: is this cache itself (--physics-cache)")
+        have = ours.keys()
+        total_added = 0
+        for other in args.others:
+            with tempfile.TemporaryDirectory() as tmp:
+                copy = Path(tmp) / "other.sqlite"
+                _snapshot(other, copy)
+                factory3d_log = logging.getLogger("factory3d")
+                level = factory3d_log.level
+                factory3d_log.setLevel(logging.ERROR)  # this command counts what it refuses
+                try:
+                    theirs = factory3d.RoundCache(copy, ours.digest, ours.n)
+                    if copy.with_name(copy.name + ".bad").exists():  # refused by RoundCache
+                        raise QmarlError(
+                            f"{other}: not a physics cache of this version (another program's "
+                            "or another schema's file, or damaged); nothing merged from it"
+                        )
+                    added = refused = 0
+                    stored = len(theirs)
+                    for key in sorted(theirs.keys() - have):
+                        result = theirs.get(key)  # None: its checksum or its contents are bad
+                        if result is None:
+                            refused += 1
+                            continue
+                        ours.put(key, result)
+                        have.add(key)
+                        added += 1
+                    theirs.close()
+                finally:
+                    factory3d_log.setLevel(level)
+            total_added += added
+            note = (
+                ""
+                if stored
+                else " (none of this model digest: another plan, drive, AMR count or version?)"
+            )
+            print(
+                f"{other}: {added:,} rounds added, {refused:,} damaged rows refused{note} "
+                "(rows of other model digests are never read)"
+            )
+        print(
+            f"physics cache {ours.path}: {len(ours):,} rounds of {args.scenario}, {args.drive} "
+            f"drive, {env.n} AMRs (model digest {ours.digest[:12]}); {total_added:,} new"
+        )
+    finally:
+        env.close()
+    return 0
