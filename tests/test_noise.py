@@ -9,6 +9,7 @@ import torch
 
 from qmarl.quantum.circuit import Circuit
 from qmarl.quantum.density import density_probs, readout_confusion, simulate_density
+from qmarl.quantum.measure import Readout
 from qmarl.quantum.noise import PRESETS, NoiseModel
 from qmarl.quantum.paper import paper_circuit
 
@@ -163,11 +164,15 @@ def test_qiskit_aer_density_matrix_agrees(kind, channel):
     noise = CHANNELS[channel]
     vqc, x, theta = _paper(kind, batch=2, seed=3)
     vqc.theta.data.copy_(theta)
+    vqc.noise = noise
     ours = _z(density_probs(vqc.circuit(), x, theta, noise), 8)
+    z_all = Readout("z", qubits=list(range(8))).matrix(8, F64)
+    heisenberg = vqc.heisenberg().expectations(x, theta[None], z_all, key="z all")[0]
     for b in range(x.shape[0]):
         aer = _aer_z(vqc.to_qasm(x[b]), noise, 8)
-        assert (ours[b] - aer).abs().max() <= 1e-6
-        assert (ours[b] - aer).abs().max() <= 1e-9  # float64 on both sides: far below the 1e-6
+        for path in (ours[b], heisenberg[b]):  # the density matrix and the Heisenberg picture
+            assert (path - aer).abs().max() <= 1e-6
+            assert (path - aer).abs().max() <= 1e-9  # float64 on both sides: far below 1e-6
 
 
 def test_a_noisy_vqc_outputs_the_density_matrix_expectations_and_both_gradients_agree():

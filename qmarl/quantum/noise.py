@@ -15,6 +15,11 @@ A :class:`NoiseModel` says what follows every gate of a circuit and what happens
 
 The order after a gate is depolarizing, amplitude damping, phase damping. Times are in
 seconds; ``t1 = t2 = inf`` means no relaxation.
+
+``method`` is not physics but how the simulator computes the device's expectations (all exact):
+``heisenberg`` (the default, :mod:`qmarl.quantum.pauli`), ``density`` (the fused density
+matrix, :func:`qmarl.quantum.density.fused_density`) or ``density-reference`` (gate by gate);
+``"nisq,method=density"`` selects one from a config's ``noise`` string.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-__all__ = ["PRESETS", "NoiseModel"]
+__all__ = ["METHODS", "PRESETS", "NoiseModel"]
+
+METHODS = ("heisenberg", "density", "density-reference")
 
 
 @dataclass(frozen=True)
@@ -43,6 +50,8 @@ class NoiseModel:
     """duration of a two-qubit gate (s)"""
     readout: float = 0.0
     """probability that a measured bit flips"""
+    method: str = ""
+    """how the simulator computes it: one of :data:`METHODS`; empty: ``heisenberg``"""
 
     def __post_init__(self):
         for name in ("p1", "p2", "readout"):
@@ -57,6 +66,10 @@ class NoiseModel:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v < math.inf):
                 raise ValueError(f"noise {name} must be a time >= 0 (s), got {v!r}")
+        if self.method and self.method not in METHODS:
+            raise ValueError(
+                f"noise method must be one of {', '.join(METHODS)}, got {self.method!r}"
+            )
         if self.t2 > 2 * self.t1:
             raise ValueError(f"noise t2 = {self.t2:g} s exceeds 2 t1 = {2 * self.t1:g} s")
 
@@ -98,6 +111,9 @@ class NoiseModel:
                 raise ValueError(
                     f"noise {part!r}: expected key=value with key one of {', '.join(sorted(known))}"
                 )
+            if key == "method":
+                values[key] = raw
+                continue
             try:
                 values[key] = float(raw)
             except ValueError:

@@ -24,6 +24,13 @@ at every batch from 1 to 4096, so the measured crossover is "none": no batch siz
   applied as one GEMM. Batch-independent cost to build; kept for comparison (benchmarks).
 * ``"reference"``: gate by gate through :class:`~qmarl.quantum.circuit.Circuit`.
 
+On a noisy device (``noise``, :class:`~qmarl.quantum.noise.NoiseModel`) the outputs are the
+exact noisy expectations by ``noise.method``: ``heisenberg`` (the default,
+:mod:`qmarl.quantum.pauli`: the measured observables moved back through the noisy ansatz once
+per parameter value, then one overlap with each sample's noisy product state), ``density`` or
+``density-reference`` (:mod:`qmarl.quantum.density`, the references). Finite ``shots`` draw
+from the exact distribution of the measured qubits' outcomes.
+
 ``grad``: ``"backprop"`` (autograd through the simulator) or ``"parameter_shift"`` (paper
 eqs. for dL/dtheta_i: ``d<O>/dtheta_i = (<O>(theta + pi/2 e_i) - <O>(theta - pi/2 e_i)) / 2``,
 all 2P shifted circuits evaluated as one parameter-batched forward, as hardware would run them).
@@ -44,6 +51,7 @@ from qmarl.quantum.density import density_probs
 from qmarl.quantum.encoding import Encoding
 from qmarl.quantum.measure import Readout, expectations, sample_expectations
 from qmarl.quantum.noise import NoiseModel
+from qmarl.quantum.pauli import HeisenbergEngine
 from qmarl.quantum.statevector import basis_bits, product_state
 
 __all__ = ["VQC"]
@@ -104,8 +112,9 @@ class VQC(nn.Module):
         self.method, self.grad, self.shots = method, grad, shots
         if shots is not None and shots < 1:
             raise ValueError(f"shots must be >= 1 (None: exact), got {shots}")
-        # a noisy device (qmarl.quantum.noise): every forward is the exact density matrix
+        # a noisy device (qmarl.quantum.noise): exact expectations by noise.method
         self.noise = None if noise is None or noise.is_noiseless else noise
+        self._heisenberg: HeisenbergEngine | None = None
         g = torch.Generator().manual_seed(seed)
         init = (
             torch.rand(self.ansatz.n_rotations, generator=g, dtype=torch.float64) * 2 - 1
@@ -234,12 +243,54 @@ class VQC(nn.Module):
             return "adjoint" if self.n_qubits <= ADJOINT_MAX_QUBITS else "layered"
         return method
 
+    @property
+    def noise_method(self) -> str | None:
+        """How the noisy device is simulated (:data:`qmarl.quantum.noise.METHODS`), None when
+        noiseless."""
+        return None if self.noise is None else self.noise.method or "heisenberg"
+
+    def heisenberg(self) -> HeisenbergEngine:
+        """The Heisenberg-picture engine of the present ``noise`` (made when it changes)."""
+        if self._heisenberg is None or self._heisenberg.noise is not self.noise:
+            self._heisenberg = HeisenbergEngine(self, self.noise)
+        return self._heisenberg
+
+    def _measured(self) -> list[int]:
+        """The qubits the readout measures, in order."""
+        if self.readout.kind == "probs":
+            return list(range(self.n_qubits))
+        return sorted(
+            {q for m in self.measured_qubits for q in (m if isinstance(m, tuple) else (m,))}
+        )
+
+    def outcome_distribution(self, x: torch.Tensor, theta: torch.Tensor):
+        """``(probs (B, K), values (K, n_out))``: the distribution of one shot's outcome and the
+        readout's value at each, for parameters ``theta`` (P,). Noiseless or by density matrix:
+        the ``2^n`` basis states; by the Heisenberg engine: the ``2^m`` outcomes of the ``m``
+        measured qubits only (their projectors moved back through the circuit)."""
+        if self.noise_method != "heisenberg":
+            return self.probs(x, theta[None])[0], self.observable
+        n, measured = self.n_qubits, self._measured()
+        bits = basis_bits(n, x.device)[:, measured]  # (2^n, m)
+        weights = 2 ** torch.arange(len(measured) - 1, -1, -1, device=x.device)
+        outcome = (bits * weights).sum(-1)  # each basis state's outcome index
+        k = 2 ** len(measured)
+        proj = (outcome[:, None] == torch.arange(k, device=x.device)).to(self.observable.dtype)
+        # the basis state with outcome k on the measured qubits and 0 elsewhere
+        rows = (basis_bits(len(measured), x.device) * 2 ** (n - 1 - torch.tensor(measured))).sum(-1)
+        probs = self.heisenberg().expectations(x, theta[None], proj, key="outcomes")[0]
+        return probs, self.observable[rows]
+
     def probs(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
         """Basis-state probabilities (S, B, 2**n) for a parameter batch ``theta`` (S, P); with
         ``noise``, those measured on the noisy device (readout error included)."""
         if self.noise is not None:
+            if self.noise_method == "heisenberg":
+                eye = torch.eye(2**self.n_qubits, dtype=self.observable.dtype, device=x.device)
+                return self.heisenberg().expectations(x, theta, eye, key="probs")
             c = self.circuit()
-            return torch.stack([density_probs(c, x, t, self.noise) for t in theta])
+            how = "fused" if self.noise_method == "density" else "reference"
+            return torch.stack([density_probs(c, x, t, self.noise, how) for t in theta])
         method = self.resolve(x.shape[0], method)
         if method == "adjoint":
             if torch.is_grad_enabled() and (theta.requires_grad or x.requires_grad):
@@ -256,6 +307,8 @@ class VQC(nn.Module):
 
     def expectations(self, x: torch.Tensor, theta: torch.Tensor, method: str | None = None):
         """Exact outputs (S, B, n_out) for a parameter batch ``theta`` (S, P)."""
+        if self.noise_method == "heisenberg":
+            return self.heisenberg().expectations(x, theta, self.observable)
         if self.noise is not None or self.resolve(x.shape[0], method) != "adjoint":
             return expectations(self.probs(x, theta, method), self.observable)
         return self._adjoint(x, theta, self.observable)
@@ -279,8 +332,8 @@ class VQC(nn.Module):
             if self.shot_generator is None or self.shot_generator.device != x.device:
                 self.shot_generator = torch.Generator(x.device).manual_seed(self.seed + 1)
             with torch.no_grad():
-                probs = self.probs(x, self.theta.detach()[None])[0]
-                est = sample_expectations(probs, self.observable, self.shots, self.shot_generator)
+                probs, values = self.outcome_distribution(x, self.theta.detach())
+                est = sample_expectations(probs, values, self.shots, self.shot_generator)
             out = out + (est - out).detach()  # the estimate's value, the exact gradient
         return out
 
