@@ -127,9 +127,11 @@ def _plot(table: dict, flat: dict, path: Path) -> None:
         1, len(shots_all), figsize=(3.4 * len(shots_all), 3.6), sharey=True, squeeze=False
     )
     for ax, shots in zip(axes[0], shots_all, strict=True):
-        for scheme, (m, h) in flat.items():
-            line = ax.axhline(m, ls="--", lw=1, label=f"{scheme} (classical)")
-            ax.axhspan(m - h, m + h, color=line.get_color(), alpha=0.12)
+        for (scheme, (m, h)), grey, ls in zip(
+            flat.items(), ("0.3", "0.6"), ("--", ":"), strict=False
+        ):
+            ax.axhline(m, ls=ls, lw=1, color=grey, label=f"{scheme} (classical)")
+            ax.axhspan(m - h, m + h, color=grey, alpha=0.1)
         for label, by_shots in table.items():
             by_rate = by_shots.get(shots)
             if not by_rate:
