@@ -220,3 +220,21 @@ def test_training_and_evaluation_run_on_a_noisy_device(tmp_path, capsys):
     assert main([*base, "--out", str(comp2)]) == 0
     assert main(["evaluate", str(comp2), "--episodes", "1", "--noise", "nisq"]) == 2
     assert "need a quantum actor" in capsys.readouterr().err
+
+
+def test_training_with_noise_and_shots_is_seeded(tmp_path):
+    from pathlib import Path
+
+    from qmarl.cli import main
+
+    cfg = tmp_path / "shots.toml"
+    paper = Path(__file__).parents[1] / "configs" / "paper.toml"
+    cfg.write_text(f'extends = "{paper}"\n[model.proposed]\nnoise = "p1=0.01,p2=0.02"\nshots = 8\n')
+    argv = ["train", "--config", str(cfg), "--drive", "abstract", "--updates", "1"]
+    argv += ["--episode-rounds", "2", "--quiet"]
+    metrics = []
+    for name, seed in (("a", "0"), ("b", "0"), ("c", "1")):
+        assert main([*argv, "--seed", seed, "--out", str(tmp_path / name)]) == 0
+        metrics.append((tmp_path / name / "metrics.csv").read_text())
+    assert metrics[0] == metrics[1]  # the same seed: the same shots, the same run
+    assert metrics[0] != metrics[2]
