@@ -165,6 +165,13 @@ class _RayWorkers:
     def __init__(self, env_fn, groups: list[list[int]], address: str, restarts: int):
         self.ray, self.started = init_ray(address, num_cpus=len(groups))
         self.env_fn, self.groups, self.restarts_left = env_fn, groups, [restarts] * len(groups)
+        cpus = int(self.ray.cluster_resources().get("CPU", 0))
+        if cpus < len(groups):  # an actor would wait for a CPU forever
+            self.close_ray()
+            raise QmarlError(
+                f"the Ray cluster has {cpus} CPU(s); {len(groups)} environment workers need one "
+                "each (fewer --workers, or more nodes)"
+            )
         self.actor_class = self.ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_Envs)
         self.actors = [self._spawn(g) for g in groups]
         # per environment: its last reset's (seed, options) and the actions stepped since
@@ -234,6 +241,13 @@ class _RayWorkers:
             with contextlib.suppress(Exception):
                 self.ray.kill(actor)
         self.actors = []
+        self.close_ray()
+
+    def close_ray(self) -> None:
+        """Shut Ray down if this pool started it (a cluster or a caller's instance stays)."""
+        if self.started:
+            self.ray.shutdown()
+            self.started = False
 
 
 def _worker(conn, env_fn, indices):

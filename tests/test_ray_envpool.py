@@ -167,3 +167,8 @@ def test_a_ray_address_nothing_answers_is_refused_in_one_line(tmp_path):
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert f"--ray-address '{address}': no Ray head answers there" in lines[0]
     assert not out.exists()
+
+
+def test_more_workers_than_the_cluster_has_cpus_is_refused_not_a_hang():
+    with pytest.raises(QmarlError, match=r"has 2 CPU\(s\); 3 environment workers need one each"):
+        EnvPool(ABSTRACT, 3, 3, backend="ray")
