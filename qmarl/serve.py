@@ -170,7 +170,8 @@ def create_app(
 ) -> FastAPI:
     """The FastAPI app serving ``actor``; ``meta`` is returned by ``GET /policy``.
 
-    ``POST /act`` and ``/act_batch`` take a fast path (:class:`FastPath`) in front of FastAPI;
+    Serve ``app.state.asgi``: the app behind a fast path for ``POST /act`` and ``/act_batch``
+    (:class:`FastPath`; the FastAPI app alone gives the same answers, slower).
     ``stats``/``slot``: shared counters of several server processes (:func:`shared_stats`)."""
     app = FastAPI(
         title="qmarl policy server",
@@ -182,9 +183,9 @@ def create_app(
     _add_guard(app, token)
     _add_error_handlers(app)
     check = _request_checker(meta, agents, max_batch)
-    # outermost of the middlewares: well-formed /act and /act_batch requests never reach the
+    # what to serve: well-formed /act and /act_batch requests never reach FastAPI's stack, the
     # guard (a BaseHTTPMiddleware), the router or pydantic; everything else does
-    app.add_middleware(FastPath, batcher=batcher, check=check, decode=decode, token=token)
+    app.state.asgi = FastPath(app, batcher, check, decode, token)
 
     def answer(a: int, p: np.ndarray) -> dict:
         return {"action": int(a), "decoded": decode(int(a)), "probabilities": [float(v) for v in p]}
@@ -345,6 +346,49 @@ async def _send(send, status: int, payload: bytes) -> None:
     headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(payload))]
     await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": payload})
+
+
+class _Corked:
+    """A transport whose writes of one event-loop pass go out as one ``write``: uvicorn writes
+    a response's status line and headers, then its body; one segment instead of two halves the
+    send calls of the server and the reads of the client."""
+
+    __slots__ = ("_transport", "_loop", "_buffer")
+
+    def __init__(self, transport, loop):
+        self._transport, self._loop, self._buffer = transport, loop, []
+
+    def write(self, data) -> None:
+        if not self._buffer:
+            self._loop.call_soon(self.flush)
+        self._buffer.append(data)
+
+    def flush(self) -> None:
+        buffer, self._buffer = self._buffer, []
+        if buffer and not self._transport.is_closing():
+            self._transport.write(b"".join(buffer))
+
+    def close(self) -> None:
+        self.flush()
+        self._transport.close()
+
+    def __getattr__(self, name):
+        return getattr(self._transport, name)
+
+
+def corked_protocol():
+    """uvicorn's HTTP protocol (httptools where installed, else h11) on a :class:`_Corked`
+    transport, for ``uvicorn.Config(http=...)``."""
+    try:
+        from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol as base
+    except ImportError:  # pragma: no cover - httptools is in the serve extra
+        from uvicorn.protocols.http.h11_impl import H11Protocol as base
+
+    class Corked(base):
+        def connection_made(self, transport) -> None:
+            super().connection_made(_Corked(transport, asyncio.get_running_loop()))
+
+    return Corked
 
 
 def _add_guard(app: FastAPI, token: str | None) -> None:

@@ -9,6 +9,7 @@ processes, this load generator, and the whole machine (other work on it included
 share of all cores. Several ``--processes`` values are measured one after the other in one run.
 
     python scripts/load_test.py RUN_DIR [--robots 6,60,600] [--processes 1,2] [--rounds 20]
+        [--baseline OLD_CHECKOUT]
 """
 
 from __future__ import annotations
@@ -137,14 +138,23 @@ async def wave(port: int, n: int, rounds: int, seconds: float) -> dict:
     }
 
 
-def start_server(run_dir: str, processes: int) -> tuple[subprocess.Popen, PolicyClient]:
+def start_server(
+    run_dir: str, processes: int, source: str | None = None
+) -> tuple[subprocess.Popen, PolicyClient]:
+    """``qmarl serve`` on a free port; ``source``: the qmarl of another checkout (its root)."""
     port = free_port()
-    cmd = [sys.executable, "-m", "qmarl", "serve", run_dir, "--port", str(port)]
-    server = subprocess.Popen(cmd + ["--processes", str(processes)], stdout=subprocess.DEVNULL)
+    cmd = [sys.executable, "-m", "qmarl", "serve", os.path.abspath(run_dir), "--port", str(port)]
+    env = dict(os.environ)
+    if source is None:
+        cmd += ["--processes", str(processes)]
+    else:  # an older server may not know --processes
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [source, env.get("PYTHONPATH")]))
+    # (python -m puts the working directory first on the path: run from the source's root)
+    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env=env, cwd=source)
     client = PolicyClient(f"http://127.0.0.1:{port}")
     for _ in range(600):
         try:
-            if client.health()["processes"] == processes:
+            if client.health().get("processes", 1) == processes:
                 return server, client
         except Exception:
             if server.poll() is not None:
@@ -161,6 +171,12 @@ def main() -> None:
     ap.add_argument("--processes", default="1", help="server processes, e.g. 1,2 (one run each)")
     ap.add_argument("--rounds", type=int, default=20)
     ap.add_argument("--max-seconds", type=float, default=30.0)
+    ap.add_argument(
+        "--baseline",
+        metavar="SRC",
+        help="first measure the server of another checkout (e.g. a git worktree of an older "
+        "commit), one process, in the same run",
+    )
     args = ap.parse_args()
     gc.freeze()  # this generator's own collector passes are no part of the server's latency
     ncpu = os.cpu_count() or 1
@@ -170,11 +186,15 @@ def main() -> None:
     )
     print(
         "| server processes | robots | requests | throughput [req/s] | p50 [ms] | p99 [ms] "
-        "| errors | mean server batch | server CPU | load generator CPU | machine CPU |"
+        "| errors | mean server batch | server CPU | server CPU per request [us] "
+        "| load generator CPU | machine CPU |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for processes in (int(v) for v in args.processes.split(",")):
-        server, client = start_server(args.run_dir, processes)
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    configs = [(1, args.baseline)] if args.baseline else []
+    configs += [(int(v), None) for v in args.processes.split(",")]
+    for processes, source in configs:
+        server, client = start_server(args.run_dir, processes, source)
+        label = f"{processes} (baseline)" if source else str(processes)
         port = int(client.url.rsplit(":", 1)[1])
         try:
             for n in (int(v) for v in args.robots.split(",")):
@@ -189,9 +209,11 @@ def main() -> None:
                 )
                 share = r["wall"] * ncpu
                 print(
-                    f"| {processes} | {n} | {r['requests']} | {r['rps']:.0f} | {r['p50']:.1f} "
+                    f"| {label} | {n} | {r['requests']} | {r['rps']:.0f} | {r['p50']:.1f} "
                     f"| {r['p99']:.1f} | {r['errors']} | {mean_batch:.1f} "
-                    f"| {100 * (cpu1 - cpu0) / share:.0f} % | {100 * (me1 - me0) / share:.0f} % "
+                    f"| {100 * (cpu1 - cpu0) / share:.0f} % "
+                    f"| {1e6 * (cpu1 - cpu0) / max(r['requests'], 1):.0f} "
+                    f"| {100 * (me1 - me0) / share:.0f} % "
                     f"| {100 * (busy1 - busy0) / max(all1 - all0, 1e-9):.0f} % |",
                     flush=True,
                 )

@@ -81,19 +81,6 @@ def load_served(run_dir: str, device: str = "cpu"):
     return actor, meta, decode, list(env.possible_agents)
 
 
-def build_app(
-    run_dir: str,
-    device: str = "cpu",
-    token: str | None = None,
-    max_batch: int = 1024,
-    max_wait_ms: float = 2.0,
-):
-    from qmarl.serve import create_app
-
-    actor, meta, decode, agents = load_served(run_dir, device)
-    return create_app(actor, meta, decode, agents, token, device, max_batch, max_wait_ms)
-
-
 def listen(host: str, port: int, reuse_port: bool):
     """A listening TCP socket on ``host:port`` (SO_REUSEPORT: several may share the port)."""
     import socket
@@ -122,7 +109,17 @@ def _serve(app, sock) -> None:
 
     import uvicorn
 
-    config = uvicorn.Config(app, log_level="warning", limit_concurrency=2048)
+    from qmarl.serve import corked_protocol
+
+    config = uvicorn.Config(
+        app.state.asgi,
+        log_level="warning",
+        limit_concurrency=2048,
+        access_log=False,
+        server_header=False,
+        proxy_headers=False,
+        http=corked_protocol(),
+    )
     # the objects built so far (torch, the factory, the app) live as long as the server: keep
     # them out of the cyclic collector, whose full passes over them were the latency tail
     gc.collect()
