@@ -55,6 +55,7 @@ def task(args) -> dict:
 
     t0 = time.perf_counter()
     res = {"scheme": scheme, "candidate": candidate, "seed": seed, "drive": drive}
+    res["episodes"] = episodes
     if scheme in LEARNERS:
         sets = list(CANDIDATES[candidate])
         sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
@@ -109,9 +110,7 @@ def choose(out: Path) -> dict[str, str]:
         best.setdefault(r["scheme"], {}).setdefault(r["candidate"], []).append(
             (r["greedy"] + r["sampled"]) / 2
         )
-    return {
-        s: max(c, key=lambda k: np.mean(c[k])) for s, c in best.items() if c
-    }  # type: ignore[arg-type]
+    return {s: max(c, key=lambda k: np.mean(c[k])) for s, c in best.items() if c}  # type: ignore[arg-type]
 
 
 def table(out: Path, seeds: tuple[int, ...]) -> str:
@@ -122,10 +121,11 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
     ref = {
         s: np.mean([r["greedy"] for r in rs]) for (s, _), rs in groups.items() if s in REFERENCES
     }
+    rule_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "rule"}
     lines = [
         "| scheme | candidate | seeds | greedy | sampled | normalised to rule (g / s) | "
-        "fraction to planner (g / s) | warehouse underflow kg (g) |",
-        "|---|---|---|---|---|---|---|---|",
+        "fraction to planner (g / s) | minus rule, paired (g / s) | warehouse underflow kg (g) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for (scheme, cand), rs in sorted(groups.items()):
         cells = []
@@ -145,11 +145,18 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
                 f"{(np.mean([r[m] for r in rs]) - r4) / (rp - r4):.2f}"
                 for m in ("greedy", "sampled")
             )
+        paired = ""
+        if all(r["seed"] in rule_of for r in rs) and len(rs) > 1:
+            # the same held-out episodes as the rule's on each seed: the difference per seed
+            paired = " / ".join(
+                "{:+.1f} +- {:.1f}".format(*mean_ci([r[m] - rule_of[r["seed"]] for r in rs]))
+                for m in ("greedy", "sampled")
+            )
         under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
         seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
         lines.append(
             f"| {scheme} | {cand} | {seeds_txt} | {cells[0]} | {cells[1]} | {norm} | {frac} | "
-            f"{under:.0f} |"
+            f"{paired} | {under:.0f} |"
         )
     return "\n".join(lines)
 
@@ -161,6 +168,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--updates", type=int, default=500, help="x 2 environments = episodes")
     p.add_argument("--episodes", type=int, default=None, help="held-out episodes per seed/mode")
+    p.add_argument(
+        "--planner-episodes", type=int, default=None, help="the planner's (default --episodes)"
+    )
     p.add_argument("--schemes", default=",".join(LEARNERS + REFERENCES))
     p.add_argument("--choose", action="append", default=[], help="scheme=candidate")
     p.add_argument("--choose-from", default=None, help="another --out whose tuning decides")
@@ -188,7 +198,10 @@ def main(argv=None) -> int:
             for seed in seeds:
                 path = out / scheme / cand / f"s{seed}"
                 if not (path / "result.json").exists():
-                    tasks.append((scheme, cand, seed, args.drive, args.updates, episodes, str(path)))
+                    n = episodes
+                    if scheme == "planner" and args.planner_episodes:
+                        n = args.planner_episodes
+                    tasks.append((scheme, cand, seed, args.drive, args.updates, n, str(path)))
     print(f"{len(tasks)} task(s) to run; chosen: {chosen}", flush=True)
     # the planner's evaluations are the longest tasks: start them first
     tasks.sort(key=lambda t: t[0] != "planner")
