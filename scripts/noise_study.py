@@ -84,6 +84,8 @@ def main() -> None:
                 print(f"{run}: shots {shots or 'exact'}, p = {rate:g}: {value:.1f}", flush=True)
                 if out:
                     _save(data, out)
+    if out:
+        _save(data, out)
     _report(data, out)
 
 
