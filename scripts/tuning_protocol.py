@@ -172,6 +172,7 @@ def main(argv=None) -> int:
         "--planner-episodes", type=int, default=None, help="the planner's (default --episodes)"
     )
     p.add_argument("--schemes", default=",".join(LEARNERS + REFERENCES))
+    p.add_argument("--seeds", default=None, help="a subset of the phase's seeds, e.g. 30,31,32")
     p.add_argument("--choose", action="append", default=[], help="scheme=candidate")
     p.add_argument("--choose-from", default=None, help="another --out whose tuning decides")
     p.add_argument("--workers", type=int, default=2)
@@ -185,6 +186,11 @@ def main(argv=None) -> int:
             print(f"## {name} seeds {seeds}\n\n{table(out, seeds)}\n")
         return 0
     seeds = TUNING_SEEDS if args.phase == "tune" else FINAL_SEEDS
+    if args.seeds:
+        subset = tuple(int(x) for x in args.seeds.split(","))
+        if not set(subset) <= set(seeds):
+            raise SystemExit(f"--seeds {args.seeds}: the {args.phase} seeds are {seeds}")
+        seeds = subset
     episodes = args.episodes or (50 if args.phase == "tune" else 100)
     chosen = choose(Path(args.choose_from) if args.choose_from else out)
     chosen |= dict(c.split("=") for c in args.choose)
