@@ -305,23 +305,45 @@ def _layout_for(layout: list[int], wires, n: int) -> list[int]:
 
 class _PairPullBack(torch.autograd.Function):
     """``out = R^T h`` on the pair axis of ``h`` viewed ``(A, 16, C)``: one batched GEMM
-    forward, two backward (torch's own ``matmul`` backward copies on these shapes)."""
+    forward, two backward (torch's own ``matmul`` backward copies on these shapes); ``R`` may be
+    a ``(d_in, d_out)`` block of the 16 x 16. With few columns (``C <= 4``: the last pair of axes
+    and few observables) it is one plain GEMM with ``R (x) I_C`` instead, since a batch of
+    thousands of 16 x d by d x C products is slow."""
 
     @staticmethod
     def forward(ctx, h3, r):
         ctx.save_for_backward(h3, r)
-        # detached: torch.matmul takes a slower, copying route for inputs that require grad
-        return torch.matmul(r.detach().transpose(0, 1), h3.detach())
+        h3, r = h3.detach(), r.detach()  # torch.matmul copies for inputs that require grad
+        a, din, c = h3.shape
+        if c <= 4:
+            return (h3.reshape(a, -1) @ _kron_eye(r, c)).view(a, -1, c)
+        return torch.matmul(r.transpose(0, 1), h3)
 
     @staticmethod
     def backward(ctx, grad):
         h3, r = (t.detach() for t in ctx.saved_tensors)
         grad = grad.detach().contiguous()
+        a, din, c = h3.shape
+        if c <= 4:
+            flat_g = grad.reshape(a, -1)
+            grad_h = grad_r = None
+            if ctx.needs_input_grad[0]:
+                grad_h = (flat_g @ _kron_eye(r, c).T).view(a, din, c)
+            if ctx.needs_input_grad[1]:
+                full = (h3.reshape(a, -1).T @ flat_g).view(din, c, -1, c)
+                grad_r = torch.diagonal(full, dim1=1, dim2=3).sum(-1)
+            return grad_h, grad_r
         grad_h = torch.matmul(r, grad) if ctx.needs_input_grad[0] else None
         grad_r = None
         if ctx.needs_input_grad[1]:
             grad_r = torch.bmm(h3, grad.transpose(1, 2)).sum(0)
         return grad_h, grad_r
+
+
+def _kron_eye(r: torch.Tensor, c: int) -> torch.Tensor:
+    """``R (x) I_c``: ``R`` acting on the pair index of a ``(d, c)`` block, flattened."""
+    eye = torch.eye(c, dtype=r.dtype, device=r.device)
+    return (r[:, None, :, None] * eye[None, :, None, :]).reshape(r.shape[0] * c, -1)
 
 
 def _pull_back(h, layout: list[int], letters: dict, r: torch.Tensor, wires, keep: dict, n: int):
