@@ -36,6 +36,7 @@ from qmarl.rollout import Policy
 __all__ = ["FastPath", "MicroBatcher", "create_app", "shared_stats"]
 
 MAX_BODY_BYTES = 1 << 20
+INTERNAL_ERROR = b'{"detail":"internal error"}'
 
 
 class ActRequest(BaseModel):
@@ -124,8 +125,12 @@ class MicroBatcher:
 
     async def submit(self, obs: np.ndarray):
         result = await self.submit_nowait(obs)
-        self._stats[self._slot] += 1
+        self.count_request()
         return result
+
+    def count_request(self) -> None:
+        """One more request answered (for /health)."""
+        self._stats[self._slot] += 1
 
     def _flush(self) -> None:
         if self._timer is not None:
@@ -250,29 +255,35 @@ class FastPath:
             self._prefix[a] = p
         return p
 
-    async def __call__(self, scope, receive, send):
-        if (
-            scope["type"] != "http"
-            or scope["method"] != "POST"
-            or scope["path"]
-            not in (
-                "/act",
-                "/act_batch",
-            )
-        ):
-            return await self.app(scope, receive, send)
+    def takes(self, scope) -> bool:
+        """Whether a request is the fast path's to try, from its method, path and headers:
+        POST /act or /act_batch, a Content-Length within the limit, the right token."""
+        if scope["method"] != "POST" or scope["path"] not in ("/act", "/act_batch"):
+            return False
         length, auth = None, b""
         for k, v in scope["headers"]:
             if k == b"content-length":
                 length = v
             elif k == b"authorization":
                 auth = v
-        if (
-            length is None
-            or not length.isdigit()
-            or int(length) > MAX_BODY_BYTES
-            or (self.auth is not None and not hmac.compare_digest(auth, self.auth))
-        ):
+        return (
+            length is not None
+            and length.isdigit()
+            and int(length) <= MAX_BODY_BYTES
+            and (self.auth is None or hmac.compare_digest(auth, self.auth))
+        )
+
+    def answer(self, actions: np.ndarray, probs: np.ndarray, batch: bool) -> bytes:
+        """The response body: the routes' answer, byte-assembled."""
+        probs = probs.astype(np.float64)
+        parts = [
+            self.prefix(int(a)) + _dumps(p.tolist()) + b"}"
+            for a, p in zip(actions, probs, strict=True)
+        ]
+        return b'{"results":[' + b",".join(parts) + b"]}" if batch else parts[0]
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or not self.takes(scope):
             return await self.app(scope, receive, send)
         body, more = b"", True
         while more:
@@ -282,22 +293,16 @@ class FastPath:
             body += msg.get("body", b"")
             more = msg.get("more_body", False)
         batch = scope["path"] == "/act_batch"
-        obs = self._parse(body, batch)
+        obs = self.parse(body, batch)
         if obs is None:
             return await self.app(scope, _replay(body, receive), send)
         try:
             actions, probs = await self.batcher.submit(obs)
         except Exception:
-            return await _send(send, 500, b'{"detail":"internal error"}')
-        probs = probs.astype(np.float64)
-        parts = [
-            self.prefix(int(a)) + _dumps(p.tolist()) + b"}"
-            for a, p in zip(actions, probs, strict=True)
-        ]
-        payload = b'{"results":[' + b",".join(parts) + b"]}" if batch else parts[0]
-        await _send(send, 200, payload)
+            return await _send(send, 500, INTERNAL_ERROR)
+        await _send(send, 200, self.answer(actions, probs, batch))
 
-    def _parse(self, body: bytes, batch: bool) -> np.ndarray | None:
+    def parse(self, body: bytes, batch: bool) -> np.ndarray | None:
         """The checked observations of a well-formed body, or None (the app answers it)."""
         try:
             d = _loads(body)
@@ -320,7 +325,7 @@ class FastPath:
             obs, names = [o], None if name is None else [name]
         try:
             return self.check(obs, names)
-        except ApiError:
+        except Exception:  # ApiError, or a value only pydantic can judge (an int beyond float)
             return None
 
 
@@ -376,19 +381,76 @@ class _Corked:
         return getattr(self._transport, name)
 
 
-def corked_protocol():
-    """uvicorn's HTTP protocol (httptools where installed, else h11) on a :class:`_Corked`
-    transport, for ``uvicorn.Config(http=...)``."""
+def fast_protocol(app):
+    """uvicorn's HTTP protocol class (httptools where installed, else h11) for serving ``app``
+    (a :func:`create_app`): its transport coalesces each response into one write
+    (:class:`_Corked`) and, with httptools, a request :meth:`FastPath.takes` is answered in
+    the protocol itself once its body is in: no task, no ASGI round trip; a body the fast path
+    does not take (or any other request) starts the ASGI app as uvicorn does."""
+    fast: FastPath = app.state.asgi
     try:
+        from uvicorn.protocols.http.httptools_impl import STATUS_LINE
         from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol as base
     except ImportError:  # pragma: no cover - httptools is in the serve extra
-        from uvicorn.protocols.http.h11_impl import H11Protocol as base
+        from uvicorn.protocols.http.h11_impl import H11Protocol
 
-    class Corked(base):
+        class Corked(H11Protocol):
+            def connection_made(self, transport) -> None:
+                super().connection_made(_Corked(transport, asyncio.get_running_loop()))
+
+        return Corked
+
+    class Fast(base):
         def connection_made(self, transport) -> None:
             super().connection_made(_Corked(transport, asyncio.get_running_loop()))
+            self._waiting = None  # (cycle, app) of a fast request whose body is still coming
 
-    return Corked
+        def _start_asgi_task(self, cycle, app) -> None:
+            if app is not self.app or cycle.waiting_for_100_continue or not fast.takes(cycle.scope):
+                return super()._start_asgi_task(cycle, app)
+            if cycle.more_body:
+                self._waiting = (cycle, app)  # on_message_complete goes on
+            else:  # a pipelined request, already read
+                self._fast(cycle, app)
+
+        def on_message_complete(self) -> None:
+            super().on_message_complete()
+            waiting, self._waiting = self._waiting, None
+            if waiting is not None and waiting[0] is self.cycle:
+                self._fast(*waiting)
+
+        def _fast(self, cycle, app) -> None:
+            batch = cycle.scope["path"] == "/act_batch"
+            obs = fast.parse(bytes(cycle.body), batch)
+            if obs is None:  # the app answers it (and every error) from the same body
+                return super()._start_asgi_task(cycle, app)
+            future = fast.batcher.submit_nowait(obs)
+            future.add_done_callback(lambda f: self._reply(cycle, f, batch))
+
+        def _reply(self, cycle, future, batch: bool) -> None:
+            """Write the answer and close the cycle as uvicorn's own ``send`` does."""
+            if cycle.disconnected or cycle.response_complete:
+                return
+            try:
+                status, payload = 200, fast.answer(*future.result(), batch)
+                fast.batcher.count_request()
+            except Exception:
+                status, payload = 500, INTERNAL_ERROR
+            head = [STATUS_LINE[status]]
+            for name, value in cycle.default_headers:
+                head += [name, b": ", value, b"\r\n"]
+            head.append(b"content-type: application/json\r\ncontent-length: %d\r\n" % len(payload))
+            if not cycle.keep_alive:
+                head.append(b"connection: close\r\n")
+            head += [b"\r\n", payload]
+            cycle.response_started = cycle.response_complete = True
+            self.transport.write(b"".join(head))
+            cycle.message_event.set()
+            if not cycle.keep_alive:
+                self.transport.close()
+            cycle.on_response()
+
+    return Fast
 
 
 def _add_guard(app: FastAPI, token: str | None) -> None:
@@ -444,6 +506,7 @@ def _request_checker(meta: dict, agents: list[str], max_batch: int):
     for an empty or oversized batch, a wrong length, NaN or infinity, a value outside the
     observation space, or an unknown agent id."""
     obs_dim, low, high = meta["observation_dim"], meta["observation_low"], meta["observation_high"]
+    lo, hi = low - 1e-6, high + 1e-6
     known = set(agents)
 
     def check(obs: list[list[float]], names: list[str] | None) -> np.ndarray:
@@ -458,9 +521,9 @@ def _request_checker(meta: dict, agents: list[str], max_batch: int):
                 raise ApiError(
                     422, f"observation {k} has {len(o)} entries, the policy takes {obs_dim}"
                 )
-            if not all(math.isfinite(v) for v in o):
-                raise ApiError(422, f"observation {k} contains NaN or infinity")
-            if any(v < low - 1e-6 or v > high + 1e-6 for v in o):
+            if not all(lo <= v <= hi for v in o):  # false for NaN too: then say which
+                if not all(math.isfinite(v) for v in o):
+                    raise ApiError(422, f"observation {k} contains NaN or infinity")
                 raise ApiError(422, f"observation {k} has values outside [{low:g}, {high:g}]")
         if names is not None:
             if len(names) != len(obs):

@@ -29,6 +29,11 @@ from qmarl.client import PolicyClient, free_port
 
 TICK = os.sysconf("SC_CLK_TCK")
 
+try:  # the lighter event loop where installed (the serve extra): less of the cores for the robots
+    from uvloop import run
+except ImportError:  # pragma: no cover
+    run = asyncio.run
+
 
 def tree_cpu(pid: int) -> float:
     """CPU seconds (user + system) of process ``pid`` and its live children."""
@@ -200,7 +205,7 @@ def main() -> None:
             for n in (int(v) for v in args.robots.split(",")):
                 before = client.health()
                 cpu0, me0, (busy0, all0) = tree_cpu(server.pid), time.process_time(), machine_busy()
-                r = asyncio.run(wave(port, n, args.rounds, args.max_seconds))
+                r = run(wave(port, n, args.rounds, args.max_seconds))
                 cpu1, me1, (busy1, all1) = tree_cpu(server.pid), time.process_time(), machine_busy()
                 after = client.health()
                 batches = after["batches"] - before["batches"]

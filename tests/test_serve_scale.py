@@ -6,6 +6,7 @@ import asyncio
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -122,11 +123,36 @@ def test_two_processes_behind_one_port_answer_count_and_survive_a_kill(run_dir):
         fast = _post(url, "/act", json.dumps({"observation": obs[0].tolist()}).encode())
         slow = _post(url, "/act", json.dumps({"observation": [str(v) for v in obs[0]]}).encode())
         assert fast[0] == slow[0] == 200 and fast[1].keys() == slow[1].keys()
+        huge = b'{"observation": [1' + b"0" * 400 + b", 0, 0, 0, 0, 0, 0, 0]}"  # beyond float
+        code, payload = _post(url, "/act", huge)
+        assert 400 <= code < 500 and "\n" not in payload["detail"], (code, payload)
         batch = _post(url, "/act_batch", json.dumps({"observations": obs[:3].tolist()}).encode())
         for other in (slow[1], batch[1]["results"][0]):  # float32 forwards: equal to 1e-6
             assert other["action"] == fast[1]["action"] and other["decoded"] == fast[1]["decoded"]
             assert np.allclose(other["probabilities"], fast[1]["probabilities"], atol=1e-6)
         assert [r["action"] for r in batch[1]["results"]] == expected[:3]
+        # two requests pipelined on one connection (the second is read before the first is
+        # answered): two answers, in order
+        one = json.dumps({"observation": obs[0].tolist()}).encode()
+        two = json.dumps({"observations": obs[1:3].tolist()}).encode()
+        raw = b"".join(
+            b"POST %s HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"Content-Length: %d\r\n\r\n%s" % (path, len(body), body)
+            for path, body in ((b"/act", one), (b"/act_batch", two))
+        )
+        with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+            sock.sendall(raw)
+            reader = sock.makefile("rb")
+            answers = []
+            for _ in range(2):
+                assert reader.readline().startswith(b"HTTP/1.1 200")
+                length = 0
+                while (line := reader.readline()) != b"\r\n":
+                    if line.lower().startswith(b"content-length:"):
+                        length = int(line.split(b":")[1])
+                answers.append(json.loads(reader.read(length)))
+        assert answers[0]["action"] == expected[0]
+        assert [r["action"] for r in answers[1]["results"]] == expected[1:3]
         # kill one server process: it is restarted and no request fails meanwhile
         victim = _children(proc.pid)[0]
         os.kill(victim, signal.SIGKILL)
@@ -138,7 +164,7 @@ def test_two_processes_behind_one_port_answer_count_and_survive_a_kill(run_dir):
                 break
             time.sleep(0.1)
         assert len(kids) == 2 and victim not in kids
-        assert client.health()["requests"] >= 80 + 3
+        assert client.health()["requests"] >= 80 + 3 + 2
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)

@@ -109,7 +109,7 @@ def _serve(app, sock) -> None:
 
     import uvicorn
 
-    from qmarl.serve import corked_protocol
+    from qmarl.serve import fast_protocol
 
     config = uvicorn.Config(
         app.state.asgi,
@@ -118,7 +118,7 @@ def _serve(app, sock) -> None:
         access_log=False,
         server_header=False,
         proxy_headers=False,
-        http=corked_protocol(),
+        http=fast_protocol(app),
     )
     # the objects built so far (torch, the factory, the app) live as long as the server: keep
     # them out of the cyclic collector, whose full passes over them were the latency tail
