@@ -23,6 +23,8 @@ def test_paper_toml_states_table_ii_and_switches_every_option_off():
         "wiring": "natural",
         "noise": "none",  # "we assume that quantum noise is negligible"
         "shots": 0,  # exact expectations
+        "prior": "none",  # the actor alone
+        "prior_weight": 0.0,
     }
     # the paper's values are also the code's defaults
     default = TrainConfig()
