@@ -197,3 +197,14 @@ def test_shots_sample_the_exact_outcome_distribution_of_the_measured_qubits():
     again = VQC(4, 4, noise=noise, shots=4000, **kw)
     again.theta.data.copy_(theta)
     assert torch.equal(again(x), est[0])  # seeded: the same shots
+
+
+def test_float32_stays_within_single_precision_of_the_float64_reference():
+    noise = PRESETS["nisq"]
+    vqc = paper_circuit("actor", noise=noise)  # float32, the training dtype
+    wide = paper_circuit("actor", dtype=F64)
+    x, theta = _random(wide, batch=4, seed=11)
+    vqc.theta.data.copy_(theta.float())
+    out = vqc(x.float()).double()
+    ref = _reference(wide, x, theta.float().double(), noise)
+    assert out.dtype == F64 and (out - ref).abs().max() <= 2e-5

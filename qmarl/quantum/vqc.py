@@ -277,7 +277,10 @@ class VQC(nn.Module):
         k = 2 ** len(measured)
         proj = (outcome[:, None] == torch.arange(k, device=x.device)).to(self.observable.dtype)
         # the basis state with outcome k on the measured qubits and 0 elsewhere
-        rows = (basis_bits(len(measured), x.device) * 2 ** (n - 1 - torch.tensor(measured))).sum(-1)
+        rows = (
+            basis_bits(len(measured), x.device)
+            * 2 ** (n - 1 - torch.tensor(measured, device=x.device))
+        ).sum(-1)
         probs = self.heisenberg().expectations(x, theta[None], proj, key="outcomes")[0]
         return probs, self.observable[rows]
 
