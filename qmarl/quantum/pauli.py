@@ -340,6 +340,20 @@ class _PairPullBack(torch.autograd.Function):
         return grad_h, grad_r
 
 
+_PAIR_INDEX: dict = {}
+
+
+def _pair_index(lu: tuple, lv: tuple, ordered: bool, device):
+    """The rows of a 16 x 16 PTM (Pauli index ``4 P_a + P_w``) for letters ``lu`` on the axis
+    before and ``lv`` on the one after (``ordered``: the axis before is wire ``a``), as a long
+    tensor; None for all 16 in order."""
+    key = (lu, lv, ordered, str(device))
+    if key not in _PAIR_INDEX:
+        idx = [4 * (x if ordered else y) + (y if ordered else x) for x in lu for y in lv]
+        _PAIR_INDEX[key] = None if idx == list(range(16)) else torch.tensor(idx, device=device)
+    return _PAIR_INDEX[key]
+
+
 def _kron_eye(r: torch.Tensor, c: int) -> torch.Tensor:
     """``R (x) I_c``: ``R`` acting on the pair index of a ``(d, c)`` block, flattened."""
     eye = torch.eye(c, dtype=r.dtype, device=r.device)
@@ -366,12 +380,12 @@ def _pull_back(h, layout: list[int], letters: dict, r: torch.Tensor, wires, keep
     u, v = layout[p], layout[p + 1]
     a = wires[0]
 
-    def index(lu, lv):  # R's Pauli index of letters (lu on u, lv on v)
-        return [4 * (x if u == a else y) + (y if u == a else x) for x in lu for y in lv]
-
-    sub = r[index(letters[u], letters[v])][:, index(keep[u], keep[v])]
+    rows = _pair_index(tuple(letters[u]), tuple(letters[v]), u == a, r.device)
+    cols = _pair_index(tuple(keep[u]), tuple(keep[v]), u == a, r.device)
+    sub = r if rows is None else r.index_select(0, rows)
+    sub = sub if cols is None else sub.index_select(1, cols)
     j = h.shape[-1]
-    h3 = h.reshape(math.prod(dims[:p]), len(sub), math.prod(dims[p + 2 :]) * j)
+    h3 = h.reshape(math.prod(dims[:p]), sub.shape[0], math.prod(dims[p + 2 :]) * j)
     out = _PairPullBack.apply(h3, sub)
     letters[u], letters[v] = keep[u], keep[v]
     return out.reshape(-1, j), layout
