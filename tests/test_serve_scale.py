@@ -94,7 +94,7 @@ def _post(url: str, path: str, body: bytes) -> tuple[int, dict]:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs Linux /proc")
-def test_two_processes_behind_one_port_answer_count_and_survive_a_kill(run_dir):
+def test_two_processes_behind_one_port_answer_count_and_survive_a_kill(run_dir, capfd):
     port = free_port()
     cmd = [sys.executable, "-m", "qmarl", "serve", str(run_dir), "--port", str(port)]
     proc = subprocess.Popen(
@@ -153,6 +153,11 @@ def test_two_processes_behind_one_port_answer_count_and_survive_a_kill(run_dir):
                 answers.append(json.loads(reader.read(length)))
         assert answers[0]["action"] == expected[0]
         assert [r["action"] for r in answers[1]["results"]] == expected[1:3]
+        # a second server on the same port does not join the first one's processes
+        capfd.readouterr()
+        assert main(["serve", str(run_dir), "--port", str(port), "--processes", "2"]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"cannot listen on 127.0.0.1:{port}" in err[0], err
         # kill one server process: it is restarted and no request fails meanwhile
         victim = _children(proc.pid)[0]
         os.kill(victim, signal.SIGKILL)

@@ -204,19 +204,20 @@ def _supervise(served, args, token, socks) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        import uvicorn
-    except ImportError:
+    from importlib.util import find_spec
+
+    if find_spec("uvicorn") is None or find_spec("fastapi") is None:
         raise QmarlError(
             "qmarl serve needs FastAPI and uvicorn: pip install 'qmarl-factory[serve]'"
-        ) from None
-    del uvicorn
+        )
     if not 0 < args.port < 65536:
         raise QmarlError(f"--port must be in 1..65535, got {args.port}")
     if not 1 <= args.processes <= MAX_PROCESSES:
         raise QmarlError(f"--processes must be in 1..{MAX_PROCESSES}, got {args.processes}")
     token = read_token(args.token_file)
     served = load_served(args.run_dir, args.device)
+    if args.processes > 1:  # the port must be free, not another server's SO_REUSEPORT group
+        listen(args.host, args.port, False).close()
     socks = [listen(args.host, args.port, args.processes > 1) for _ in range(args.processes)]
     print(
         f"serving {args.run_dir} on http://{args.host}:{args.port} with {args.processes} "
