@@ -142,7 +142,7 @@ def test_the_parameter_shift_rule_equals_backprop_under_noise():
 
 def test_the_cache_serves_unchanged_parameters_only():
     noise = PRESETS["nisq"]
-    vqc = paper_circuit("actor", dtype=F64, noise=noise)
+    vqc = VQC(5, 5, n_rotations=40, dtype=F64, noise=noise)
     x, _ = _random(vqc, batch=2, seed=8)
     engine = vqc.heisenberg()
     with torch.no_grad():
