@@ -201,7 +201,7 @@ class HeisenbergEngine:
         letters = {q: [0, 3] for q in range(n)}
         layout = list(range(n))
         if ops:
-            layout = _layout_for(layout, ops[-1][0], n)
+            layout = _layout_for(layout, ops[-1][0], n, diag.shape[1])
         h = self._initial(diag, key, theta.dtype, layout)
         first = {}  # each wire's first two-qubit op in circuit order: its last pull-back
         for i, (wires, _) in enumerate(ops):
@@ -287,18 +287,20 @@ def _kron_batched(a, b, eye):
     return out.reshape(*out.shape[:-4], 16, 16)
 
 
-def _layout_for(layout: list[int], wires, n: int) -> list[int]:
+def _layout_for(layout: list[int], wires, n: int, j: int) -> list[int]:
     """A qubit-axis order in which ``wires`` are neighbours, ``layout`` itself when they are.
 
-    Ring neighbours ``(a, a + 1)`` go to the last two positions of the ring's order rotated
-    (``[a + 2, ..., a, a + 1]``), so that the ring's pairs before them in the circuit, which the
-    Heisenberg picture meets next, are neighbours at the positions below."""
+    Ring neighbours ``(a, a + 1)`` go to the end of the ring's order rotated, so that the ring's
+    pairs before them in the circuit, which the Heisenberg picture meets next, are neighbours
+    at the positions below: the last two positions (``[a + 2, ..., a, a + 1]``) for at most 4
+    observables ``j``, else one before (the last two axes with ``j`` columns are a slow GEMM)."""
     a, w = wires
     pa, pw = layout.index(a), layout.index(w)
     if abs(pa - pw) == 1:
         return layout
-    ring = [(w + 1 + i) % n for i in range(n)]
-    if ring[-2:] == [a, w]:
+    tail = 1 if j > 4 and n >= 4 else 0
+    ring = [(w + 1 + tail + i) % n for i in range(n)]
+    if ring[n - 2 - tail : n - tail] == [a, w]:
         return ring
     return [q for q in range(n) if q not in (a, w)] + [a, w]
 
@@ -366,7 +368,7 @@ def _pull_back(h, layout: list[int], letters: dict, r: torch.Tensor, wires, keep
     (``letters`` is updated). One batched GEMM when the wires are neighbours in ``layout``,
     else after one re-layout (a copy)."""
     dims = [len(letters[q]) for q in layout]
-    new = _layout_for(layout, wires, n)
+    new = _layout_for(layout, wires, n, h.shape[-1])
     if new != layout:
         c = layout.index(new[0])
         if new == layout[c:] + layout[:c]:  # a rotation: one 2-D transpose
