@@ -132,7 +132,8 @@ def _serve_child(served, args, token, stats, slot, sock) -> None:
 
     from qmarl.serve import create_app
 
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the supervisor's handler
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the supervisor's handlers
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     actor, meta, decode, agents = served
     app = create_app(
@@ -151,7 +152,8 @@ def _serve_child(served, args, token, stats, slot, sock) -> None:
 
 
 def _supervise(served, args, token, socks) -> None:
-    """Fork one server process per socket; restart one that dies, stop all on SIGTERM/SIGINT."""
+    """Fork one server process per socket; restart one that dies (killed, crashed), stop all on
+    SIGTERM or SIGINT, or when one exits cleanly (it was asked to stop)."""
     import multiprocessing as mp
     import signal
     import sys
@@ -179,12 +181,16 @@ def _supervise(served, args, token, socks) -> None:
                 p.terminate()
 
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     try:
         while not stopping:
             wait([p.sentinel for p in procs.values()], timeout=1.0)
             for k, p in list(procs.items()):
                 if stopping or p.is_alive():
                     continue
+                if p.exitcode == 0:  # a clean exit: the process was asked to stop (Ctrl-C)
+                    stop()
+                    break
                 if restarts[k] >= MAX_RESTARTS:
                     stop()
                     raise QmarlError(
