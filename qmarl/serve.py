@@ -4,6 +4,12 @@ AMRs send their observations; the server answers each robot's action. Concurrent
 are gathered for at most ``max_wait_ms`` (or until ``max_batch`` observations) and evaluated
 as one batched forward of the actor, so many robots asking at once cost one circuit forward.
 Every bad request gets a 4xx with a one-line ``detail``; nothing leaks a traceback.
+
+At factory scale (hundreds of robots) the per-request work is the bound, not the circuit: a
+well-formed ``/act`` or ``/act_batch`` takes a fast path (:class:`FastPath`, and in uvicorn's
+protocol itself, :func:`fast_protocol`) that answers exactly as the FastAPI routes do, which
+still answer everything else; several server processes can share one port and their counters
+(:func:`shared_stats`, ``qmarl serve --processes``). docs/distributed.md has the measurements.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from pydantic import BaseModel, Field
 
 from qmarl.rollout import Policy
 
-__all__ = ["FastPath", "MicroBatcher", "create_app", "shared_stats"]
+__all__ = ["FastPath", "MicroBatcher", "create_app", "fast_protocol", "shared_stats"]
 
 MAX_BODY_BYTES = 1 << 20
 INTERNAL_ERROR = b'{"detail":"internal error"}'
