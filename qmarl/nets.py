@@ -306,7 +306,10 @@ class RuleActor(nn.Module):
         own = obs[:, lay.own_load]
         fits = self.levels[None, :] <= own[:, None] + 1e-9
         level = np.where(fits.any(axis=1), fits.sum(axis=1) - 1, 0)
-        qc = (obs[:, lay.precision] < self.qc_below).astype(int)
+        if self.qc_below > 0:  # (the paper's observation has no precision entry: never QC)
+            qc = (obs[:, lay.precision] < self.qc_below).astype(int)
+        else:
+            qc = np.zeros(len(obs), dtype=int)
         return lay.action(dest, level, qc)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -33,7 +33,7 @@ LEARNERS = ("proposed", "comp1", "comp2", "comp3")
 REFERENCES = ("comp4", "rule", "planner")
 # the same candidates for every learning scheme: (name, [--set overrides on its config])
 CANDIDATES = {
-    "tuned": [],
+    "tuned": ['model.prior="none"'],  # the configs as they were when the protocol ran
     "prior1": ['model.prior="rule"', "model.prior_weight=1.0"],
     "prior3": ['model.prior="rule"', "model.prior_weight=3.0"],
 }

@@ -159,7 +159,11 @@ def print_table(result: dict) -> None:
     modes = result["modes"]
     dev = result.get("device") or {}
     if dev.get("noise") or dev.get("shots"):
-        noise = ", ".join(f"{k}={v:g}" for k, v in (dev["noise"] or {}).items() if v)
+        noise = ", ".join(
+            f"{k}={v:g}" if isinstance(v, int | float) else f"{k}={v}"
+            for k, v in (dev["noise"] or {}).items()
+            if v
+        )
         where += f", device: noise {noise or 'none'}, shots {dev['shots'] or 'exact'}"
     print(f"{result['scheme']} on {result['scenario']}: {result['episodes']} episodes{where}")
     head = "".join(f" {m + ' mean':>14s} {'std':>8s}" for m in modes)
