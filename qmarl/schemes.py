@@ -113,9 +113,8 @@ def _device(noise: str, shots: int) -> dict:
 
 
 def _rule_actor(sizes: Sizes) -> RuleActor:
-    """The hand rule with its default settings (the ``rule`` scheme's defaults)."""
-    n, o, st, a = sizes
-    return RuleActor(FactoryLayout.from_sizes(n, o, a, st), 10.0, 0.12, 0.36, 0.0)
+    """The hand rule with the ``rule`` scheme's default settings."""
+    return _rule(sizes, 0)[0]
 
 
 def _with_prior(actor: nn.Module, sizes: Sizes, prior: str, weight: float) -> nn.Module:
