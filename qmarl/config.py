@@ -57,6 +57,11 @@ class TrainConfig:
     ray_address: str = ""
     """the Ray cluster of backend ray: "" starts a local Ray instance, "auto" joins the one
     ``ray start`` runs on this machine, "host:port" (or "ray://host:port") a cluster's head"""
+    worker_timeout: float = 600.0
+    """seconds an environment worker may take to answer one reset or step of its environments
+    before it is taken for hung (0: wait forever). A hung Ray worker is killed and replaced like
+    a dead one (its environments rebuilt from their seeds); a hung local worker stops the run
+    with a one-line error and its last checkpoint"""
     seed: int = 0
     """seed of every random draw of the run"""
     device: str = "cpu"
@@ -194,7 +199,13 @@ class TrainConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and 0.0 < v <= 1.0):
                 bad(key, f"must be in (0, 1], got {v}")
-        for key in ("weight_decay", "clip_ratio", "entropy_coef", "max_grad_norm"):
+        for key in (
+            "weight_decay",
+            "clip_ratio",
+            "entropy_coef",
+            "max_grad_norm",
+            "worker_timeout",
+        ):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0.0):
                 bad(key, f"must be a finite number >= 0, got {v}")

@@ -78,7 +78,14 @@ class Trainer:
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
         cfg = self.cfg
-        with EnvPool(self.env_fn, cfg.envs, cfg.workers, cfg.backend, cfg.ray_address) as pool:
+        with EnvPool(
+            self.env_fn,
+            cfg.envs,
+            cfg.workers,
+            cfg.backend,
+            cfg.ray_address,
+            worker_timeout=cfg.worker_timeout,
+        ) as pool:
             self.pool = pool
             actor, critic, target = build_models(cfg, pool.sizes)
             self.actor, self.critic, self.target = actor, critic, target

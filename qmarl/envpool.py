@@ -8,7 +8,9 @@ workers or where they run. Local workers are daemon processes, closed with the p
 with the parent). Ray workers (``backend = "ray"``) are actors, spread over the cluster's nodes;
 one that dies is replaced and its environments rebuilt from their seeds by replaying the
 episode's actions (a round is a pure function of its input), so the run goes on with the same
-bits, or, after too many deaths, stops with a one-line :class:`QmarlError`.
+bits, or, after too many deaths, stops with a one-line :class:`QmarlError`. A worker that gives
+no answer within ``worker_timeout`` seconds is taken for hung: a Ray worker is killed and replaced
+like a dead one, a local worker (or one that died) stops the run with a one-line error.
 """
 
 from __future__ import annotations
@@ -27,6 +29,21 @@ __all__ = ["BACKENDS", "EnvPool", "env_sizes", "init_ray"]
 BACKENDS = ("local", "ray")
 RAY_RESTARTS = 3
 """replacements of dead Ray workers per worker slot before a run stops"""
+START_TIMEOUT = 120.0
+"""seconds at least that a new worker may take to start (import MuJoCo, build its environments)"""
+
+
+def _deadline(timeout: float, calls: int = 1) -> float | None:
+    """The monotonic time by which ``calls`` answers of a worker are due (None: no limit)."""
+    import time
+
+    return time.monotonic() + timeout * calls if timeout > 0 else None
+
+
+def _left(deadline: float | None) -> float | None:
+    import time
+
+    return None if deadline is None else max(deadline - time.monotonic(), 0.0)
 
 
 def env_sizes(env) -> list[int]:
@@ -162,8 +179,11 @@ def _probe(address: str, timeout: float = 5.0) -> None:
 class _RayWorkers:
     """The pool's workers as Ray actors (one CPU each, spread over the nodes)."""
 
-    def __init__(self, env_fn, groups: list[list[int]], address: str, restarts: int):
+    def __init__(
+        self, env_fn, groups: list[list[int]], address: str, restarts: int, timeout: float
+    ):
         self.ray, self.started = init_ray(address, num_cpus=len(groups))
+        self.timeout = timeout
         self.env_fn, self.groups, self.restarts_left = env_fn, groups, [restarts] * len(groups)
         cpus = int(self.ray.cluster_resources().get("CPU", 0))
         if cpus < len(groups):  # an actor would wait for a CPU forever
@@ -174,6 +194,9 @@ class _RayWorkers:
             )
         self.actor_class = self.ray.remote(num_cpus=1, scheduling_strategy="SPREAD")(_Envs)
         self.actors = [self._spawn(g) for g in groups]
+        self.fresh = set(
+            range(len(groups))
+        )  # workers still starting: their first call waits longer
         # per environment: its last reset's (seed, options) and the actions stepped since
         self.history: dict[int, tuple[tuple, list]] = {}
         self.replaced = 0  # dead workers replaced so far (a fact of how, logged, never a result)
@@ -181,17 +204,32 @@ class _RayWorkers:
     def _spawn(self, group: list[int]):
         return self.actor_class.remote(self.env_fn, group)
 
+    def _get(self, ref, deadline: float | None):
+        """``ray.get(ref)`` by ``deadline``; a worker past it raises :class:`_Hung`."""
+        try:
+            return self.ray.get(ref, timeout=_left(deadline))
+        except self.ray.exceptions.GetTimeoutError:
+            raise _Hung(f"no answer in {self.timeout:g} s (worker_timeout)") from None
+
+    def _due(self, w: int, calls: int = 1) -> float | None:
+        if self.timeout <= 0:
+            return None
+        if w in self.fresh:
+            return _deadline(max(self.timeout, START_TIMEOUT), calls)
+        return _deadline(self.timeout, calls)
+
     def call(self, cmd: str, per_env: list) -> dict:
         refs = [
-            getattr(actor, cmd).remote({k: per_env[k] for k in group})
-            for actor, group in zip(self.actors, self.groups, strict=True)
+            (getattr(actor, cmd).remote({k: per_env[k] for k in group}), self._due(w))
+            for w, (actor, group) in enumerate(zip(self.actors, self.groups, strict=True))
         ]
         out: dict = {}
-        for w, ref in enumerate(refs):
+        for w, (ref, deadline) in enumerate(refs):
             try:
-                out.update(self.ray.get(ref))
-            except self.ray.exceptions.RayActorError as exc:
+                out.update(self._get(ref, deadline))
+            except (self.ray.exceptions.RayActorError, _Hung) as exc:
                 out.update(self._replace(w, cmd, per_env, exc))
+            self.fresh.discard(w)
         for k, payload in enumerate(per_env):
             if cmd == "reset":
                 self.history[k] = (payload, [])
@@ -208,27 +246,31 @@ class _RayWorkers:
         while True:
             if self.restarts_left[w] <= 0:
                 cause = str(exc).strip().splitlines()[0] if str(exc).strip() else "no reason given"
+                how = "hung" if isinstance(exc, _Hung) else "died"
                 raise QmarlError(
-                    f"Ray environment worker {w} (environments {group}) died ({cause}) with no "
+                    f"Ray environment worker {w} (environments {group}) {how} ({cause}) with no "
                     f"restarts left ({self.replaced} replaced in this run); stopped: the run's "
                     "last checkpoint is intact, continue it with --resume"
                 )
             self.restarts_left[w] -= 1
             self.replaced += 1
             logging.getLogger("qmarl").warning(
-                "Ray environment worker %d died; replaced, its environments rebuilt from their "
-                "seeds",
+                "Ray environment worker %d %s; replaced, its environments rebuilt from their seeds",
                 w,
+                "hung" if isinstance(exc, _Hung) else "died",
             )
             with contextlib.suppress(Exception):
                 self.ray.kill(self.actors[w])
             self.actors[w] = actor = self._spawn(group)
+            self.fresh.add(w)
             try:
                 history = {k: self.history[k] for k in group if k in self.history}
                 if cmd == "step" and history:
-                    self.ray.get(actor.replay.remote(history))
-                return self.ray.get(getattr(actor, cmd).remote({k: per_env[k] for k in group}))
-            except self.ray.exceptions.RayActorError as again:
+                    steps = 1 + max(len(h[1]) for h in history.values())
+                    self._get(actor.replay.remote(history), self._due(w, steps))
+                payload = {k: per_env[k] for k in group}
+                return self._get(getattr(actor, cmd).remote(payload), self._due(w))
+            except (self.ray.exceptions.RayActorError, _Hung) as again:
                 exc = again
 
     def pids(self) -> list[int]:
@@ -248,6 +290,10 @@ class _RayWorkers:
         if self.started:
             self.ray.shutdown()
             self.started = False
+
+
+class _Hung(Exception):
+    """A worker gave no answer within ``worker_timeout``."""
 
 
 def _worker(conn, env_fn, indices):
@@ -277,6 +323,7 @@ class EnvPool:
         backend: str = "local",
         ray_address: str = "",
         ray_restarts: int = RAY_RESTARTS,
+        worker_timeout: float = 0.0,
     ):
         if backend not in BACKENDS:
             raise QmarlError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -288,14 +335,16 @@ class EnvPool:
         self.sizes = env_sizes(probe)
         self.n_agents, self.obs_dim, self.state_dim, self.n_actions = self.sizes
         self.workers = min(workers, n_envs)
+        self.worker_timeout = worker_timeout
         self._procs, self._conns, self._ray = [], [], None
+        self._fresh = True  # local workers still starting
         if self.workers == 0:
             self._envs = [probe] + [env_fn() for _ in range(n_envs - 1)]
             return
         probe.close()
         groups = [list(range(w, n_envs, self.workers)) for w in range(self.workers)]
         if backend == "ray":
-            self._ray = _RayWorkers(env_fn, groups, ray_address, ray_restarts)
+            self._ray = _RayWorkers(env_fn, groups, ray_address, ray_restarts, worker_timeout)
             return
         ctx = mp.get_context("fork")
         for idx in groups:
@@ -332,10 +381,38 @@ class EnvPool:
             return [out[k] for k in range(self.n_envs)]
         for conn in self._conns:
             conn.send((cmd, dict(enumerate(per_env))))
+        timeout = self.worker_timeout
+        if timeout > 0 and self._fresh:
+            timeout = max(timeout, START_TIMEOUT)
+        deadline = _deadline(timeout)
         out: dict = {}
-        for conn in self._conns:
-            out.update(conn.recv())
+        for w, conn in enumerate(self._conns):
+            try:
+                if deadline is not None and not conn.poll(_left(deadline)):
+                    raise _Hung(f"no answer in {self.worker_timeout:g} s (worker_timeout)")
+                out.update(conn.recv())
+            except (EOFError, OSError, _Hung) as exc:
+                how = "hung" if isinstance(exc, _Hung) else "died"
+                if not isinstance(exc, _Hung):
+                    self._procs[w].join(timeout=1)
+                cause = (
+                    str(exc) if isinstance(exc, _Hung) else f"exit code {self._procs[w].exitcode}"
+                )
+                self._kill_local()
+                raise QmarlError(
+                    f"local environment worker {w} (environments "
+                    f"{list(range(w, self.n_envs, self.workers))}) {how} ({cause}); stopped: the "
+                    "run's last checkpoint is intact, continue it with --resume"
+                ) from None
+        self._fresh = False
         return [out[k] for k in range(self.n_envs)]
+
+    def _kill_local(self) -> None:
+        for proc in self._procs:
+            if proc.is_alive():
+                proc.kill()
+            proc.join(timeout=5)
+        self._procs, self._conns = [], []
 
     def reset(self, seeds: list[int], options: dict | None = None):
         """Reset every environment; returns obs (K, N, O) and states (K, S)."""

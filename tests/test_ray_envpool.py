@@ -6,6 +6,7 @@ import functools
 import os
 import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -52,6 +53,21 @@ class Dies:
 
 def dies(marker: str, seed: int, once: bool):
     return Dies(marker, seed, once)
+
+
+class Hangs(Dies):
+    """An environment whose worker hangs (sleeps for an hour) at its first step after a reset
+    with ``seed`` while ``marker`` exists; the marker goes with it, so the replacement answers."""
+
+    def step(self, actions):
+        if self.seed == self.target and os.path.exists(self.marker):
+            os.remove(self.marker)
+            time.sleep(3600)
+        return self.env.step(actions)
+
+
+def hangs(marker: str, seed: int):
+    return Hangs(marker, seed, True)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -129,6 +145,29 @@ def test_a_worker_that_keeps_dying_stops_the_run_with_a_checkpoint_to_resume(tmp
     Trainer(ray_cfg, functools.partial(dies, str(marker), 2, True), out=once, **quiet).train()
     assert not marker.exists()  # it did die
     assert (once / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+
+
+def test_a_hung_ray_worker_is_taken_for_dead_after_worker_timeout_and_replaced(tmp_path):
+    marker = tmp_path / "hang"
+    marker.write_text("")
+    rng = np.random.default_rng(5)
+    local = EnvPool(ABSTRACT, 2, 0)
+    remote = EnvPool(
+        functools.partial(hangs, str(marker), 21), 2, 2, backend="ray", worker_timeout=3.0
+    )
+    try:
+        _same(local.reset([20, 21]), remote.reset([20, 21]))
+        before = remote.worker_pids()
+        for _ in range(2):  # worker 1 hangs at the first step: 3 s later it is replaced
+            actions = rng.integers(0, local.n_actions, (2, local.n_agents))
+            _same(local.step(actions), remote.step(actions))
+        assert not marker.exists()  # it did hang
+        after = remote.worker_pids()
+        assert after[0] == before[0] and after[1] != before[1]
+        assert remote._ray.replaced == 1
+    finally:
+        local.close()
+        remote.close()
 
 
 @pytest.mark.parametrize(

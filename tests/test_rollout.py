@@ -1,9 +1,14 @@
 """The one action rule and the one episode loop (qmarl.rollout), on the toy target game."""
 
+import os
+import time
+
 import numpy as np
+import pytest
 import torch
 
 from qmarl.envpool import EnvPool
+from qmarl.errors import QmarlError
 from qmarl.nets import RandomActor
 from qmarl.rollout import Policy, choose_actions, rollout
 from qmarl.toy import TargetGame
@@ -69,3 +74,34 @@ def test_rollout_plays_one_episode_per_env_in_lockstep_with_callbacks():
     assert ep.total_reward(1) == game.optimal_return  # greedy on the target logits: every hit
     assert remote.total_reward() == 0.0  # action 7 is no agent's target
     assert timing["env"] > 0 and timing["actor"] > 0
+
+
+class _Stalls(TargetGame):
+    """A toy game whose step sleeps for an hour (``hang``) or ends its process."""
+
+    def __init__(self, hang: bool):
+        super().__init__()
+        self.hang = hang
+
+    def step(self, actions):
+        if self.hang:
+            time.sleep(3600)
+        os._exit(3)
+
+
+@pytest.mark.parametrize(
+    "hang,how", [(True, "hung \\(no answer in 2 s"), (False, "died \\(exit code 3")]
+)
+def test_a_local_worker_that_hangs_or_dies_stops_with_one_line(hang, how):
+    pool = EnvPool(lambda: _Stalls(hang), 2, 2, worker_timeout=2.0)
+    try:
+        pool.reset([0, 1])
+        actions = np.zeros((2, pool.n_agents), np.int64)
+        with pytest.raises(
+            QmarlError, match=f"local environment worker 0 .*{how}.*--resume"
+        ) as err:
+            pool.step(actions)
+        assert "\n" not in str(err.value)
+        assert pool.worker_pids() == []  # the workers are gone, none left running
+    finally:
+        pool.close()
