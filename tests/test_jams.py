@@ -7,7 +7,9 @@ from plan_helpers import mutated_plan
 
 import factory3d.fleet.controller as controller
 from factory3d import Errand, PhysicsRunner, Stop, load_scenario
+from factory3d.fleet import escape
 from factory3d.fleet.detours import CLEAR, detour
+from factory3d.fleet.safety import footprint_gap
 from factory3d.fleet.traffic import Traffic
 
 # default plan, planar, 6 AMRs: with yielding and back-offs alone this joint errand timed out
@@ -103,6 +105,66 @@ def test_without_detours_the_jam_resolves_by_one_robot_making_room(monkeypatch):
     assert res.robot_contacts.sum() == 0
     assert planned and not any(planned)  # detours were asked for, and none was planned
     assert (4, [2]) in made_room  # amr_4 backed out of the way of amr_2, which went first
+
+
+# default plan, planar, 6 AMRs, joint errand 1050: amr_1 (to W2) and amr_4 (to W1) met at an
+# angle north of the bays and stood nose to flank until the time-out: pure pursuit turned both
+# in place towards their paths, which swung a corner into the other, so the safety envelope
+# braked both, tick after tick (here: their poses at t = 30 s)
+ANGLED = "W2>spawn:0|W2>spawn:1|qc>defect>W1>spawn:2|W1>spawn:3|W1>spawn:4|qc>defect>W1>spawn:5"
+STUCK = (np.array([-6.2505 + 3.5656j, -5.3388 + 3.9443j]), np.radians([38.56, 147.87]))
+
+
+def _pair_gap(z, yaw) -> float:
+    from factory3d.fleet.escape import _HX, _HY
+
+    return footprint_gap(z[0], np.exp(1j * yaw[0]), z[1], np.exp(1j * yaw[1]), _HX, _HY)
+
+
+def test_escape_takes_the_way_out_that_opens_the_gap_of_a_pair_stuck_at_an_angle_most():
+    grid = load_scenario("lcd_factory").planner.grid
+    z, yaw = STUCK
+    before = _pair_gap(z, yaw)
+    assert abs(before) < 0.01  # the footprints, grown by the margin, touch
+    for k in (0, 1):
+        ends = {}
+        for v, w in escape.CANDIDATES:
+            pz, pyaw = escape._pose(z[k], yaw[k], v, w, escape.HORIZON)
+            moved_z, moved_yaw = z.copy(), yaw.copy()
+            moved_z[k], moved_yaw[k] = pz, pyaw
+            ends[v, w] = _pair_gap(moved_z, moved_yaw)
+        cmd = escape.escape_command(grid, k, z, yaw)
+        assert ends[cmd] >= before + escape.GAIN
+        assert cmd[0] < 0 and ends[0.25, 0.0] < before  # it backs away: creeping on closes it
+
+
+def test_escape_has_no_command_alone_or_when_every_way_out_is_blocked():
+    grid = load_scenario("lcd_factory").planner.grid
+    z, yaw = STUCK
+    assert escape.escape_command(grid, 0, z[:1], yaw[:1]) is None  # nobody near
+    # boxed in on four sides at 2 cm: no slow manoeuvre opens the smallest gap
+    ring = z[0] + np.array([0.0, 0.98 * np.exp(1j * yaw[0]), -0.98 * np.exp(1j * yaw[0]),
+                            0.68j * np.exp(1j * yaw[0]), -0.68j * np.exp(1j * yaw[0])])  # fmt: skip
+    assert escape.escape_command(grid, 0, ring, np.full(5, yaw[0])) is None
+
+
+def test_the_angled_jam_that_timed_out_finishes_by_an_escape(monkeypatch):
+    escapes = []
+    command = controller.escape_command
+
+    def counted(grid, k, z, yaw):
+        out = command(grid, k, z, yaw)
+        escapes.append((k, out))
+        return out
+
+    monkeypatch.setattr(controller, "escape_command", counted)
+    sc = load_scenario("lcd_factory")
+    runner = PhysicsRunner(sc, drive="planar")
+    res = runner.run_round(_errands(sc, runner, ANGLED))
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert any(k in (1, 4) and cmd is not None for k, cmd in escapes)
+    assert res.sim_time < 180  # two minutes of driving, not ten
 
 
 def test_scenario_check_warns_about_a_one_lane_corridor(tmp_path):

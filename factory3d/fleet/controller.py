@@ -14,6 +14,9 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
 * **Detours** -- a robot in a cycle of robots waiting for each other, or one that has made no
   progress for ``JAM_TIME`` outside a dock queue, is replanned around the robots near it
   (:mod:`factory3d.fleet.detours`).
+* **Escapes** -- a robot that has stood still for ``STILL_LONG`` outside a dock queue (a jam
+  neither a detour nor a back-off resolved) drives the short manoeuvre that opens the gap to
+  the robots near it most (:mod:`factory3d.fleet.escape`) while they hold, then detours.
 * **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
   ``timeout_cause`` naming the robots still out and what they were waiting for.
 """
@@ -27,6 +30,9 @@ import numpy as np
 from factory3d.fleet.detours import detour
 from factory3d.fleet.docks import QUEUE_RADIUS, DockQueues
 from factory3d.fleet.errand import Errand, RoundResult
+from factory3d.fleet.escape import HORIZON as ESCAPE_HORIZON
+from factory3d.fleet.escape import NEARBY as ESCAPE_NEARBY
+from factory3d.fleet.escape import escape_command
 from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, speed_profile, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
 from factory3d.fleet.traffic import Traffic
@@ -52,6 +58,7 @@ PROGRESS = 0.3  # m of its path a robot must cover to count as progressing
 NEAR_JAM = 6.0  # m: robots this close to one that detours wait for its detour
 DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
+STILL_LONG = 20.0  # s a driving robot outside a dock queue may stand still before it escapes
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -175,6 +182,10 @@ class FleetRound:
         self.detour_due = np.full(n, math.inf)  # when a robot's detour must have progressed
         self.detour_from = np.zeros(n, complex)  # where the robot stood when it began
         self.no_detour_until = np.zeros(n)  # sim s before which a robot gets no detour
+        self.still_at = np.zeros(n, complex)  # where a robot stood when it last moved PROGRESS
+        self.still_since = np.zeros(n)  # ... and when (sim s)
+        self.escaping_until = np.zeros(n)  # sim s until which a robot drives its escape
+        self.escape_v, self.escape_w = np.zeros(n), np.zeros(n)  # ... and its command
         self.safety = SafetyEnvelope(n, runner.tick, ACCEL * runner.tick)
         self.traffic.vetoes = self.safety.vetoed_by  # (updated in place every tick)
         self.dv_max, self.per_m = ACCEL * runner.tick, 1 / self.spacing
@@ -271,6 +282,7 @@ class FleetRound:
         reset = (left < self.mark_left - PROGRESS) | ~self.moving | self.docks.queued()
         self.mark_left = np.where(reset, left, self.mark_left)
         self.mark_time = np.where(reset, now, self.mark_time)
+        self._check_still(now)
         for k in np.flatnonzero(now - self.mark_time > JAM_TIME)[::-1]:
             if now - self.mark_time[k] <= JAM_TIME:
                 continue  # another robot's detour restarted its clock
@@ -278,6 +290,37 @@ class FleetRound:
             # near it wait for it to play out
             if self._detour(int(k)) or self.traffic.back_off(int(k), self.z, self.h, now):
                 self.mark_time[np.abs(self.z - self.z[k]) < NEAR_JAM] = now
+
+    def _check_still(self, now: float) -> None:
+        """Robots that drive (outside a dock queue) but have stood within ``PROGRESS`` of one
+        spot for ``STILL_LONG`` escape (:func:`escape_command`), highest index first, one per
+        jam: the robots near it hold while it drives the manoeuvre, then it detours."""
+        moved = (np.abs(self.z - self.still_at) > PROGRESS) | ~self.moving | self.docks.queued()
+        if _any(moved):
+            self.still_at = np.where(moved, self.z, self.still_at)
+            self.still_since = np.where(moved, now, self.still_since)
+        stuck = np.flatnonzero(now - self.still_since > STILL_LONG)
+        if not len(stuck) or _any(self.escaping_until > now):
+            return
+        yaw = self.runner.poses()[:, 2]
+        for k in stuck[::-1]:
+            self.still_since[k] = now  # (tried: the next try is STILL_LONG later)
+            cmd = escape_command(self.planner.grid, int(k), self.z, yaw)
+            if cmd is None:
+                continue
+            end = now + ESCAPE_HORIZON
+            self.escaping_until[k], (self.escape_v[k], self.escape_w[k]) = end, cmd
+            near = np.abs(self.z - self.z[k]) < ESCAPE_NEARBY
+            near[k] = False
+            traffic = self.traffic
+            traffic.hold_until[near] = np.maximum(traffic.hold_until[near], end)
+            traffic.right_of_way[k] = max(traffic.right_of_way[k], end)  # decided first
+            traffic.until = max(traffic.until, end)
+            self.still_since[near] = now
+            # a detour as soon as the escape ends
+            self.no_detour_until[k] = 0.0
+            self.mark_time[k] = end - JAM_TIME
+            return
 
     def _grow(self, grow: int) -> None:
         """Make every path row ``grow`` points longer (padded with its last point)."""
@@ -350,6 +393,13 @@ class FleetRound:
         v_des, held = self.traffic.limit(z, h, v_des, self.v_cmd, moving, self.parked, now)
         v, omega = np.empty(n), np.empty(n)
         _steer(look, z, h, v_des, self.v_cmd, moving, self.dv_max, self.dock_yaw, yaw, v, omega)
+        if n > 1 and now < self.traffic.until:
+            escaping = np.flatnonzero(self.escaping_until > now)
+            for k in escaping:  # the escape manoeuvre, within the speed steps
+                v[k] = min(
+                    max(self.escape_v[k], self.v_cmd[k] - self.dv_max), self.v_cmd[k] + self.dv_max
+                )
+                omega[k] = self.escape_w[k]
         if n > 1:
             v, omega = self.safety.filter(z, yaw, v, omega, self.v_cmd, self.traffic.priority(now))
             self.traffic.vetoed = self.safety.vetoed
