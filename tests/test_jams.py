@@ -11,6 +11,7 @@ from factory3d.fleet import escape
 from factory3d.fleet.detours import CLEAR, detour
 from factory3d.fleet.safety import footprint_gap
 from factory3d.fleet.traffic import Traffic
+from factory3d.rounds.errands import random_errands
 
 # default plan, planar, 6 AMRs: with yielding and back-offs alone this joint errand timed out
 # after 600 s (amr_2 heading east out of its bay to the QC bay and amr_4 heading west to W1
@@ -165,6 +166,48 @@ def test_the_angled_jam_that_timed_out_finishes_by_an_escape(monkeypatch):
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert any(k in (1, 4) and cmd is not None for k, cmd in escapes)
     assert res.sim_time < 180  # two minutes of driving, not ten
+
+
+def test_a_dock_grant_is_handed_over_to_the_queued_robot_in_the_holders_way():
+    from factory3d.fleet.docks import DockQueues
+
+    sc = load_scenario("lcd_factory")
+    w1 = sc.warehouses[0]
+    docks = DockQueues([w1, sc.qc], 3)
+    for k in (0, 1, 2):
+        docks.head_for(k, w1)
+    moving = np.ones(3, bool)
+    docks.hold(moving, np.full(3, 5.0))  # all within the queue radius: 0 granted, 1, 2 queue
+    assert docks.occupant[0] == 0 and docks.queues[0] == [0, 1, 2]  # (the occupant leads)
+    assert not docks.hand_over(1, 2)  # only the holder can hand its grant over
+    assert not docks.hand_over(0, 0) and docks.occupant[0] == 0
+    assert docks.hand_over(0, 2)  # robot 2 stands in robot 0's way
+    assert docks.occupant[0] == 2 and docks.granted.tolist() == [False, False, True]
+    assert docks.queues[0] == [2, 0, 1] and docks.seekers == [0, 1]  # 0 waits first
+    assert docks.queued().tolist() == [True, True, False]
+
+
+def test_a_queue_whose_holder_could_not_reach_the_dock_finishes_by_a_hand_over(monkeypatch):
+    # XL plan, 12 AMRs, random round 51 of bench_fleet: amr_7 held W1's grant but amr_5, queued
+    # behind it, had driven before it on the approach; both stood until the 900 s time-out
+    from factory3d.fleet.docks import DockQueues
+
+    handed = []
+    hand_over = DockQueues.hand_over
+
+    def counted(self, k, j):
+        ok = hand_over(self, k, j)
+        handed.append((k, j, ok))
+        return ok
+
+    monkeypatch.setattr(DockQueues, "hand_over", counted)
+    sc = load_scenario("lcd_factory_xl", n_amrs=12)
+    runner = PhysicsRunner(sc, drive="planar")
+    res = runner.run_round(random_errands(sc, runner, np.random.default_rng([0, 51])))
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert (7, 5, True) in handed
+    assert res.sim_time < 300
 
 
 def test_scenario_check_warns_about_a_one_lane_corridor(tmp_path):

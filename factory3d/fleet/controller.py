@@ -35,7 +35,7 @@ from factory3d.fleet.escape import NEARBY as ESCAPE_NEARBY
 from factory3d.fleet.escape import escape_command
 from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, speed_profile, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
-from factory3d.fleet.traffic import Traffic
+from factory3d.fleet.traffic import PASS_TIME, Traffic
 from factory3d.floorplan.stations import Station
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
 
@@ -58,7 +58,9 @@ PROGRESS = 0.3  # m of its path a robot must cover to count as progressing
 NEAR_JAM = 6.0  # m: robots this close to one that detours wait for its detour
 DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
-STILL_LONG = 20.0  # s a driving robot outside a dock queue may stand still before it escapes
+STILL_LONG = (
+    20.0  # s a driving robot may stand still (a queued one: blocking another) before it escapes
+)
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -292,18 +294,31 @@ class FleetRound:
                 self.mark_time[np.abs(self.z - self.z[k]) < NEAR_JAM] = now
 
     def _check_still(self, now: float) -> None:
-        """Robots that drive (outside a dock queue) but have stood within ``PROGRESS`` of one
-        spot for ``STILL_LONG`` escape (:func:`escape_command`), highest index first, one per
-        jam: the robots near it hold while it drives the manoeuvre, then it detours."""
-        moved = (np.abs(self.z - self.still_at) > PROGRESS) | ~self.moving | self.docks.queued()
+        """Robots that drive but have stood within ``PROGRESS`` of one spot for ``STILL_LONG``
+        escape (:func:`escape_command`), one per jam: first a robot queued for a dock that such
+        a robot (outside a queue) waits for (a queue standing in the aisle), then the others,
+        highest index first. The robots near it hold while it drives the manoeuvre; then a
+        queued robot waits ``PASS_TIME`` while the robots that waited for it have the right of
+        way, and any other robot detours."""
+        moved = (np.abs(self.z - self.still_at) > PROGRESS) | ~self.moving
         if _any(moved):
             self.still_at = np.where(moved, self.z, self.still_at)
             self.still_since = np.where(moved, now, self.still_since)
-        stuck = np.flatnonzero(now - self.still_since > STILL_LONG)
-        if not len(stuck) or _any(self.escaping_until > now):
+        if self.docks.occupied:
+            self._hand_over(now)
+        long = now - self.still_since > STILL_LONG
+        if not _any(long) or _any(self.escaping_until > now):
             return
+        queued = self.docks.queued()
+        stuck = long & ~queued
+        if not _any(stuck):
+            return
+        waits = self.traffic.waits_for | self.safety.vetoed_by
+        blockers = long & queued & waits[stuck].any(axis=0)
+        order = [*np.flatnonzero(blockers)[::-1], *np.flatnonzero(stuck)[::-1]]
         yaw = self.runner.poses()[:, 2]
-        for k in stuck[::-1]:
+        traffic = self.traffic
+        for k in order:
             self.still_since[k] = now  # (tried: the next try is STILL_LONG later)
             cmd = escape_command(self.planner.grid, int(k), self.z, yaw)
             if cmd is None:
@@ -312,15 +327,36 @@ class FleetRound:
             self.escaping_until[k], (self.escape_v[k], self.escape_w[k]) = end, cmd
             near = np.abs(self.z - self.z[k]) < ESCAPE_NEARBY
             near[k] = False
-            traffic = self.traffic
             traffic.hold_until[near] = np.maximum(traffic.hold_until[near], end)
             traffic.right_of_way[k] = max(traffic.right_of_way[k], end)  # decided first
             traffic.until = max(traffic.until, end)
             self.still_since[near] = now
-            # a detour as soon as the escape ends
-            self.no_detour_until[k] = 0.0
-            self.mark_time[k] = end - JAM_TIME
+            if queued[k]:  # it waits while the robots it blocked pass
+                passed = end + PASS_TIME
+                waiters = stuck & waits[:, k]
+                traffic.hold_until[k] = passed
+                traffic.right_of_way[waiters] = np.maximum(traffic.right_of_way[waiters], passed)
+                traffic.until = max(traffic.until, passed)
+            else:  # a detour as soon as the escape ends
+                self.no_detour_until[k] = 0.0
+                self.mark_time[k] = end - JAM_TIME
             return
+
+    def _hand_over(self, now: float) -> None:
+        """A robot granted a dock that has stood still for ``JAM_TIME`` waiting for a robot
+        queued for the same dock hands its grant over to that robot (the one in its way)."""
+        docks, traffic = self.docks, self.traffic
+        for st in list(docks.occupied):
+            k = int(docks.occupant[st])
+            if not self.moving[k] or now - self.still_since[k] <= JAM_TIME:
+                continue
+            if self.here[k].name == docks.stations[st].name:
+                continue  # it is leaving the dock, not driving to it
+            blockers = np.flatnonzero(traffic.waits_for[k] | self.safety.vetoed_by[k])
+            for j in blockers:
+                if docks.hand_over(k, int(j)):
+                    self.still_since[[k, j]] = now
+                    break
 
     def _grow(self, grow: int) -> None:
         """Make every path row ``grow`` points longer (padded with its last point)."""

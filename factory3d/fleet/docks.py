@@ -3,7 +3,9 @@
 Warehouse docks, the QC bay and the defect point are shared. An AMR within ``QUEUE_RADIUS``
 of path before such a station joins its FIFO queue and holds ``QUEUE_SPACING`` behind the one
 ahead of it along its own path (the first waits ``APPROACH_HOLD`` before the busy station);
-the dock is granted to the queue head once the previous AMR has driven clear of it.
+the dock is granted to the queue head once the previous AMR has driven clear of it. A grant
+the holder cannot use, because a robot queued behind it in time stands before it on the
+approach, is handed over to that robot (:meth:`DockQueues.hand_over`).
 """
 
 from __future__ import annotations
@@ -74,6 +76,26 @@ class DockQueues:
             station = self.stations[st]
             hold[k] = station.radius + APPROACH_HOLD + QUEUE_SPACING * max(ahead - 1, 0)
         return hold
+
+    def hand_over(self, k: int, j: int) -> bool:
+        """Robot ``k`` holds the grant of a dock it cannot reach because robot ``j``, queued
+        for the same dock, stands in its way (it joined the queue later but got nearer): the
+        grant goes to ``j``, and ``k`` waits at the head of the queue. Whether it did."""
+        st = self.target[k]
+        if st < 0 or self.occupant[st] != k or self.target[j] != st or self.granted[j]:
+            return False
+        q = self.queues[st]
+        if j not in q:
+            return False
+        q.remove(j)
+        if k in q:
+            q.remove(k)
+        q[0:0] = [j, k]  # (the occupant stays at the head until it arrives)
+        self.occupant[st] = j
+        self.granted[j], self.needs_dock[j] = True, False
+        self.granted[k], self.needs_dock[k] = False, True
+        self.seekers = np.flatnonzero(self.needs_dock).tolist()
+        return True
 
     def arrived(self, k: int) -> None:
         """Robot ``k`` reached the end of its leg: it leaves the queue it was in."""
