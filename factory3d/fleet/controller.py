@@ -58,9 +58,7 @@ PROGRESS = 0.3  # m of its path a robot must cover to count as progressing
 NEAR_JAM = 6.0  # m: robots this close to one that detours wait for its detour
 DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
-STILL_LONG = (
-    20.0  # s a driving robot may stand still (a queued one: blocking another) before it escapes
-)
+STILL_LONG = 20.0  # s a driving robot may stand still before it escapes (queued: see below)
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -281,10 +279,11 @@ class FleetRound:
             failed = due & (np.abs(self.z - self.detour_from) < PROGRESS)
             self.no_detour_until = np.where(failed, now + DETOUR_PAUSE, self.no_detour_until)
             self.detour_due[due] = math.inf
-        reset = (left < self.mark_left - PROGRESS) | ~self.moving | self.docks.queued()
+        queued = self.docks.queued()
+        reset = (left < self.mark_left - PROGRESS) | ~self.moving | queued
         self.mark_left = np.where(reset, left, self.mark_left)
         self.mark_time = np.where(reset, now, self.mark_time)
-        self._check_still(now)
+        self._check_still(now, queued)
         for k in np.flatnonzero(now - self.mark_time > JAM_TIME)[::-1]:
             if now - self.mark_time[k] <= JAM_TIME:
                 continue  # another robot's detour restarted its clock
@@ -293,7 +292,7 @@ class FleetRound:
             if self._detour(int(k)) or self.traffic.back_off(int(k), self.z, self.h, now):
                 self.mark_time[np.abs(self.z - self.z[k]) < NEAR_JAM] = now
 
-    def _check_still(self, now: float) -> None:
+    def _check_still(self, now: float, queued: np.ndarray) -> None:
         """Robots that drive but have stood within ``PROGRESS`` of one spot for ``STILL_LONG``
         escape (:func:`escape_command`), one per jam: first a robot queued for a dock that such
         a robot (outside a queue) waits for (a queue standing in the aisle), then the others,
@@ -304,12 +303,11 @@ class FleetRound:
         if _any(moved):
             self.still_at = np.where(moved, self.z, self.still_at)
             self.still_since = np.where(moved, now, self.still_since)
-        if self.docks.occupied:
-            self._hand_over(now)
+        if self.docks.occupied and self._hand_over(now):
+            queued = self.docks.queued()
         long = now - self.still_since > STILL_LONG
         if not _any(long) or _any(self.escaping_until > now):
             return
-        queued = self.docks.queued()
         stuck = long & ~queued
         if not _any(stuck):
             return
@@ -342,9 +340,11 @@ class FleetRound:
                 self.mark_time[k] = end - JAM_TIME
             return
 
-    def _hand_over(self, now: float) -> None:
+    def _hand_over(self, now: float) -> bool:
         """A robot granted a dock that has stood still for ``JAM_TIME`` waiting for a robot
-        queued for the same dock hands its grant over to that robot (the one in its way)."""
+        queued for the same dock hands its grant over to that robot (the one in its way);
+        whether any did."""
+        handed = False
         docks, traffic = self.docks, self.traffic
         for st in list(docks.occupied):
             k = int(docks.occupant[st])
@@ -356,7 +356,9 @@ class FleetRound:
             for j in blockers:
                 if docks.hand_over(k, int(j)):
                     self.still_since[[k, j]] = now
+                    handed = True
                     break
+        return handed
 
     def _grow(self, grow: int) -> None:
         """Make every path row ``grow`` points longer (padded with its last point)."""

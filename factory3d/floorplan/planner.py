@@ -193,6 +193,7 @@ class RoutePlanner:
         )
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._cache: dict[tuple, np.ndarray | None] = {}
+        self._masked = None  # path_around's copy of the graph (its edge costs masked per call)
 
     def _node(self, p) -> int:
         j, i = self.grid.cell(p)
@@ -243,11 +244,13 @@ class RoutePlanner:
         s = self._nearest_free(a, free)
         if s is None:
             return None
-        graph = self.graph
-        data = graph.data.copy()
-        data[blocked.ravel()[graph.indices]] = BLOCKED_COST  # edges into blocked cells
-        masked = csr_matrix((data, graph.indices, graph.indptr), shape=graph.shape)
-        dist, pred = dijkstra(masked, indices=s, return_predecessors=True, limit=limit)
+        masked = self._masked_graph()
+        into = self._edges_into(np.flatnonzero(blocked))
+        masked.data[into] = BLOCKED_COST  # edges into blocked cells
+        try:
+            dist, pred = dijkstra(masked, indices=s, return_predecessors=True, limit=limit)
+        finally:
+            masked.data[into] = self.graph.data[into]
         if not dist[t] < limit:
             return None
         nodes = [t]
@@ -258,6 +261,26 @@ class RoutePlanner:
         pts = np.vstack([np.asarray(a, float)[None], pts])
         pts[-1] = b
         return self._shortcut(pts, free)
+
+    def _masked_graph(self) -> csr_matrix:
+        """A copy of the graph whose edge costs :meth:`path_around` masks and restores (the
+        same costs, so the same Dijkstra, as masking a fresh copy: only the blocked cells'
+        edges are touched), with the positions of every node's incoming edges."""
+        if self._masked is None:
+            g = self.graph
+            self._masked = csr_matrix(
+                (g.data.copy(), g.indices.copy(), g.indptr.copy()), shape=g.shape
+            )
+            self._in_order = np.argsort(g.indices, kind="stable")
+            self._in_start = np.searchsorted(g.indices[self._in_order], np.arange(g.shape[0] + 1))
+        return self._masked
+
+    def _edges_into(self, nodes: np.ndarray) -> np.ndarray:
+        """Positions in the graph's edge arrays of every edge into one of ``nodes``."""
+        first, end = self._in_start[nodes], self._in_start[nodes + 1]
+        counts = end - first
+        shift = np.repeat(first - np.cumsum(counts) + counts, counts)
+        return self._in_order[shift + np.arange(int(counts.sum()))]
 
     def _nearest_free(self, p, free: np.ndarray) -> int | None:
         """The node of the ``free`` cell nearest to point ``p`` within ``START_REACH``."""

@@ -108,7 +108,7 @@ def model_digest(model: mujoco.MjModel, drive: str) -> str:
     buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
     mujoco.mj_saveModel(model, None, buf)
     h.update(buf.tobytes())
-    for name, text in _source_files():
+    for name, text in _SOURCE_BYTES:
         h.update(name.encode() + b"\0" + text)
     facts = [APP, SCHEMA, version, mujoco.__version__, np.__version__, numba.__version__, drive]
     h.update(json.dumps(facts).encode())
@@ -123,6 +123,12 @@ def _source_files() -> list[tuple[str, bytes]]:
         path = root / name
         files += sorted(path.glob("*.py")) if path.is_dir() else [path]
     return [(f.relative_to(root).as_posix(), f.read_bytes()) for f in files]
+
+
+# read once, when the package is imported: the code this process runs, not whatever is on
+# disk when a later environment is built (an edit meanwhile would file this process's results
+# under the edited code's digest)
+_SOURCE_BYTES = _source_files()
 
 
 def errand_key(errands: Sequence) -> str:
