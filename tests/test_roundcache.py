@@ -396,3 +396,23 @@ def test_debug_images_stop_at_their_limit(tmp_path):
     for a in (0, 1, 4):  # three distinct joint errands (QC, another warehouse), each timing out
         env.step({agent: a for agent in env.agents})
     assert len(env.debug_images) == 1 and env.physics.event_callback is None
+
+
+def test_the_digest_hashes_the_code_this_process_imported_not_the_files_on_disk_now(monkeypatch):
+    # an edit of the controller while a run goes on must not file the run's rounds (computed by
+    # the code it imported) under the edited code's digest
+    from pathlib import Path
+
+    import factory3d.rounds.cache as cache
+
+    runner = PhysicsRunner(load_scenario("lcd_factory"), drive="planar")
+    before = cache.model_digest(runner.model, "planar")
+    names = [name for name, _ in cache._SOURCE_BYTES]
+    assert "fleet/controller.py" in names and "floorplan/planner.py" in names
+
+    def edited(self):
+        return b"# edited\n"
+
+    monkeypatch.setattr(Path, "read_bytes", edited)
+    assert cache._source_files()[0][1] == b"# edited\n"  # what the disk would say now
+    assert cache.model_digest(runner.model, "planar") == before
