@@ -14,9 +14,12 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
 * **Detours** -- a robot in a cycle of robots waiting for each other, or one that has made no
   progress for ``JAM_TIME`` outside a dock queue, is replanned around the robots near it
   (:mod:`factory3d.fleet.detours`).
-* **Escapes** -- a robot that has stood still for ``STILL_LONG`` outside a dock queue (a jam
-  neither a detour nor a back-off resolved) drives the short manoeuvre that opens the gap to
-  the robots near it most (:mod:`factory3d.fleet.escape`) while they hold, then detours.
+* **Escapes** -- a robot that has stood still for ``STILL_LONG`` (a jam neither a detour nor a
+  back-off resolved; in a dock queue only if such a robot waits for it) drives the short
+  manoeuvre that opens the gap to the robots near it most (:mod:`factory3d.fleet.escape`)
+  while they hold, then detours (a queued one lets the robots it blocked pass).
+* **Dock hand-overs** -- a robot granted a dock that stands behind a robot queued later for it
+  hands the grant over (:meth:`~factory3d.fleet.docks.DockQueues.hand_over`).
 * **Time-out** -- a round that runs past ``round_timeout`` ends with ``timed_out`` set and a
   ``timeout_cause`` naming the robots still out and what they were waiting for.
 """
