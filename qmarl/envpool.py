@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -33,16 +34,16 @@ START_TIMEOUT = 120.0
 """seconds at least that a new worker may take to start (import MuJoCo, build its environments)"""
 
 
+class _Hung(Exception):
+    """A worker gave no answer within ``worker_timeout``."""
+
+
 def _deadline(timeout: float, calls: int = 1) -> float | None:
     """The monotonic time by which ``calls`` answers of a worker are due (None: no limit)."""
-    import time
-
     return time.monotonic() + timeout * calls if timeout > 0 else None
 
 
 def _left(deadline: float | None) -> float | None:
-    import time
-
     return None if deadline is None else max(deadline - time.monotonic(), 0.0)
 
 
@@ -290,10 +291,6 @@ class _RayWorkers:
         if self.started:
             self.ray.shutdown()
             self.started = False
-
-
-class _Hung(Exception):
-    """A worker gave no answer within ``worker_timeout``."""
 
 
 def _worker(conn, env_fn, indices):
