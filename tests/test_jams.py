@@ -108,11 +108,10 @@ def test_without_detours_the_jam_resolves_by_one_robot_making_room(monkeypatch):
     assert (4, [2]) in made_room  # amr_4 backed out of the way of amr_2, which went first
 
 
-# default plan, planar, 6 AMRs, joint errand 1050: amr_1 (to W2) and amr_4 (to W1) met at an
-# angle north of the bays and stood nose to flank until the time-out: pure pursuit turned both
-# in place towards their paths, which swung a corner into the other, so the safety envelope
-# braked both, tick after tick (here: their poses at t = 30 s)
-ANGLED = "W2>spawn:0|W2>spawn:1|qc>defect>W1>spawn:2|W1>spawn:3|W1>spawn:4|qc>defect>W1>spawn:5"
+# default plan, planar, 6 AMRs, joint errand 1050 on the controller before the escapes: amr_1
+# (to W2) and amr_4 (to W1) met at an angle north of the bays and stood nose to flank until the
+# time-out: pure pursuit turned both in place towards their paths, which swung a corner into
+# the other, so the safety envelope braked both, tick after tick (here: their poses at t = 30 s)
 STUCK = (np.array([-6.2505 + 3.5656j, -5.3388 + 3.9443j]), np.radians([38.56, 147.87]))
 
 
@@ -149,23 +148,71 @@ def test_escape_has_no_command_alone_or_when_every_way_out_is_blocked():
     assert escape.escape_command(grid, 0, ring, np.full(5, yaw[0])) is None
 
 
-def test_the_angled_jam_that_timed_out_finishes_by_an_escape(monkeypatch):
+def _joint_round(index: int, drive: str = "planar"):
+    """The env's joint errand ``index`` (default plan, 6 AMRs), simulated without the cache."""
+    from factory3d import make_env
+
+    env = make_env("lcd_factory", drive=drive, physics_cache="off")
+    env.reset(seed=0)
+    return env.physics.run_round(env.joint_errands(*env.joint_errand(index)))
+
+
+@pytest.mark.parametrize("use_escapes", [True, False])
+def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escapes):
+    # default plan, planar, joint errand 2618 (the angled jam of joint errand 1050 that timed
+    # out before the escapes no longer arises on this controller; this is one of the five
+    # rounds of the space that escape): amr_4 stands still for 20 s beside another robot
     escapes = []
     command = controller.escape_command
 
     def counted(grid, k, z, yaw):
-        out = command(grid, k, z, yaw)
+        out = command(grid, k, z, yaw) if use_escapes else None
         escapes.append((k, out))
         return out
 
     monkeypatch.setattr(controller, "escape_command", counted)
-    sc = load_scenario("lcd_factory")
-    runner = PhysicsRunner(sc, drive="planar")
-    res = runner.run_round(_errands(sc, runner, ANGLED))
+    res = _joint_round(2618)
     assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
-    assert any(k in (1, 4) and cmd is not None for k, cmd in escapes)
-    assert res.sim_time < 180  # two minutes of driving, not ten
+    assert any(k == 4 for k, _ in escapes)
+    if use_escapes:
+        assert any(k == 4 and cmd is not None for k, cmd in escapes)
+        assert res.sim_time < 95
+    else:  # the jam resolves only by the slower rules
+        assert res.sim_time > 110
+
+
+def test_a_robot_that_waits_for_nobody_is_never_sent_back():
+    # the wheel drive's livelock (joint errand 528): a lone robot without progress was sent
+    # back 1.5 s and held 4 s by the jam check, every 6 s, drifting 6 m from its bay
+    grid = load_scenario("lcd_factory").planner.grid
+    traffic = Traffic(2, grid, 0.25)
+    z, h = np.array([7.5 + 4.0j, 11.0 + 4.0j]), np.ones(2, complex)  # open floor, both east
+    assert not traffic.back_off(0, z, h, 10.0) and traffic.backing[0] == 0.0
+    traffic.waits_for[0, 1] = True
+    assert traffic.back_off(0, z, h, 10.0)
+    assert traffic.backing[0] > 10.0 and traffic.right_of_way[1] > traffic.backing[0]
+
+
+@pytest.mark.parametrize("index", [656, 688])
+def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch, index):
+    # wheel drive, joint errands 656 and 688: back-offs pushed amr_5 into the mouth of bay 3
+    # (656) or behind the row of bays (688), 3-4 m from its path; following the old path led
+    # across a parked robot, and both timed out after 600 s
+    rerouted = []
+    reroute = controller.FleetRound._reroute
+
+    def counted(self, k):
+        ok = reroute(self, k)
+        rerouted.append((k, ok))
+        return ok
+
+    monkeypatch.setattr(controller.FleetRound, "_reroute", counted)
+    res = _joint_round(index, drive="wheels")
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert (5, True) in rerouted
+    assert res.sim_time < 120
 
 
 def test_a_dock_grant_is_handed_over_to_the_queued_robot_in_the_holders_way():
@@ -247,3 +294,21 @@ def test_qmarl_scenario_check_prints_the_one_lane_warnings(tmp_path, capsys):
     assert f"{plan}: valid" in out
     warnings = [line for line in out.splitlines() if line.strip().startswith("warning:")]
     assert any("at (-13.0, -3.7)" in w and "reversing" in w for w in warnings), warnings
+
+
+def test_a_detour_keeps_off_the_obstacles_and_is_driven_slowly_where_it_cannot():
+    from factory3d.fleet.detours import KEEP_OFF, TIGHT, TIGHT_SPEED, off_lane_speeds
+    from factory3d.floorplan.planner import START_REACH
+
+    planner = load_scenario("lcd_factory").planner
+    path = _straight(4.5, 11.0, y=4.0)
+    pts = detour(planner, path[0], path, np.array([7.5 + 4.0j]))
+    z = pts[:, 0] + 1j * pts[:, 1]
+    inner = (np.abs(z - z[0]) > START_REACH + 0.2) & (np.abs(z - z[-1]) > START_REACH + 0.2)
+    clearance = planner.grid.clearance_at(pts)
+    assert inner.sum() > 10 and clearance[inner].min() >= KEEP_OFF - planner.grid.res
+    # a path through the 1.2 m gap between column_a2 and the TFT array process (x -8..-7)
+    gap = np.column_stack([np.linspace(-9.5, -6.0, 30), np.full(30, 4.9)])
+    v = off_lane_speeds(planner, gap)
+    tight = planner.grid.clearance_at(gap) < TIGHT
+    assert tight.any() and v[tight].max() <= TIGHT_SPEED and v[~tight][:-1].max() > 1.0

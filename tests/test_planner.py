@@ -66,3 +66,42 @@ def test_drive_path_keeps_corners_and_station_ends_and_rounds_inside():
     moved = np.linalg.norm(path - dense, axis=1) > 1e-9
     assert moved.any() and clear[moved].all()  # the corner is cut, where it keeps clearance
     assert np.linalg.norm(path - pts[1], axis=1).min() > 0.2
+
+
+def test_path_around_costs_what_dijkstra_finds_and_never_enters_a_blocked_cell():
+    from scipy.sparse.csgraph import dijkstra
+
+    from factory3d.floorplan.planner import _astar
+
+    planner = load_scenario("lcd_factory_xl").planner
+    g, graph = planner.grid, planner.graph
+    rng = np.random.default_rng(3)
+    nodes = np.flatnonzero(planner.drivable)
+    found = 0
+    for _ in range(25):
+        blocked = np.zeros((g.ny, g.nx), dtype=bool)
+        for c in nodes[rng.integers(len(nodes), size=6)]:  # six robots' discs
+            j, i = divmod(int(c), g.nx)
+            blocked[max(0, j - 8) : j + 9, max(0, i - 8) : i + 9] = True
+        s, t = (int(v) for v in nodes[rng.integers(len(nodes), size=2)])
+        if blocked.flat[s] or blocked.flat[t]:
+            continue
+        masked = graph.copy()
+        masked.data[blocked.ravel()[masked.indices]] = 1e9  # edges into blocked cells
+        reference = dijkstra(masked, indices=s)[t]
+        pred = np.full(graph.shape[0], -1, dtype=np.int64)
+        for limit in (400.0, 0.5 * reference if reference < 1e8 else 1.0):
+            cost = _astar(graph.indptr, graph.indices, graph.data, blocked.ravel(), s, t,
+                          g.nx, g.res, limit, pred)  # fmt: skip
+            if reference < limit:
+                assert cost == pytest.approx(reference, rel=1e-12)
+                walk, seen = [t], 0
+                while walk[-1] != s:
+                    walk.append(int(pred[walk[-1]]))
+                    seen += 1
+                    assert seen < graph.shape[0]
+                assert not blocked.ravel()[walk].any()
+                found += 1
+            else:
+                assert cost == np.inf  # nothing cheaper than the limit
+    assert found >= 15

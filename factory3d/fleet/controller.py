@@ -11,6 +11,8 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
 * **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`).
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
+* **Re-routes** -- a jammed robot that back-offs or escapes pushed more than ``OFF_PATH`` off
+  its path gets a new route from where it stands.
 * **Detours** -- a robot in a cycle of robots waiting for each other, or one that has made no
   progress for ``JAM_TIME`` outside a dock queue, is replanned around the robots near it
   (:mod:`factory3d.fleet.detours`).
@@ -30,13 +32,14 @@ import math
 
 import numpy as np
 
-from factory3d.fleet.detours import detour
+from factory3d.errors import ScenarioError
+from factory3d.fleet.detours import detour, off_lane_speeds
 from factory3d.fleet.docks import QUEUE_RADIUS, DockQueues
 from factory3d.fleet.errand import Errand, RoundResult
 from factory3d.fleet.escape import HORIZON as ESCAPE_HORIZON
 from factory3d.fleet.escape import NEARBY as ESCAPE_NEARBY
 from factory3d.fleet.escape import escape_command
-from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, speed_profile, stopping_speed
+from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
 from factory3d.fleet.traffic import PASS_TIME, Traffic
 from factory3d.floorplan.stations import Station
@@ -62,6 +65,8 @@ NEAR_JAM = 6.0  # m: robots this close to one that detours wait for its detour
 DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
 STILL_LONG = 20.0  # s a driving robot may stand still before it escapes (queued: see below)
+JAMMED, STILL = 1, 2  # flags of _jam_clocks
+OFF_PATH = 1.0  # m from its progress point: a jammed robot this far off its path is re-routed
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -99,6 +104,41 @@ def _track(
         if moving[k] and seeking[k] and out[0, k] <= QUEUE_RADIUS:
             flags |= QUEUEING
     stopping_speed(out[1], out[0], STOP_TOL, CREEP, out[2])
+    return flags
+
+
+@kernel
+def _jam_clocks(
+    z, moving, queued, length, path_s, path_xy, prog, mark_left, mark_time, detour_due,
+    detour_from, no_detour_until, still_at, still_since, now,
+) -> int:  # fmt: skip
+    """The jam check's clocks, updated in place: per robot what it has left to drive (the path
+    beyond its progress point, plus the way back to it: a robot that reversed is behind it) and
+    since when it has not shortened that by ``PROGRESS`` (``mark_left``, ``mark_time``; reset
+    outside the drive phase and in a dock queue), where and since when it stands still
+    (``still_at``, ``still_since``), and a detour that is due but has not moved the robot
+    ``PROGRESS`` from where it began (no detour for ``DETOUR_PAUSE``). Returns flags:
+    ``JAMMED`` if a robot has made no progress for ``JAM_TIME``, ``STILL`` if one has stood
+    still for ``STILL_LONG``."""
+    flags = 0
+    for k in range(z.size):
+        if now >= detour_due[k]:
+            d = z[k] - detour_from[k]
+            if cabs(d.real, d.imag) < PROGRESS:
+                no_detour_until[k] = now + DETOUR_PAUSE
+            detour_due[k] = math.inf
+        p = prog[k]
+        d = z[k] - path_xy[p]
+        left = length[k] - path_s[p] + cabs(d.real, d.imag)
+        if left < mark_left[k] - PROGRESS or not moving[k] or queued[k]:
+            mark_left[k], mark_time[k] = left, now
+        elif now - mark_time[k] > JAM_TIME:
+            flags |= JAMMED
+        d = z[k] - still_at[k]
+        if cabs(d.real, d.imag) > PROGRESS or not moving[k]:
+            still_at[k], still_since[k] = z[k], now
+        elif now - still_since[k] > STILL_LONG:
+            flags |= STILL
     return flags
 
 
@@ -262,52 +302,67 @@ class FleetRound:
         if pts is None:
             return False
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, speed_profile(pts))
+        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, off_lane_speeds(self.planner, pts))
         if self.detour_due[k] == math.inf:  # (a replanned detour keeps the first one's due)
             self.detour_due[k], self.detour_from[k] = now + DETOUR_PATIENCE, self.z[k]
         return True
 
+    def _reroute(self, k: int) -> bool:
+        """Replan robot k's leg from where it stands if it is more than ``OFF_PATH`` from its
+        progress point (back-offs and escapes pushed it off its path: following the old path
+        would cut across whatever lies between, a parked robot or a bay); whether it did."""
+        if abs(self.z[k] - self.path_xy[self.prog[k]]) <= OFF_PATH:
+            return False
+        try:
+            pts = self.runner.scenario.leg(
+                np.array([self.z[k].real, self.z[k].imag]), self._station(k)
+            )
+        except ScenarioError:
+            return False  # (nowhere drivable from here: the reactive rules go on)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, off_lane_speeds(self.planner, pts))
+        return True
+
     def _check_jams(self) -> None:
-        """Detour robots that drive (outside a dock queue) but made no ``PROGRESS`` along
-        their path for ``JAM_TIME``, highest index first; the robots near one that detours
-        wait for it. A robot that has not moved ``PROGRESS`` from where its detour began
-        within ``DETOUR_PATIENCE`` (it cannot turn into it, say, with another robot at its
-        side) gets no detour for ``DETOUR_PAUSE``, so back-offs get their turn."""
+        """The jam check, every ``JAM_EVERY`` ticks: the clocks (:func:`_jam_clocks`), dock
+        hand-overs, escapes (:meth:`_escape`), and for the robots that drive (outside a dock
+        queue) but made no ``PROGRESS`` along their path for ``JAM_TIME``, highest index
+        first, a new route, a detour or a back-off; the robots near one wait for it. A robot
+        that has not moved ``PROGRESS`` from where its detour began within
+        ``DETOUR_PATIENCE`` (it cannot turn into it, say, with another robot at its side) gets
+        no detour for ``DETOUR_PAUSE``, so back-offs get their turn."""
         now = self.runner.sim_time
-        # what is left to drive: the path beyond the progress point, and the way back to it
-        # (a robot that reversed is behind it)
-        left = self.length - self.path_s.take(self.prog) + np.abs(self.z - self.path_xy[self.prog])
-        due = now >= self.detour_due
-        if _any(due):
-            failed = due & (np.abs(self.z - self.detour_from) < PROGRESS)
-            self.no_detour_until = np.where(failed, now + DETOUR_PAUSE, self.no_detour_until)
-            self.detour_due[due] = math.inf
         queued = self.docks.queued()
-        reset = (left < self.mark_left - PROGRESS) | ~self.moving | queued
-        self.mark_left = np.where(reset, left, self.mark_left)
-        self.mark_time = np.where(reset, now, self.mark_time)
-        self._check_still(now, queued)
+        flags = _jam_clocks(
+            self.z, self.moving, queued, self.length, self.path_s, self.path_xy, self.prog,
+            self.mark_left, self.mark_time, self.detour_due, self.detour_from,
+            self.no_detour_until, self.still_at, self.still_since, now,
+        )  # fmt: skip
+        if self.docks.occupied and self._hand_over(now):
+            queued = self.docks.queued()
+        if flags & STILL:
+            self._escape(now, queued)
+        if not flags & JAMMED:
+            return
         for k in np.flatnonzero(now - self.mark_time > JAM_TIME)[::-1]:
             if now - self.mark_time[k] <= JAM_TIME:
                 continue  # another robot's detour restarted its clock
-            # a detour, else (no way round) reversing out of the way; either way the robots
-            # near it wait for it to play out
-            if self._detour(int(k)) or self.traffic.back_off(int(k), self.z, self.h, now):
+            # a new route if back-offs and escapes pushed it off its path, else a detour, else
+            # (no way round) reversing out of the way; the robots near it wait for it
+            if (
+                self._reroute(int(k))
+                or self._detour(int(k))
+                or self.traffic.back_off(int(k), self.z, self.h, now)
+            ):
                 self.mark_time[np.abs(self.z - self.z[k]) < NEAR_JAM] = now
 
-    def _check_still(self, now: float, queued: np.ndarray) -> None:
+    def _escape(self, now: float, queued: np.ndarray) -> None:
         """Robots that drive but have stood within ``PROGRESS`` of one spot for ``STILL_LONG``
         escape (:func:`escape_command`), one per jam: first a robot queued for a dock that such
         a robot (outside a queue) waits for (a queue standing in the aisle), then the others,
         highest index first. The robots near it hold while it drives the manoeuvre; then a
         queued robot waits ``PASS_TIME`` while the robots that waited for it have the right of
         way, and any other robot detours."""
-        moved = (np.abs(self.z - self.still_at) > PROGRESS) | ~self.moving
-        if _any(moved):
-            self.still_at = np.where(moved, self.z, self.still_at)
-            self.still_since = np.where(moved, now, self.still_since)
-        if self.docks.occupied and self._hand_over(now):
-            queued = self.docks.queued()
         long = now - self.still_since > STILL_LONG
         if not _any(long) or _any(self.escaping_until > now):
             return

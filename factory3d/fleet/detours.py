@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory3d.floorplan.planner import RoutePlanner
+from factory3d.fleet.kinematics import speed_profile
+from factory3d.floorplan.planner import START_REACH, RoutePlanner
 from factory3d.floorplan.stations import AMR_RADIUS
 
-__all__ = ["CLEAR", "detour"]
+__all__ = ["CLEAR", "detour", "off_lane_speeds"]
 
 CLEAR = 2 * AMR_RADIUS + 0.2  # m between centres that a detour keeps from every other robot
 REJOIN_MARGIN = 0.4  # m further clear than CLEAR where the detour rejoins the path
@@ -30,6 +31,9 @@ NEARBY = 10.0  # m: robots further away are not obstacles of the detour
 LONGEST = 3.0  # a detour may be this many times the path it replaces (plus SLACK)
 SLACK = 8.0  # m
 SMOOTH = 7  # points of the moving average that rounds the detour's corners
+KEEP_OFF = 0.7  # m of clearance from obstacles a detour keeps where it can
+TIGHT = 0.8  # m of clearance below which a path off the planned lanes is driven ...
+TIGHT_SPEED = 0.5  # m/s ... at most this fast
 
 
 def detour(
@@ -54,7 +58,7 @@ def detour(
     if not len(clear):
         return None
     rejoin = in_way[-1] + int(clear[0])
-    blocked = _blocked(planner, here, others)
+    blocked = _blocked(planner, here, others, path[rejoin])
     target = np.array([path[rejoin].real, path[rejoin].imag])
     start = np.array([here.real, here.imag])
     budget = LONGEST * arc[rejoin] + SLACK
@@ -77,11 +81,19 @@ def detour(
     )
 
 
-def _blocked(planner: RoutePlanner, here: complex, others: np.ndarray) -> np.ndarray:
+def _blocked(
+    planner: RoutePlanner, here: complex, others: np.ndarray, rejoin: complex
+) -> np.ndarray:
     """Cells within ``CLEAR`` of another robot (within the distance it is now, for one
-    already closer than that)."""
+    already closer than that), and the cells closer than ``KEEP_OFF`` to an obstacle except
+    within ``START_REACH`` of the robot and of the point where it rejoins its path (a detour
+    keeps that margin where it can: it may lead through gaps the routes keep out of)."""
     g = planner.grid
-    blocked = np.zeros((g.ny, g.nx), dtype=bool)
+    blocked = g.clearance < KEEP_OFF
+    m = int(np.ceil(START_REACH / g.res))
+    for p in (here, rejoin):
+        j, i = g.cell((p.real, p.imag))
+        blocked[max(0, j - m) : j + m + 1, max(0, i - m) : i + m + 1] = False
     for z in others:
         r = min(CLEAR, abs(z - here))
         if r <= 0:
@@ -94,3 +106,13 @@ def _blocked(planner: RoutePlanner, here: complex, others: np.ndarray) -> np.nda
         d2 = (xs[None, :] - z.real) ** 2 + (ys[:, None] - z.imag) ** 2
         blocked[j0:j1, i0:i1] |= d2 < r * r
     return blocked
+
+
+def off_lane_speeds(planner: RoutePlanner, pts: np.ndarray) -> np.ndarray:
+    """The speed profile (:func:`speed_profile`) of a path off the planned lanes (a detour, a
+    new route from where a robot stands), at most ``TIGHT_SPEED`` where it passes closer than
+    ``TIGHT`` to an obstacle: such a path may squeeze through a gap the routes keep out of,
+    where tracking at cruise speed would swing a corner into the obstacle."""
+    v = speed_profile(pts)
+    tight = planner.grid.clearance_at(pts) < TIGHT
+    return np.where(tight, np.minimum(v, TIGHT_SPEED), v)

@@ -294,13 +294,16 @@ class Traffic:
 
     def back_off(self, k: int, z: np.ndarray, h: np.ndarray, now: float) -> bool:
         """Make robot k back out of the way of the robots it waits for
-        (:meth:`_make_room`) if it has room behind it and its last back-off was not stopped;
-        whether it does."""
+        (:meth:`_make_room`) if it waits for any, has room behind it and its last back-off was
+        not stopped; whether it does."""
         if max(self.backing[k], self.stalled_until[k], self.right_of_way[k]) > now:
             return False  # (already backing, stalled, or the one the others make room for)
+        others = np.flatnonzero(self.waits_for[k]).tolist()
+        if not others:
+            return False  # (alone: backing would only undo its progress, again and again)
         if not self.room_behind(z, h)[k]:
             return False
-        self._make_room(k, np.flatnonzero(self.waits_for[k]).tolist(), now)
+        self._make_room(k, others, now)
         return True
 
     def _make_room(self, k: int, others: list[int], now: float) -> None:

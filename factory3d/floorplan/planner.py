@@ -29,14 +29,79 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from factory3d.numerics import moving_average
+from factory3d.numerics import kernel, moving_average
 
 __all__ = ["Footprint", "OccupancyGrid", "RoutePlanner", "path_length"]
 
 FLOOR_EDGE = -2
 FREE = -1
-BLOCKED_COST = 1e6  # cost of a step into a blocked cell (path_around): never taken below limit
 START_REACH = 0.6  # m from its start within which path_around finds its first usable cell
+
+
+@kernel
+def _astar(indptr, indices, weights, blocked, s, t, nx, res, limit, pred) -> float:
+    """A* from node ``s`` to node ``t`` of the grid graph (CSR arrays; node ``j * nx + i`` is
+    cell (j, i), ``res`` metres wide) that never enters a ``blocked`` node: the cost of the
+    cheapest path, or inf if none costs less than ``limit``; ``pred`` gets each settled node's
+    predecessor. The heuristic is the straight-line distance, a lower bound of every step's
+    cost (its length times a clearance weight >= 1), so the first path found is the cheapest
+    and the search stops once the cheapest open estimate reaches ``limit``."""
+    n = indptr.size - 1
+    g = np.full(n, np.inf)
+    closed = np.zeros(n, dtype=np.bool_)
+    ti, tj = t % nx, t // nx
+    heap_f = np.empty(256)
+    heap_n = np.empty(256, dtype=np.int64)
+    size = 1
+    g[s] = 0.0
+    heap_f[0] = res * math.sqrt(float((s % nx - ti) ** 2 + (s // nx - tj) ** 2))
+    heap_n[0] = s
+    while size:
+        f, u = heap_f[0], heap_n[0]
+        size -= 1  # pop: the last entry sifts down from the root
+        lf, ln = heap_f[size], heap_n[size]
+        k = 0
+        while True:
+            c = 2 * k + 1
+            if c >= size:
+                break
+            if c + 1 < size and heap_f[c + 1] < heap_f[c]:
+                c += 1
+            if heap_f[c] >= lf:
+                break
+            heap_f[k], heap_n[k] = heap_f[c], heap_n[c]
+            k = c
+        if size:
+            heap_f[k], heap_n[k] = lf, ln
+        if closed[u]:
+            continue
+        if f >= limit:
+            return np.inf
+        if u == t:
+            return g[t]
+        closed[u] = True
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            if blocked[v] or closed[v]:
+                continue
+            d = g[u] + weights[e]
+            if d < g[v]:
+                g[v] = d
+                pred[v] = u
+                fv = d + res * math.sqrt(float((v % nx - ti) ** 2 + (v // nx - tj) ** 2))
+                if size == heap_f.size:  # grow
+                    heap_f = np.concatenate((heap_f, np.empty(size)))
+                    heap_n = np.concatenate((heap_n, np.empty(size, dtype=np.int64)))
+                k = size  # push: sift up
+                size += 1
+                while k:
+                    parent = (k - 1) // 2
+                    if heap_f[parent] <= fv:
+                        break
+                    heap_f[k], heap_n[k] = heap_f[parent], heap_n[parent]
+                    k = parent
+                heap_f[k], heap_n[k] = fv, v
+    return np.inf
 
 
 @dataclass
@@ -193,7 +258,6 @@ class RoutePlanner:
         )
         self._trees: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._cache: dict[tuple, np.ndarray | None] = {}
-        self._masked = None  # path_around's copy of the graph (its edge costs masked per call)
 
     def _node(self, p) -> int:
         j, i = self.grid.cell(p)
@@ -232,7 +296,7 @@ class RoutePlanner:
     def path_around(self, a, b, blocked: np.ndarray, limit: float) -> np.ndarray | None:
         """A shortened grid path (k, 2) from point ``a`` to point ``b`` through drivable cells
         that are not ``blocked`` (a (ny, nx) mask, e.g. cells near other robots), or None if
-        none costs less than ``limit`` (the Dijkstra cost, metres weighted by clearance).
+        none costs less than ``limit`` (its cost: metres weighted by clearance; found by A*).
 
         ``a`` may lie in a cell that is not drivable (a robot leaving a bay's lane): the path
         starts at the nearest usable cell within ``START_REACH``."""
@@ -244,14 +308,12 @@ class RoutePlanner:
         s = self._nearest_free(a, free)
         if s is None:
             return None
-        masked = self._masked_graph()
-        into = self._edges_into(np.flatnonzero(blocked))
-        masked.data[into] = BLOCKED_COST  # edges into blocked cells
-        try:
-            dist, pred = dijkstra(masked, indices=s, return_predecessors=True, limit=limit)
-        finally:
-            masked.data[into] = self.graph.data[into]
-        if not dist[t] < limit:
+        graph = self.graph
+        pred = np.empty(graph.shape[0], dtype=np.int64)
+        cost = _astar(
+            graph.indptr, graph.indices, graph.data, blocked.ravel(), s, t, g.nx, g.res, limit, pred
+        )
+        if not cost < limit:
             return None
         nodes = [t]
         while nodes[-1] != s:
@@ -261,26 +323,6 @@ class RoutePlanner:
         pts = np.vstack([np.asarray(a, float)[None], pts])
         pts[-1] = b
         return self._shortcut(pts, free)
-
-    def _masked_graph(self) -> csr_matrix:
-        """A copy of the graph whose edge costs :meth:`path_around` masks and restores (the
-        same costs, so the same Dijkstra, as masking a fresh copy: only the blocked cells'
-        edges are touched), with the positions of every node's incoming edges."""
-        if self._masked is None:
-            g = self.graph
-            self._masked = csr_matrix(
-                (g.data.copy(), g.indices.copy(), g.indptr.copy()), shape=g.shape
-            )
-            self._in_order = np.argsort(g.indices, kind="stable")
-            self._in_start = np.searchsorted(g.indices[self._in_order], np.arange(g.shape[0] + 1))
-        return self._masked
-
-    def _edges_into(self, nodes: np.ndarray) -> np.ndarray:
-        """Positions in the graph's edge arrays of every edge into one of ``nodes``."""
-        first, end = self._in_start[nodes], self._in_start[nodes + 1]
-        counts = end - first
-        shift = np.repeat(first - np.cumsum(counts) + counts, counts)
-        return self._in_order[shift + np.arange(int(counts.sum()))]
 
     def _nearest_free(self, p, free: np.ndarray) -> int | None:
         """The node of the ``free`` cell nearest to point ``p`` within ``START_REACH``."""
