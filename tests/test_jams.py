@@ -248,6 +248,7 @@ def test_a_queue_whose_holder_could_not_reach_the_dock_finishes_by_a_hand_over(m
         return ok
 
     monkeypatch.setattr(DockQueues, "hand_over", counted)
+    monkeypatch.setattr(controller, "QUEUE_CAP", 12)  # (everybody starts at once, as then)
     sc = load_scenario("lcd_factory_xl", n_amrs=12)
     runner = PhysicsRunner(sc, drive="planar")
     res = runner.run_round(random_errands(sc, runner, np.random.default_rng([0, 51])))

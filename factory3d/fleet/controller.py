@@ -66,6 +66,8 @@ DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
 STILL_LONG = 20.0  # s a driving robot may stand still before it escapes (queued: see below)
 JAMMED, STILL = 1, 2  # flags of _jam_clocks
+QUEUE_CAP = 3  # robots bound for one shared station at once; more wait in their bays to start
+START_RECHECK = 1.0  # s between a waiting robot's tries to start
 OFF_PATH = 1.0  # m from its progress point: a jammed robot this far off its path is re-routed
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
@@ -245,12 +247,27 @@ class FleetRound:
         self.path_s = np.zeros(n * self.capacity)
         self.path_v = np.zeros(n * self.capacity)
         self.length = np.zeros(n)  # length of each robot's current path
+        self.in_bay = np.zeros(n, dtype=bool)  # waiting in its bay to start (see _depart)
         for k in range(n):
             if errands[k].stops:
-                self._start_leg(k)
+                self._depart(k, self.start_time)
             else:
                 self.phase[k] = DONE
         self._phases_changed()
+
+    def _depart(self, k: int, now: float) -> None:
+        """Robot k leaves its bay for its first stop, unless ``QUEUE_CAP`` robots are bound for
+        that station already (a shared one): then it waits in its bay, off the aisles, and
+        tries again ``START_RECHECK`` later. A queue longer than the approach holds would stand
+        in the aisle and block the robots that pass it (the QC bay's, at 24 AMRs)."""
+        if self.docks.bound_for(self._station(k)) >= QUEUE_CAP:
+            self.in_bay[k] = True
+            self.phase[k] = DWELL
+            self.dwell_until[k] = now + START_RECHECK
+            return
+        self.in_bay[k] = False
+        self.phase[k] = DRIVE
+        self._start_leg(k)
 
     def _phases_changed(self) -> None:
         """Masks of the phases (``done`` and ``left``, not dwelling, as lists), recomputed
@@ -532,6 +549,9 @@ class FleetRound:
         if self.n_dwell and self.next_departure <= now:
             done = (self.phase == DWELL) & (self.dwell_until <= now)
             for k in np.flatnonzero(done):
+                if self.in_bay[k]:
+                    self._depart(int(k), now)
+                    continue
                 self.here[k] = self._station(k)
                 self.stop_idx[k] += 1
                 if self.stop_idx[k] >= len(self.errands[k].stops):
@@ -581,6 +601,8 @@ class FleetRound:
             parts = []
             for k in out:
                 what = "dwelling at" if self.phase[k] == DWELL else "driving to"
+                if self.in_bay[k]:
+                    what = "waiting in its bay to start for"
                 queued = self.docks.describe(k)
                 if queued is not None:
                     what = queued

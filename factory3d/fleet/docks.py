@@ -47,6 +47,11 @@ class DockQueues:
         self.needs_dock[k] = not self.granted[k]
         self.seekers = np.flatnonzero(self.needs_dock).tolist()
 
+    def bound_for(self, station: Station) -> int:
+        """How many robots drive to ``station`` or stand at it (0 if it is not shared)."""
+        st = self.index.get(station.name, -1)
+        return int(np.count_nonzero(self.target == st)) if st >= 0 else 0
+
     def hold(self, moving: np.ndarray, remaining: np.ndarray) -> np.ndarray | None:
         """Join FIFO queues near shared stations and grant docks; return each robot's hold
         distance before its path's end (-1: go on), or None when nobody has to hold (the

@@ -32,7 +32,8 @@ ESCAPE_SPEED = 0.25  # m/s of an escape manoeuvre (the back-off speed)
 ESCAPE_TURN = 0.6  # rad/s of its turning candidates
 HORIZON = 1.5  # s an escape manoeuvre is predicted (and driven) for
 SAMPLES = 6  # predicted instants over the horizon
-WALL_CLEAR = 0.05  # m the footprint's outline keeps from obstacles
+WALL_CLEAR = 0.15  # m the footprint's outline keeps from obstacles (the grid's clearance is
+# exact to about a cell, 0.1 m)
 GAIN = 0.05  # m: an escape must open the smallest gap by at least this
 NEARBY = 3.0  # m: robots further away do not constrain an escape
 
