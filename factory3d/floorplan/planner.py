@@ -104,6 +104,29 @@ def _astar(indptr, indices, weights, blocked, s, t, nx, res, limit, pred) -> flo
     return np.inf
 
 
+@kernel
+def _segment_clear(a0, a1, b0, b1, n, x0, y0, res, free, clearance, min_clearance) -> bool:
+    """Whether every cell under ``n`` evenly spaced points from a to b (both ends, as
+    ``np.linspace`` places them, bit for bit) is ``free`` with at least ``min_clearance``."""
+    ny, nx = free.shape
+    div = n - 1
+    d0, d1 = b0 - a0, b1 - a1
+    s0, s1 = d0 / div, d1 / div
+    flat = s0 == 0.0 or s1 == 0.0  # (np.linspace then scales k / div by the difference)
+    for k in range(n):
+        if k == div:
+            p0, p1 = b0, b1
+        elif flat:
+            p0, p1 = k / div * d0 + a0, k / div * d1 + a1
+        else:
+            p0, p1 = k * s0 + a0, k * s1 + a1
+        i = min(max(int((p0 - x0) / res), 0), nx - 1)
+        j = min(max(int((p1 - y0) / res), 0), ny - 1)
+        if not free[j, i] or clearance[j, i] < min_clearance:
+            return False
+    return True
+
+
 @dataclass
 class Footprint:
     """A static obstacle's 2D footprint: a polygon (k, 2) or a circle (center, radius)."""
@@ -375,9 +398,15 @@ class RoutePlanner:
         return np.asarray(out)
 
     def _segment_drivable(self, a, b, min_clearance: float, drivable=None) -> bool:
-        cells = self.grid.cells(self.grid.segment(a, b))
+        """Whether the cells under segment a-b (:meth:`OccupancyGrid.segment`'s points) are
+        all ``drivable`` (the planner's own by default) with ``min_clearance``."""
+        g = self.grid
+        n = max(2, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / (g.res / 2))) + 1)
         free = self.drivable if drivable is None else drivable
-        return bool(free[cells].all() and (self.grid.clearance[cells] >= min_clearance).all())
+        return _segment_clear(
+            float(a[0]), float(a[1]), float(b[0]), float(b[1]), n, g.x0, g.y0, g.res, free,
+            g.clearance, float(min_clearance),
+        )  # fmt: skip
 
     def resample(self, pts: np.ndarray, keep_corners: bool = False) -> np.ndarray:
         """Points every ``spacing`` metres along the polyline ``pts`` (also its own corners,
