@@ -8,7 +8,8 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
   (:mod:`factory3d.fleet.kinematics`); a vectorised pure-pursuit controller turns it into
   (v, omega) for all robots at once, within speed and acceleration limits, and the drive model
   (:mod:`factory3d.fleet.drives`) turns those into actuator controls.
-* **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`).
+* **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`); a
+  robot whose first stop has ``QUEUE_CAP`` robots bound for it waits in its bay to start.
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
 * **Re-routes** -- a jammed robot that back-offs or escapes pushed more than ``OFF_PATH`` off
