@@ -159,9 +159,11 @@ def _joint_round(index: int, drive: str = "planar"):
 
 @pytest.mark.parametrize("use_escapes", [True, False])
 def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escapes):
-    # default plan, planar, joint errand 2618 (the angled jam of joint errand 1050 that timed
-    # out before the escapes no longer arises on this controller; this is one of the five
-    # rounds of the space that escape): amr_4 stands still for 20 s beside another robot
+    # default plan, planar, joint errand 2618 with every robot starting at once (as before the
+    # staggered start, with which it does not jam at all and finishes in 84.25 s): amr_4
+    # stands still for 20 s beside another robot (the angled jam of joint errand 1050 that
+    # timed out before the escapes no longer arises on this controller)
+    monkeypatch.setattr(controller, "QUEUE_CAP", 6)
     escapes = []
     command = controller.escape_command
 
