@@ -30,6 +30,9 @@
     <numeric name="dwell_dock" data="3"/>
     <numeric name="dwell_qc" data="4"/>
     <numeric name="round_timeout" data="900"/>
+    <!-- at most 3 AMRs bound for one dock at once (the occupant and the two its approach holds):
+         more wait in their bays, so the QC bay's queue never stands in the aisle beside it -->
+    <numeric name="queue_cap" data="3"/>
   </custom>
   <worldbody>
     <light name="sun" pos="0 0 14" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="true"/>

@@ -9,7 +9,7 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
   (v, omega) for all robots at once, within speed and acceleration limits, and the drive model
   (:mod:`factory3d.fleet.drives`) turns those into actuator controls.
 * **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`); a
-  robot whose first stop has ``QUEUE_CAP`` robots bound for it waits in its bay to start.
+  robot whose first stop has the plan's ``queue_cap`` robots bound for it waits in its bay.
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
 * **Re-routes** -- a jammed robot that back-offs or escapes pushed more than ``OFF_PATH`` off
@@ -67,7 +67,6 @@ DETOUR_PATIENCE = 4.0  # s a detour has to show PROGRESS ...
 DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go first)
 STILL_LONG = 20.0  # s a driving robot may stand still before it escapes (queued: see below)
 JAMMED, STILL = 1, 2  # flags of _jam_clocks
-QUEUE_CAP = 3  # robots bound for one shared station at once; more wait in their bays to start
 START_RECHECK = 1.0  # s between a waiting robot's tries to start
 OFF_PATH = 1.0  # m from its progress point: a jammed robot this far off its path is re-routed
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
@@ -249,6 +248,7 @@ class FleetRound:
         self.path_v = np.zeros(n * self.capacity)
         self.length = np.zeros(n)  # length of each robot's current path
         self.in_bay = np.zeros(n, dtype=bool)  # waiting in its bay to start (see _depart)
+        self.queue_cap = int(runner.scenario.constants["queue_cap"])
         for k in range(n):
             if errands[k].stops:
                 self._depart(k, self.start_time)
@@ -257,11 +257,12 @@ class FleetRound:
         self._phases_changed()
 
     def _depart(self, k: int, now: float) -> None:
-        """Robot k leaves its bay for its first stop, unless ``QUEUE_CAP`` robots are bound for
-        that station already (a shared one): then it waits in its bay, off the aisles, and
-        tries again ``START_RECHECK`` later. A queue longer than the approach holds would stand
-        in the aisle and block the robots that pass it (the QC bay's, at 24 AMRs)."""
-        if self.docks.bound_for(self._station(k)) >= QUEUE_CAP:
+        """Robot k leaves its bay for its first stop, unless the floor plan's ``queue_cap``
+        robots are bound for that station already (a shared one): then it waits in its bay,
+        off the aisles, and tries again ``START_RECHECK`` later. A queue longer than the
+        approach holds would stand in the aisle and block the robots that pass it (the XL
+        plan's QC bay, at 24 AMRs)."""
+        if self.queue_cap and self.docks.bound_for(self._station(k)) >= self.queue_cap:
             self.in_bay[k] = True
             self.phase[k] = DWELL
             self.dwell_until[k] = now + START_RECHECK

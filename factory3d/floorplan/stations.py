@@ -43,6 +43,13 @@ CONSTANTS: dict[str, tuple[float, float, float, bool, str]] = {
     "dwell_dock": (3, 0, 600, False, "seconds an AMR stops at a warehouse dock or bay"),
     "dwell_qc": (4, 0, 600, False, "seconds an AMR stops at the QC bay and defect point"),
     "round_timeout": (600, 1, 1e6, False, "simulated seconds before a round times out"),
+    "queue_cap": (
+        0,
+        0,
+        256,
+        True,
+        "robots bound for one shared station at once; more wait in their bays to start (0: any)",
+    ),
 }
 # station kind: (what it is, an example of its <site> name)
 STATION_KINDS: dict[str, tuple[str, str]] = {
