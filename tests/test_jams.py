@@ -159,11 +159,9 @@ def _joint_round(index: int, drive: str = "planar"):
 
 @pytest.mark.parametrize("use_escapes", [True, False])
 def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escapes):
-    # default plan, planar, joint errand 2618 with every robot starting at once (as before the
-    # staggered start, with which it does not jam at all and finishes in 84.25 s): amr_4
-    # stands still for 20 s beside another robot (the angled jam of joint errand 1050 that
-    # timed out before the escapes no longer arises on this controller)
-    monkeypatch.setattr(controller, "QUEUE_CAP", 6)
+    # default plan, planar, joint errand 2618: amr_4 stands still for 20 s beside another
+    # robot (the angled jam of joint errand 1050 that timed out before the escapes no longer
+    # arises on this controller)
     escapes = []
     command = controller.escape_command
 
@@ -250,8 +248,8 @@ def test_a_queue_whose_holder_could_not_reach_the_dock_finishes_by_a_hand_over(m
         return ok
 
     monkeypatch.setattr(DockQueues, "hand_over", counted)
-    monkeypatch.setattr(controller, "QUEUE_CAP", 12)  # (everybody starts at once, as then)
     sc = load_scenario("lcd_factory_xl", n_amrs=12)
+    monkeypatch.setitem(sc.constants, "queue_cap", 0)  # (everybody starts at once, as then)
     runner = PhysicsRunner(sc, drive="planar")
     res = runner.run_round(random_errands(sc, runner, np.random.default_rng([0, 51])))
     assert not res.timed_out.any(), res.timeout_cause
@@ -315,3 +313,34 @@ def test_a_detour_keeps_off_the_obstacles_and_is_driven_slowly_where_it_cannot()
     v = off_lane_speeds(planner, gap)
     tight = planner.grid.clearance_at(gap) < TIGHT
     assert tight.any() and v[tight].max() <= TIGHT_SPEED and v[~tight][:-1].max() > 1.0
+
+
+@pytest.mark.parametrize("cap", [0, 3])
+def test_robots_wait_in_their_bays_while_queue_cap_robots_are_bound_for_their_first_stop(
+    monkeypatch, cap
+):
+    # default plan, planar: all six AMRs to W1 (no QC); with queue_cap 3 the last three leave
+    # their bays only once fewer than three are bound for W1 (driving to it, queued or docked)
+    starts = []
+    depart = controller.FleetRound._depart
+
+    def counted(self, k, now):
+        depart(self, k, now)
+        if not self.in_bay[k]:
+            starts.append((k, now, int(self.docks.bound_for(self._station(k)))))
+
+    monkeypatch.setattr(controller.FleetRound, "_depart", counted)
+    sc = load_scenario("lcd_factory")
+    monkeypatch.setitem(sc.constants, "queue_cap", cap)
+    runner = PhysicsRunner(sc, drive="planar")
+    res = runner.run_round(_errands(sc, runner, "|".join(f"W1>spawn:{k}" for k in range(6))))
+    assert not res.timed_out.any() and res.robot_contacts.sum() == 0
+    first = {k: t for k, t, _ in starts}
+    assert sorted(first) == list(range(6))
+    if cap == 0:
+        assert all(t == 0.0 for t in first.values())
+    else:
+        assert [k for k in range(6) if first[k] == 0.0] == [0, 1, 2]
+        assert all(first[k] > 5.0 for k in (3, 4, 5))
+        assert all(bound <= cap for _, _, bound in starts)  # never more than cap bound at once
+        assert sorted(res.queue_order["W1"]) == list(range(6))
