@@ -302,12 +302,14 @@ def test_a_detour_keeps_off_the_obstacles_and_is_driven_slowly_where_it_cannot()
     from factory3d.floorplan.planner import START_REACH
 
     planner = load_scenario("lcd_factory").planner
-    path = _straight(4.5, 11.0, y=4.0)
-    pts = detour(planner, path[0], path, np.array([7.5 + 4.0j]))
+    # a path along the 1.2 m gap between column_a2 and the TFT array process, a robot on it:
+    # without the margin the detour squeezes past the column at 0.63 m
+    path = _straight(-9.5, -5.0, y=4.9)
+    pts = detour(planner, path[0], path, np.array([-7.6 + 4.9j]))
     z = pts[:, 0] + 1j * pts[:, 1]
     inner = (np.abs(z - z[0]) > START_REACH + 0.2) & (np.abs(z - z[-1]) > START_REACH + 0.2)
     clearance = planner.grid.clearance_at(pts)
-    assert inner.sum() > 10 and clearance[inner].min() >= KEEP_OFF - planner.grid.res
+    assert inner.sum() > 10 and clearance[inner].min() >= KEEP_OFF
     # a path through the 1.2 m gap between column_a2 and the TFT array process (x -8..-7)
     gap = np.column_stack([np.linspace(-9.5, -6.0, 30), np.full(30, 4.9)])
     v = off_lane_speeds(planner, gap)
