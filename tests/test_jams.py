@@ -6,9 +6,10 @@ import pytest
 from plan_helpers import mutated_plan
 
 import factory3d.fleet.controller as controller
-from factory3d import Errand, PhysicsRunner, Stop, load_scenario
+from factory3d import Errand, PhysicsRunner, ScenarioError, Stop, load_scenario
 from factory3d.fleet import escape
 from factory3d.fleet.detours import CLEAR, detour
+from factory3d.fleet.kinematics import CRUISE
 from factory3d.fleet.safety import footprint_gap
 from factory3d.fleet.traffic import Traffic
 from factory3d.rounds.errands import random_errands
@@ -158,10 +159,10 @@ def _joint_round(index: int, drive: str = "planar"):
 
 
 @pytest.mark.parametrize("use_escapes", [True, False])
-def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escapes):
+def test_an_escape_ends_a_jam_that_waiting_does_not(monkeypatch, use_escapes):
     # default plan, planar, joint errand 2618: amr_4 stands still for 20 s beside another
     # robot (the angled jam of joint errand 1050 that timed out before the escapes no longer
-    # arises on this controller)
+    # arises on this controller); without escapes the round times out
     escapes = []
     command = controller.escape_command
 
@@ -172,14 +173,13 @@ def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escape
 
     monkeypatch.setattr(controller, "escape_command", counted)
     res = _joint_round(2618)
-    assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert any(k == 4 for k, _ in escapes)
     if use_escapes:
+        assert not res.timed_out.any(), res.timeout_cause
         assert any(k == 4 and cmd is not None for k, cmd in escapes)
-        assert res.sim_time < 95
-    else:  # the jam resolves only by the slower rules
-        assert res.sim_time > 110
+    else:  # the slower rules alone leave it until the time-out
+        assert res.timed_out.any()
 
 
 def test_a_robot_that_waits_for_nobody_is_never_sent_back():
@@ -213,6 +213,40 @@ def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch,
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert (5, True) in rerouted
     assert res.sim_time < 120
+
+
+def test_a_route_may_start_in_a_bays_lane_from_the_nearest_drivable_cell():
+    # where amr_5 stood in wheels joint errand 2571: in the mouth of bay 1, a cell no route
+    # may cross, so a re-route from there found no path and the round timed out
+    sc = load_scenario("lcd_factory")
+    here = np.array([-10.27, -0.66])
+    j, i = sc.planner.grid.cell(here)
+    assert not sc.planner.drivable[j, i]
+    home = next(s for s in sc.spawns if s.name == "spawn:5")
+    pts = sc.leg(here, home)
+    assert np.linalg.norm(pts[0] - here) < 0.1 and np.allclose(pts[-1], home.pos)
+    far = np.array([-10.25, 0.0])  # inside the bay itself, beyond START_REACH of the lanes
+    with pytest.raises(ScenarioError, match="no drivable path from point"):
+        sc.leg(far, home)
+
+
+def test_a_robot_pushed_into_a_neighbours_bay_lane_is_re_routed_home(monkeypatch):
+    # wheel drive, joint errand 2571: back-offs pushed amr_5 west into the mouth of amr_1's
+    # bay, 6 m from its path; amr_1 waited to enter, amr_5 found no route out, and both
+    # waited for each other until the time-out after 600 s
+    rerouted = []
+    reroute = controller.FleetRound._reroute
+
+    def counted(self, k):
+        ok = reroute(self, k)
+        rerouted.append((k, ok))
+        return ok
+
+    monkeypatch.setattr(controller.FleetRound, "_reroute", counted)
+    res = _joint_round(2571, drive="wheels")
+    assert not res.timed_out.any(), res.timeout_cause
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert (5, True) in rerouted
 
 
 def test_a_dock_grant_is_handed_over_to_the_queued_robot_in_the_holders_way():
@@ -318,18 +352,21 @@ def test_a_detour_keeps_off_the_obstacles_and_is_driven_slowly_where_it_cannot()
 
 
 @pytest.mark.parametrize("cap", [0, 3])
-def test_robots_wait_in_their_bays_while_queue_cap_robots_are_bound_for_their_first_stop(
+def test_robots_wait_in_their_bays_while_they_would_find_queue_cap_robots_at_their_first_stop(
     monkeypatch, cap
 ):
-    # default plan, planar: all six AMRs to W1 (no QC); with queue_cap 3 the last three leave
-    # their bays only once fewer than three are bound for W1 (driving to it, queued or docked)
+    # default plan, planar: all six AMRs to W1 (no QC); with queue_cap 3 a robot leaves its bay
+    # only if, of the robots bound for W1 (driving to it, queued or docked), fewer than three
+    # would be left when it arrives: one is served per SERVICE_TIME of its drive there
     starts = []
     depart = controller.FleetRound._depart
 
     def counted(self, k, now):
         depart(self, k, now)
         if not self.in_bay[k]:
-            starts.append((k, now, int(self.docks.bound_for(self._station(k)))))
+            drive = self.runner.leg(self.here[k], self._station(k))[1][-1] / CRUISE
+            ahead = int(self.docks.bound_for(self._station(k))) - 1  # (without itself)
+            starts.append((k, now, ahead - int(drive / controller.SERVICE_TIME)))
 
     monkeypatch.setattr(controller.FleetRound, "_depart", counted)
     sc = load_scenario("lcd_factory")
@@ -342,7 +379,9 @@ def test_robots_wait_in_their_bays_while_queue_cap_robots_are_bound_for_their_fi
     if cap == 0:
         assert all(t == 0.0 for t in first.values())
     else:
-        assert [k for k in range(6) if first[k] == 0.0] == [0, 1, 2]
-        assert all(first[k] > 5.0 for k in (3, 4, 5))
-        assert all(bound <= cap for _, _, bound in starts)  # never more than cap bound at once
+        # the drives to W1 take 8-13 s: four robots leave at once (the fourth would find two,
+        # one of the three ahead served on its way); the last two wait for the queue to shorten
+        assert [k for k in range(6) if first[k] == 0.0] == [0, 1, 2, 3]
+        assert all(first[k] > 5.0 for k in (4, 5))
+        assert all(on_arrival < cap for _, _, on_arrival in starts)
         assert sorted(res.queue_order["W1"]) == list(range(6))

@@ -9,7 +9,8 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
   (v, omega) for all robots at once, within speed and acceleration limits, and the drive model
   (:mod:`factory3d.fleet.drives`) turns those into actuator controls.
 * **Docks** -- shared stations serve one AMR at a time (:mod:`factory3d.fleet.docks`); a
-  robot whose first stop has the plan's ``queue_cap`` robots bound for it waits in its bay.
+  robot that would find the plan's ``queue_cap`` robots bound for its first stop on arrival
+  waits in its bay.
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
 * **Re-routes** -- a jammed robot that back-offs or escapes pushed more than ``OFF_PATH`` off
@@ -40,7 +41,7 @@ from factory3d.fleet.errand import Errand, RoundResult
 from factory3d.fleet.escape import HORIZON as ESCAPE_HORIZON
 from factory3d.fleet.escape import NEARBY as ESCAPE_NEARBY
 from factory3d.fleet.escape import escape_command
-from factory3d.fleet.kinematics import ACCEL, TURN_RATE, pure_pursuit, stopping_speed
+from factory3d.fleet.kinematics import ACCEL, CRUISE, TURN_RATE, pure_pursuit, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
 from factory3d.fleet.traffic import PASS_TIME, Traffic
 from factory3d.floorplan.stations import Station
@@ -68,6 +69,7 @@ DETOUR_PAUSE = 10.0  # s ... or the robot gets none for this long (back-offs go 
 STILL_LONG = 20.0  # s a driving robot may stand still before it escapes (queued: see below)
 JAMMED, STILL = 1, 2  # flags of _jam_clocks
 START_RECHECK = 1.0  # s between a waiting robot's tries to start
+SERVICE_TIME = 10.0  # s a shared station takes per robot (approach, dwell, leaving), roughly
 OFF_PATH = 1.0  # m from its progress point: a jammed robot this far off its path is re-routed
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
@@ -257,12 +259,12 @@ class FleetRound:
         self._phases_changed()
 
     def _depart(self, k: int, now: float) -> None:
-        """Robot k leaves its bay for its first stop, unless the floor plan's ``queue_cap``
-        robots are bound for that station already (a shared one): then it waits in its bay,
-        off the aisles, and tries again ``START_RECHECK`` later. A queue longer than the
-        approach holds would stand in the aisle and block the robots that pass it (the XL
-        plan's QC bay, at 24 AMRs)."""
-        if self.queue_cap and self.docks.bound_for(self._station(k)) >= self.queue_cap:
+        """Robot k leaves its bay for its first stop, unless it would find the floor plan's
+        ``queue_cap`` robots bound for that station (a shared one) when it arrives
+        (:meth:`_queue_on_arrival`): then it waits in its bay, off the aisles, and tries again
+        ``START_RECHECK`` later. A queue longer than the approach holds would stand in the
+        aisle and block the robots that pass it (the XL plan's QC bay, at 24 AMRs)."""
+        if self.queue_cap and self._queue_on_arrival(k) >= self.queue_cap:
             self.in_bay[k] = True
             self.phase[k] = DWELL
             self.dwell_until[k] = now + START_RECHECK
@@ -270,6 +272,14 @@ class FleetRound:
         self.in_bay[k] = False
         self.phase[k] = DRIVE
         self._start_leg(k)
+
+    def _queue_on_arrival(self, k: int) -> int:
+        """The robots that robot k would find bound for its next stop if it left now: those
+        bound for it now, less one per ``SERVICE_TIME`` of its drive there at cruise speed
+        (the ones served meanwhile). A robot far from a busy station so leaves early enough
+        that the station does not stand idle while it drives."""
+        length = self.runner.leg(self.here[k], self._station(k))[1][-1]
+        return self.docks.bound_for(self._station(k)) - int(length / CRUISE / SERVICE_TIME)
 
     def _phases_changed(self) -> None:
         """Masks of the phases (``done`` and ``left``, not dwelling, as lists), recomputed

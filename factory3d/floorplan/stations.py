@@ -48,7 +48,7 @@ CONSTANTS: dict[str, tuple[float, float, float, bool, str]] = {
         0,
         256,
         True,
-        "robots bound for one shared station at once; more wait in their bays to start (0: any)",
+        "robots bound for one shared station on a robot's arrival; more wait in their bays (0: any)",
     ),
 }
 # station kind: (what it is, an example of its <site> name)
