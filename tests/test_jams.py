@@ -8,10 +8,11 @@ from plan_helpers import mutated_plan
 import factory3d.fleet.controller as controller
 from factory3d import Errand, PhysicsRunner, ScenarioError, Stop, load_scenario
 from factory3d.fleet import escape
-from factory3d.fleet.detours import CLEAR, detour
+from factory3d.fleet.detours import CLEAR, detour, way_out
 from factory3d.fleet.kinematics import CRUISE
 from factory3d.fleet.safety import footprint_gap
 from factory3d.fleet.traffic import Traffic
+from factory3d.floorplan.stations import AMR_RADIUS
 from factory3d.rounds.errands import random_errands
 
 # default plan, planar, 6 AMRs: with yielding and back-offs alone this joint errand timed out
@@ -159,10 +160,10 @@ def _joint_round(index: int, drive: str = "planar"):
 
 
 @pytest.mark.parametrize("use_escapes", [True, False])
-def test_an_escape_ends_a_jam_that_waiting_does_not(monkeypatch, use_escapes):
+def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escapes):
     # default plan, planar, joint errand 2618: amr_4 stands still for 20 s beside another
     # robot (the angled jam of joint errand 1050 that timed out before the escapes no longer
-    # arises on this controller); without escapes the round times out
+    # arises on this controller)
     escapes = []
     command = controller.escape_command
 
@@ -173,13 +174,14 @@ def test_an_escape_ends_a_jam_that_waiting_does_not(monkeypatch, use_escapes):
 
     monkeypatch.setattr(controller, "escape_command", counted)
     res = _joint_round(2618)
+    assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert any(k == 4 for k, _ in escapes)
     if use_escapes:
-        assert not res.timed_out.any(), res.timeout_cause
         assert any(k == 4 and cmd is not None for k, cmd in escapes)
-    else:  # the slower rules alone leave it until the time-out
-        assert res.timed_out.any()
+        assert res.sim_time < 95
+    else:  # the jam resolves only by the slower rules
+        assert res.sim_time > 110
 
 
 def test_a_robot_that_waits_for_nobody_is_never_sent_back():
@@ -215,19 +217,25 @@ def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch,
     assert res.sim_time < 120
 
 
-def test_a_route_may_start_in_a_bays_lane_from_the_nearest_drivable_cell():
+def test_a_way_out_of_a_bays_lane_goes_around_the_robots_near_it():
     # where amr_5 stood in wheels joint errand 2571: in the mouth of bay 1, a cell no route
-    # may cross, so a re-route from there found no path and the round timed out
+    # may cross (the planner has no leg from there), with amr_1 waiting 1.5 m east of it
     sc = load_scenario("lcd_factory")
-    here = np.array([-10.27, -0.66])
-    j, i = sc.planner.grid.cell(here)
-    assert not sc.planner.drivable[j, i]
+    here, waiting = -10.27 - 0.66j, -8.84 - 1.13j
+    assert not sc.planner.drivable[sc.planner.grid.cell((here.real, here.imag))]
     home = next(s for s in sc.spawns if s.name == "spawn:5")
-    pts = sc.leg(here, home)
-    assert np.linalg.norm(pts[0] - here) < 0.1 and np.allclose(pts[-1], home.pos)
-    far = np.array([-10.25, 0.0])  # inside the bay itself, beyond START_REACH of the lanes
     with pytest.raises(ScenarioError, match="no drivable path from point"):
-        sc.leg(far, home)
+        sc.leg(np.array([here.real, here.imag]), home)
+    pts = way_out(sc.planner, here, home, np.array([waiting]))
+    assert pts is not None
+    assert np.linalg.norm(pts[0] - [here.real, here.imag]) < 0.1 and np.allclose(pts[-1], home.pos)
+    gap = np.abs(pts[:, 0] + 1j * pts[:, 1] - waiting)
+    # it searches the cells CLEAR from amr_1; rounding its corners cuts in a little, never
+    # as far as the two robots' circumscribed circles
+    assert gap.min() > 2 * AMR_RADIUS
+    # a robot waiting at the entry of bay 5 leaves no way in
+    entry = complex(*home.entry)
+    assert way_out(sc.planner, here, home, np.array([waiting, entry - 0.3j])) is None
 
 
 def test_a_robot_pushed_into_a_neighbours_bay_lane_is_re_routed_home(monkeypatch):

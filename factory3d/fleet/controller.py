@@ -14,7 +14,7 @@ docking orders) comes out. :class:`FleetRound` holds one round's state, vectoris
 * **Yielding** -- robots give way to each other and back out of blocks
   (:mod:`factory3d.fleet.traffic`).
 * **Re-routes** -- a jammed robot that back-offs or escapes pushed more than ``OFF_PATH`` off
-  its path gets a new route from where it stands.
+  its path gets a new route from where it stands (out of a bay's lane: around the robots).
 * **Detours** -- a robot in a cycle of robots waiting for each other, or one that has made no
   progress for ``JAM_TIME`` outside a dock queue, is replanned around the robots near it
   (:mod:`factory3d.fleet.detours`).
@@ -35,7 +35,7 @@ import math
 import numpy as np
 
 from factory3d.errors import ScenarioError
-from factory3d.fleet.detours import detour, off_lane_speeds
+from factory3d.fleet.detours import detour, off_lane_speeds, way_out
 from factory3d.fleet.docks import QUEUE_RADIUS, DockQueues
 from factory3d.fleet.errand import Errand, RoundResult
 from factory3d.fleet.escape import HORIZON as ESCAPE_HORIZON
@@ -319,6 +319,12 @@ class FleetRound:
         self.prog[k] = k * cap
         self.mark_left[k], self.mark_time[k] = s[-1], self.runner.sim_time
 
+    def _load_off_lane(self, k: int, pts: np.ndarray) -> None:
+        """Make the points ``pts`` (k, 2) of a path off the planned lanes (a detour, a new
+        route) robot k's path, with their speed limits (:func:`off_lane_speeds`)."""
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, off_lane_speeds(self.planner, pts))
+
     def _detour(self, k: int) -> bool:
         """Replan robot k's leg around the robots near it (:func:`detour`); whether it did."""
         now = self.runner.sim_time
@@ -330,8 +336,7 @@ class FleetRound:
         )  # fmt: skip
         if pts is None:
             return False
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, off_lane_speeds(self.planner, pts))
+        self._load_off_lane(k, pts)
         if self.detour_due[k] == math.inf:  # (a replanned detour keeps the first one's due)
             self.detour_due[k], self.detour_from[k] = now + DETOUR_PATIENCE, self.z[k]
         return True
@@ -339,17 +344,23 @@ class FleetRound:
     def _reroute(self, k: int) -> bool:
         """Replan robot k's leg from where it stands if it is more than ``OFF_PATH`` from its
         progress point (back-offs and escapes pushed it off its path: following the old path
-        would cut across whatever lies between, a parked robot or a bay); whether it did."""
+        would cut across whatever lies between, a parked robot or a bay); whether it did. From
+        a bay's lane, off the routes' network, the new route is :func:`way_out`, around the
+        robots near it."""
         if abs(self.z[k] - self.path_xy[self.prog[k]]) <= OFF_PATH:
             return False
-        try:
-            pts = self.runner.scenario.leg(
-                np.array([self.z[k].real, self.z[k].imag]), self._station(k)
-            )
-        except ScenarioError:
-            return False  # (nowhere drivable from here: the reactive rules go on)
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        self._load(k, pts[:, 0] + 1j * pts[:, 1], s, off_lane_speeds(self.planner, pts))
+        here, station = np.array([self.z[k].real, self.z[k].imag]), self._station(k)
+        if not self.planner.drivable[self.planner.grid.cell(here)]:
+            # in a bay's lane, off the lanes' network: the way out goes around the robots
+            pts = way_out(self.planner, self.z[k], station, np.delete(self.z, k))
+            if pts is None:
+                return False
+        else:
+            try:
+                pts = self.runner.scenario.leg(here, station)
+            except ScenarioError:
+                return False  # (nowhere drivable from here: the reactive rules go on)
+        self._load_off_lane(k, pts)
         return True
 
     def _check_jams(self) -> None:

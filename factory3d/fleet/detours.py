@@ -11,7 +11,9 @@ robot gets a new path around every robot near it, rejoining its own path beyond 
 cells within ``CLEAR`` of another robot's centre blocked (never more than the robot is away
 from it now: it may always move away, and never closer), from the robot's position to the first point of
 its path clear of them all. Where no such path exists (a one-lane aisle, a robot standing at
-the station itself), it returns None and the reactive rules go on.
+the station itself), it returns None and the reactive rules go on. :func:`way_out` plans the
+same way a new route for a robot that back-offs pushed into a bay's lane, off the routes'
+network, around the robots near it into its station.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ import numpy as np
 
 from factory3d.fleet.kinematics import speed_profile
 from factory3d.floorplan.planner import START_REACH, RoutePlanner
-from factory3d.floorplan.stations import AMR_RADIUS
+from factory3d.floorplan.stations import AMR_RADIUS, Station
 
-__all__ = ["CLEAR", "detour", "off_lane_speeds"]
+__all__ = ["CLEAR", "detour", "off_lane_speeds", "way_out"]
 
 CLEAR = 2 * AMR_RADIUS + 0.2  # m between centres that a detour keeps from every other robot
 REJOIN_MARGIN = 0.4  # m further clear than CLEAR where the detour rejoins the path
@@ -79,6 +81,22 @@ def detour(
         keep_end=arc[-1] - arc[rejoin],
         free=planner.drivable & ~blocked,
     )
+
+
+def way_out(
+    planner: RoutePlanner, here: complex, station: Station, others: np.ndarray
+) -> np.ndarray | None:
+    """A path (k, 2) from ``here``, a cell off the routes' network (a bay's lane, where back-offs
+    pushed a robot), into ``station`` that keeps ``CLEAR`` from the robots at ``others`` (the
+    cells near them blocked as for a detour) and leaves from the nearest usable cell within
+    ``START_REACH``; None if there is none (a robot waiting at the station's entry, say)."""
+    start = np.array([here.real, here.imag])
+    entry = complex(*station.entry)
+    blocked = _blocked(planner, here, others[np.abs(others - here) < NEARBY], entry)
+    way = planner.path_around(start, station.entry, blocked, limit=np.inf)
+    if way is None:
+        return None
+    return planner.drive_path(np.vstack([way, [station.pos]]))
 
 
 def _blocked(

@@ -300,15 +300,9 @@ class RoutePlanner:
         return bool(np.isfinite(self._tree(s)[0][t]))
 
     def grid_path(self, a, b) -> np.ndarray | None:
-        """Cell-centre path from a to b (k, 2), or None when unreachable. ``a`` may lie in a
-        cell that is not drivable (a robot pushed into a bay's lane): the path then starts at
-        the nearest drivable cell within ``START_REACH``."""
+        """Cell-centre path from a to b (k, 2), or None when unreachable."""
         s, t = self._node(a), self._node(b)
-        if not self.drivable.flat[s]:
-            s = self._nearest_free(a, self.drivable)
-            if s is None:
-                return None
-        if not (self.drivable.flat[t] and np.isfinite(self._tree(s)[0][t])):
+        if not self.reachable(a, b):
             return None
         pred = self._tree(s)[1]
         nodes = [t]
