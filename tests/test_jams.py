@@ -257,6 +257,21 @@ def test_a_robot_pushed_into_a_neighbours_bay_lane_is_re_routed_home(monkeypatch
     assert (5, True) in rerouted
 
 
+@pytest.mark.parametrize("only_wanted_lanes", [True, False])
+def test_a_robot_makes_way_only_out_of_a_lane_another_robot_drives_to(
+    monkeypatch, only_wanted_lanes
+):
+    # wheel drive, joint errand 2714: amr_5, pushed into the lane of bay 2 (amr_2 parked in it),
+    # nobody driving there: a way out from there began with a turn that the envelope vetoed for
+    # good (its corner swung towards amr_2) and the round timed out. Making way only out of the
+    # lane of a station another robot drives to (bay 1, for amr_1), it finishes
+    if not only_wanted_lanes:
+        monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", lambda self, k, here: True)
+    res = _joint_round(2714, drive="wheels")
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert res.timed_out.any() != only_wanted_lanes, res.timeout_cause
+
+
 def test_a_dock_grant_is_handed_over_to_the_queued_robot_in_the_holders_way():
     from factory3d.fleet.docks import DockQueues
 
