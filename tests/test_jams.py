@@ -196,11 +196,13 @@ def test_a_robot_that_waits_for_nobody_is_never_sent_back():
     assert traffic.backing[0] > 10.0 and traffic.right_of_way[1] > traffic.backing[0]
 
 
-@pytest.mark.parametrize("index", [656, 688])
-def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch, index):
+@pytest.mark.parametrize("index, longest", [(656, 120), (688, 120), (2571, 150)])
+def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch, index, longest):
     # wheel drive, joint errands 656 and 688: back-offs pushed amr_5 into the mouth of bay 3
     # (656) or behind the row of bays (688), 3-4 m from its path; following the old path led
-    # across a parked robot, and both timed out after 600 s
+    # across a parked robot, and both timed out after 600 s. 2571: they pushed it 6 m west
+    # into the mouth of amr_1's bay while amr_1 waited to enter; it found no route out of the
+    # bay's lane, and both waited for each other until the time-out (now: a way out)
     rerouted = []
     reroute = controller.FleetRound._reroute
 
@@ -214,7 +216,7 @@ def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch,
     assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert (5, True) in rerouted
-    assert res.sim_time < 120
+    assert res.sim_time < longest
 
 
 def test_a_way_out_of_a_bays_lane_goes_around_the_robots_near_it():
@@ -236,25 +238,6 @@ def test_a_way_out_of_a_bays_lane_goes_around_the_robots_near_it():
     # a robot waiting at the entry of bay 5 leaves no way in
     entry = complex(*home.entry)
     assert way_out(sc.planner, here, home, np.array([waiting, entry - 0.3j])) is None
-
-
-def test_a_robot_pushed_into_a_neighbours_bay_lane_is_re_routed_home(monkeypatch):
-    # wheel drive, joint errand 2571: back-offs pushed amr_5 west into the mouth of amr_1's
-    # bay, 6 m from its path; amr_1 waited to enter, amr_5 found no route out, and both
-    # waited for each other until the time-out after 600 s
-    rerouted = []
-    reroute = controller.FleetRound._reroute
-
-    def counted(self, k):
-        ok = reroute(self, k)
-        rerouted.append((k, ok))
-        return ok
-
-    monkeypatch.setattr(controller.FleetRound, "_reroute", counted)
-    res = _joint_round(2571, drive="wheels")
-    assert not res.timed_out.any(), res.timeout_cause
-    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
-    assert (5, True) in rerouted
 
 
 @pytest.mark.parametrize("only_wanted_lanes", [True, False])
