@@ -249,7 +249,7 @@ def test_a_robot_makes_way_only_out_of_a_lane_another_robot_drives_to(
     # good (its corner swung towards amr_2) and the round timed out. Making way only out of the
     # lane of a station another robot drives to (bay 1, for amr_1), it finishes
     if not only_wanted_lanes:
-        monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", lambda self, k, here: True)
+        monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", lambda self, k: True)
     res = _joint_round(2714, drive="wheels")
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
     assert res.timed_out.any() != only_wanted_lanes, res.timeout_cause

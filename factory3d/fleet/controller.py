@@ -44,7 +44,7 @@ from factory3d.fleet.escape import escape_command
 from factory3d.fleet.kinematics import ACCEL, CRUISE, TURN_RATE, pure_pursuit, stopping_speed
 from factory3d.fleet.safety import SafetyEnvelope
 from factory3d.fleet.traffic import PASS_TIME, Traffic
-from factory3d.floorplan.stations import KEEPOUT, Station
+from factory3d.floorplan.stations import KEEPOUT, LANE_HALF, Station
 from factory3d.numerics import cabs, cmul, kernel, np_max, np_min
 
 __all__ = ["FleetRound"]
@@ -71,7 +71,6 @@ JAMMED, STILL = 1, 2  # flags of _jam_clocks
 START_RECHECK = 1.0  # s between a waiting robot's tries to start
 SERVICE_TIME = 10.0  # s a shared station takes per robot (approach, dwell, leaving), roughly
 OFF_PATH = 1.0  # m from its progress point: a jammed robot this far off its path is re-routed
-LANE_HALF = 0.2  # m of a station's lane (its keep-out) either side of the station
 _any = np.logical_or.reduce  # ndarray.any without its Python wrapper (axis 0: 1-D arrays)
 
 
@@ -355,7 +354,7 @@ class FleetRound:
             # in a station's lane, off the routes' network: it makes way out of it, around the
             # robots near it, only for a robot that drives to that station (else it stands
             # beside a parked robot, say, where turning out may be vetoed for good)
-            if not self._in_lane_wanted(k, here):
+            if not self._in_lane_wanted(k):
                 return False
             pts = way_out(self.planner, self.z[k], station, np.delete(self.z, k))
             if pts is None:
@@ -368,15 +367,14 @@ class FleetRound:
         self._load_off_lane(k, pts)
         return True
 
-    def _in_lane_wanted(self, k: int, here: np.ndarray) -> bool:
-        """Whether robot k stands in the lane (within ``KEEPOUT`` of it) of a station that
-        another driving robot heads for: a bay whose robot waits to enter it, say."""
-        for j in np.flatnonzero(self.moving):
-            if j != k:
-                lane = self._station(int(j)).pos
-                if math.hypot(here[0] - lane[0], here[1] - lane[1]) < KEEPOUT + LANE_HALF:
-                    return True
-        return False
+    def _in_lane_wanted(self, k: int) -> bool:
+        """Whether robot k stands in the keep-out of a station (within ``KEEPOUT`` of its
+        lane) that another driving robot heads for: a bay whose robot waits to enter it, say."""
+        return any(
+            abs(self.z[k] - complex(*self._station(int(j)).pos)) < KEEPOUT + LANE_HALF
+            for j in np.flatnonzero(self.moving)
+            if j != k
+        )
 
     def _check_jams(self) -> None:
         """The jam check, every ``JAM_EVERY`` ticks: the clocks (:func:`_jam_clocks`), dock

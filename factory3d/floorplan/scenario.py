@@ -29,7 +29,14 @@ from factory3d.errors import ScenarioError
 from factory3d.floorplan.checks import one_lane_stretches, validate_geometry
 from factory3d.floorplan.parse import parse_mjcf
 from factory3d.floorplan.planner import Footprint, OccupancyGrid, RoutePlanner
-from factory3d.floorplan.stations import AMR_HALF, AMR_RADIUS, CONSTANTS, KEEPOUT, Station
+from factory3d.floorplan.stations import (
+    AMR_HALF,
+    AMR_RADIUS,
+    CONSTANTS,
+    KEEPOUT,
+    LANE_HALF,
+    Station,
+)
 
 __all__ = [
     "AMR_HALF",
@@ -111,7 +118,7 @@ class Scenario:
         if self._planner is None:
             grid = OccupancyGrid(self.bounds, self.footprints, AMR_RADIUS)
             keepout = [
-                (st.pos - 0.2 * st.direction, st.pos + 0.2 * st.direction, KEEPOUT)
+                (st.pos - LANE_HALF * st.direction, st.pos + LANE_HALF * st.direction, KEEPOUT)
                 for st in self.stations
                 if st.kind != "pickup"
             ]

@@ -16,6 +16,7 @@ __all__ = [
     "APPROACH",
     "CONSTANTS",
     "KEEPOUT",
+    "LANE_HALF",
     "MAX_EXTENT",
     "STATION_KINDS",
     "Station",
@@ -25,6 +26,7 @@ AMR_HALF = (0.45, 0.3)
 AMR_RADIUS = math.hypot(*AMR_HALF)  # circumscribed radius of the 0.9 m x 0.6 m footprint
 APPROACH = 1.3  # m, straight drive-through segment before and after a station
 KEEPOUT = AMR_HALF[1] + AMR_RADIUS + 0.12  # m, a docked AMR's half-width, a passing one, margin
+LANE_HALF = 0.2  # m either side of a station along its direction: the keep-out's segment
 MAX_EXTENT = 1000.0  # m, larger sizes are rejected as nonsense
 
 # key: (default, minimum, maximum, integer?, description)
