@@ -35,6 +35,7 @@ ENV_KEYS_IN_TRAIN = ("scenario", "drive", "n_amrs", "episode_rounds")
 MODEL_KEYS_IN_TRAIN = ("beta_actor", "beta_critic", "n_rotations")
 ADVANTAGES = ("td", "gae")
 CREDITS = ("shared", "shares", "factors")
+TEACHERS = ("none", "planner")
 
 
 @dataclass
@@ -107,6 +108,23 @@ class TrainConfig:
     """clip each network's gradient norm to this value (0: off)"""
     lr_decay: bool = False
     """decay both learning rates linearly to 0 over the run"""
+    teacher: str = "none"
+    """behaviour cloning of a teacher's choices (:mod:`qmarl.teacher`): none (the paper) or
+    planner (the look-ahead ceiling, ``[model.planner]``, plays ``teacher_episodes`` episodes
+    whose decisions the actor clones before the first update and, with ``teacher_weight``,
+    beside the policy gradient)"""
+    teacher_episodes: int = 50
+    """episodes the teacher plays (their own reset seeds; 30 rounds x N AMRs decisions each)"""
+    teacher_steps: int = 300
+    """Adam steps of cloning before the first update (learning rate ``actor_lr``)"""
+    teacher_batch: int = 1024
+    """demonstrations per cloning step (0: all of them)"""
+    teacher_weight: float = 0.0
+    """weight of the cloning loss added to the actor loss in every update (0: pre-training
+    only), scaled like the actor loss by the rounds and agents of one episode"""
+    teacher_demos: str = ""
+    """a demonstrations file several runs share (played and written when absent, refused when it
+    was made for another env, planner or seed); empty: ``teacher.npz`` in the run directory"""
     env: dict = field(default_factory=dict)
     """``[env]``: keyword arguments of ``factory3d.make_env`` (absent: the floor plan's default)"""
     model: dict = field(default_factory=dict)
@@ -167,6 +185,10 @@ class TrainConfig:
             bad("credit", f"must be one of {', '.join(CREDITS)}, got {self.credit!r}")
         if self.credit in ("shares", "factors") and self.advantage != "gae":
             bad("credit", f"credit = {self.credit} needs advantage = gae")
+        if self.teacher not in TEACHERS:
+            bad("teacher", f"must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
+        if self.teacher != "none" and not SCHEMES[self.scheme].learns:
+            bad("teacher", f"scheme {self.scheme} does not learn: it has nothing to clone into")
         if self.backend not in ("local", "ray"):
             bad("backend", f"must be local or ray, got {self.backend!r}")
         if self.backend == "ray" and self.workers < 1:
@@ -186,10 +208,11 @@ class TrainConfig:
             ("target_update", 1),
             ("checkpoint_every", 1),
             ("epochs", 1),
+            ("teacher_episodes", 1),
         ):
             if getattr(self, key) < lo:
                 bad(key, f"must be >= {lo}, got {getattr(self, key)}")
-        for key in ("workers", "seed"):
+        for key in ("workers", "seed", "teacher_steps", "teacher_batch"):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
         for key in ("gamma", "gae_lambda"):
@@ -205,6 +228,7 @@ class TrainConfig:
             "entropy_coef",
             "max_grad_norm",
             "worker_timeout",
+            "teacher_weight",
         ):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0.0):

@@ -35,6 +35,8 @@ from qmarl.nets import count_parameters
 from qmarl.rollout import Policy, Round, rollout
 from qmarl.runlog import RunDir, check_checkpoint, checkpoint_updates, plot_curves
 from qmarl.schemes import get_scheme
+from qmarl.teacher import cloning_loss, demonstrations, minibatch
+from qmarl.teacher import pretrain as pretrain_on_teacher
 
 __all__ = ["Policy", "Trainer", "build_models", "gae", "td_errors"]
 
@@ -93,6 +95,7 @@ class Trainer:
             self.layout = FactoryLayout.from_sizes(n, o, a, st) if cfg.credit == "factors" else None
             opt_a, opt_c = _optimizers(cfg, actor, critic)
             gen = torch.Generator().manual_seed(cfg.seed)
+            self.gen = gen  # (checkpointed: actions, and the teacher's minibatches)
             policy = Policy(actor, cfg.device, gen)
             start, rows = 0, []
             if self.run is not None:
@@ -102,6 +105,7 @@ class Trainer:
                 atomic_write_text(self.run.config, dump_toml(cfg))
                 self.run.start_metrics(start)
             self._describe(pool)
+            self.demos = self._teacher(actor, gen, pretrain=start == 0)
             self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
@@ -129,6 +133,23 @@ class Trainer:
             if self.run is not None:
                 self.plot(rows)
             return rows
+
+    def _teacher(self, actor, gen: torch.Generator, pretrain: bool):
+        """The teacher's demonstrations as tensors (None without a teacher), the actor cloned on
+        them first when the run starts (``qmarl.teacher``; a resumed run was cloned already)."""
+        cfg = self.cfg
+        if cfg.teacher == "none":
+            return None
+        path = cfg.teacher_demos or (self.run.path / "teacher.npz" if self.run else None)
+        demos = demonstrations(cfg, self.env_fn, path, log=lambda *a: None)
+        self.log(
+            f"teacher {cfg.teacher}: {len(demos.actions)} decisions of {len(demos.returns)} "
+            f"episodes (its mean total reward {demos.returns.mean():.1f})"
+        )
+        if pretrain:
+            pretrain_on_teacher(actor, demos, cfg, gen, log=self.log)
+        dev = torch.device(cfg.device)
+        return torch.as_tensor(demos.obs, device=dev), torch.as_tensor(demos.actions, device=dev)
 
     def _describe(self, pool: EnvPool) -> None:
         a, c = count_parameters(self.actor), count_parameters(self.critic)
@@ -275,6 +296,9 @@ class Trainer:
         entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
         if cfg.entropy_coef > 0:
             actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
+        if cfg.teacher_weight > 0 and self.demos is not None:  # kickstarting (qmarl.teacher)
+            batch = minibatch(*self.demos, cfg.teacher_batch, self.gen)
+            actor_loss = actor_loss + cfg.teacher_weight * cloning_loss(self.actor, *batch) * t * n
         return actor_loss, entropy, old_logp
 
     def _step(self, critic_loss, actor_loss, opt_a, opt_c, update: int) -> None:

@@ -13,6 +13,11 @@ that exist, so the protocol can be stopped and resumed, and every probe's row is
     python scripts/tuning_protocol.py final --drive abstract --out runs/protocol/abstract
     python scripts/tuning_protocol.py final --drive planar --out runs/protocol/planar \\
         --choose-from runs/protocol/abstract
+
+``--round 2`` (the default) is the protocol's second round: the candidates of round 1 plus two
+with the planner as a teacher (``qmarl.teacher``), the choice among all of them on the same
+tuning seeds, the final table on seeds 40-44, which neither round looked at. ``--round 1``
+reproduces the first round (its final seeds 30-34).
 """
 
 from __future__ import annotations
@@ -32,13 +37,22 @@ from learning_ablation import apply_overrides  # noqa: E402
 LEARNERS = ("proposed", "comp1", "comp2", "comp3")
 REFERENCES = ("comp4", "rule", "planner")
 # the same candidates for every learning scheme: (name, [--set overrides on its config])
-CANDIDATES = {
+ROUND1 = {
     "tuned": ['model.prior="none"'],  # the configs as they were when the protocol ran
     "prior1": ['model.prior="rule"', "model.prior_weight=1.0"],
     "prior3": ['model.prior="rule"', "model.prior_weight=3.0"],
 }
+# round 2: the planner as a teacher (50 of its episodes cloned, then the policy gradient with
+# the cloning loss beside it), without and with the rule prior; its 50 episodes come out of the
+# 1,000-episode budget (task() trains 25 updates fewer)
+TEACHER = ['train.teacher="planner"', "train.teacher_episodes=50", "train.teacher_weight=1.0"]
+ROUND2 = ROUND1 | {
+    "teach": ['model.prior="none"', *TEACHER],
+    "teach3": ['model.prior="rule"', "model.prior_weight=3.0", *TEACHER],
+}
+ROUNDS = {1: (ROUND1, (30, 31, 32, 33, 34)), 2: (ROUND2, (40, 41, 42, 43, 44))}
+CANDIDATES = ROUND2
 TUNING_SEEDS = (0, 1, 2)
-FINAL_SEEDS = (30, 31, 32, 33, 34)
 
 
 def task(args) -> dict:
@@ -61,10 +75,15 @@ def task(args) -> dict:
         sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
         cfg = apply_overrides(load_config(f"configs/{scheme}.toml"), sets)
         cfg.seed = seed
+        if cfg.teacher != "none":  # the teacher's episodes count in the budget
+            cfg.updates -= cfg.teacher_episodes // cfg.envs
+            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed))
         cfg = resolve_env(cfg)
-        trainer = Trainer(cfg, env_factory(cfg), out=path, log=lambda *a: None, progress=False)
+        lines: list[str] = []
+        trainer = Trainer(cfg, env_factory(cfg), out=path, log=lines.append, progress=False)
         rows = trainer.train(force=True)
         res["curve"] = [r["total_reward"] for r in rows]
+        res["teacher"] = [x for x in lines if x.startswith("teacher")]
         actor, modes = trainer.actor, ("greedy", "sampled")
     else:
         cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
@@ -91,6 +110,28 @@ def task(args) -> dict:
     return res
 
 
+def demos_path(out: Path, drive: str, seed: int) -> Path:
+    """The teacher's demonstrations of one (factory, seed), shared by every scheme's run."""
+    return out / "teacher" / f"{drive}_s{seed}.npz"
+
+
+def play_teacher(args) -> str:
+    """Play (or find) the teacher's demonstrations of one seed; the training tasks read them."""
+    drive, seed, path = args
+    from qmarl.runtime import configure_torch
+
+    configure_torch()
+    from qmarl.cli.common import env_factory, resolve_env
+    from qmarl.config import load_config
+    from qmarl.teacher import demonstrations
+
+    cfg = apply_overrides(load_config("configs/proposed.toml"), [f'env.drive="{drive}"', *TEACHER])
+    cfg.seed, cfg.teacher_demos = seed, path
+    cfg = resolve_env(cfg)
+    demos = demonstrations(cfg, env_factory(cfg), path, log=lambda *a: None)
+    return f"teacher   {drive} s{seed}: {len(demos.actions)} decisions, mean {demos.returns.mean():.1f}"
+
+
 def results(out: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(out.glob("*/*/s*/result.json"))]
 
@@ -106,6 +147,8 @@ def choose(out: Path) -> dict[str, str]:
     best: dict[str, tuple[float, str]] = {}
     for r in results(out):
         if r["seed"] not in TUNING_SEEDS or r["scheme"] not in LEARNERS:
+            continue
+        if r["candidate"] not in CANDIDATES:  # (a later round's candidate)
             continue
         best.setdefault(r["scheme"], {}).setdefault(r["candidate"], []).append(
             (r["greedy"] + r["sampled"]) / 2
@@ -176,16 +219,19 @@ def main(argv=None) -> int:
     p.add_argument("--choose", action="append", default=[], help="scheme=candidate")
     p.add_argument("--choose-from", default=None, help="another --out whose tuning decides")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--round", type=int, default=2, choices=sorted(ROUNDS))
     args = p.parse_args(argv)
+    global CANDIDATES
+    CANDIDATES, final_seeds = ROUNDS[args.round]
     import factory3d  # noqa: F401  (GL backend before mujoco)
 
     out = Path(args.out)
     schemes = args.schemes.split(",")
     if args.phase == "table":
-        for name, seeds in (("tuning", TUNING_SEEDS), ("final", FINAL_SEEDS)):
+        for name, seeds in (("tuning", TUNING_SEEDS), ("final", final_seeds)):
             print(f"## {name} seeds {seeds}\n\n{table(out, seeds)}\n")
         return 0
-    seeds = TUNING_SEEDS if args.phase == "tune" else FINAL_SEEDS
+    seeds = TUNING_SEEDS if args.phase == "tune" else final_seeds
     if args.seeds:
         subset = tuple(int(x) for x in args.seeds.split(","))
         if not set(subset) <= set(seeds):
@@ -211,7 +257,16 @@ def main(argv=None) -> int:
     print(f"{len(tasks)} task(s) to run; chosen: {chosen}", flush=True)
     # the planner's evaluations are the longest tasks: start them first
     tasks.sort(key=lambda t: t[0] != "planner")
+    teach = sorted(
+        {
+            (args.drive, t[2], str(demos_path(out, args.drive, t[2])))
+            for t in tasks
+            if any("teacher" in x for x in CANDIDATES.get(t[1], []))
+        }
+    )
     with mp.get_context("spawn").Pool(args.workers) as pool:
+        for line in pool.imap_unordered(play_teacher, teach):  # before the runs that read them
+            print(line, flush=True)
         for r in pool.imap_unordered(task, tasks):
             print(
                 f"{r['scheme']:9s} {r['candidate']:9s} s{r['seed']:<3d} greedy {r['greedy']:7.1f}"

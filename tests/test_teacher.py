@@ -1,0 +1,105 @@
+"""The planner as a teacher (qmarl.teacher): its demonstrations, cloning, kickstarting."""
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+from factory3d import make_env
+from qmarl.config import TrainConfig
+from qmarl.ctde import Trainer, build_models
+from qmarl.envpool import EnvPool
+from qmarl.errors import ConfigError
+from qmarl.rollout import Policy, rollout
+from qmarl.teacher import TEACHER_SEED_OFFSET, cloning_loss, demonstrations, pretrain
+
+ENV = {"drive": "abstract", "episode_rounds": 5}
+env_fn = functools.partial(make_env, "lcd_factory", **ENV)
+
+
+def config(**kw) -> TrainConfig:
+    values = {
+        "scheme": "comp2",
+        "env": dict(ENV),
+        "teacher": "planner",
+        "teacher_episodes": 2,
+        "teacher_steps": 40,
+        "teacher_batch": 0,
+        "actor_lr": 0.05,
+        "updates": 2,
+    }
+    return TrainConfig(**(values | kw)).validate()
+
+
+def test_demonstrations_are_the_planners_own_choices_on_their_own_seeds(tmp_path):
+    cfg = config()
+    demos = demonstrations(cfg, env_fn, tmp_path / "d.npz", log=lambda *a: None)
+    assert demos.obs.shape == (2 * 5 * 6, 8) and demos.actions.shape == (60,)
+    # the same episodes played by the planner scheme itself, on the teacher's seeds
+    with EnvPool(env_fn, 1, 0) as pool:
+        planner, _, _ = build_models(TrainConfig(scheme="planner", env=dict(ENV)), pool.sizes)
+        ep = rollout(pool, Policy(planner), [TEACHER_SEED_OFFSET], greedy=True)
+    np.testing.assert_array_equal(demos.actions[:30], ep.stacked("actions").reshape(-1))
+    np.testing.assert_array_equal(demos.obs[:30], ep.stacked("obs").reshape(-1, 8))
+    assert demos.returns[0] == pytest.approx(ep.total_reward())
+    # read back, not played again: the same arrays
+    again = demonstrations(cfg, lambda: pytest.fail("played again"), tmp_path / "d.npz")
+    np.testing.assert_array_equal(again.actions, demos.actions)
+
+
+def test_a_shared_file_of_another_run_is_refused_and_kept(tmp_path):
+    path = tmp_path / "shared.npz"
+    demonstrations(config(), env_fn, path, log=lambda *a: None)
+    before = path.read_bytes()
+    with pytest.raises(
+        ConfigError, match=r"shared\.npz: teacher demonstrations of another run .*'seed'"
+    ):
+        demonstrations(config(seed=1, teacher_demos=str(path)), env_fn, path)
+    assert path.read_bytes() == before
+    path.write_text("not an archive")
+    with pytest.raises(ConfigError, match="not a teacher demonstrations file"):
+        demonstrations(config(teacher_demos=str(path)), env_fn, path)
+
+
+def test_cloning_moves_the_actor_to_the_teachers_choices(tmp_path):
+    cfg = config()
+    demos = demonstrations(cfg, env_fn, None, log=lambda *a: None)
+    actor, _, _ = build_models(cfg, (6, 8, 16, 8))
+    obs, acts = torch.as_tensor(demos.obs), torch.as_tensor(demos.actions)
+    before = (actor(obs).argmax(-1) == acts).float().mean().item()
+    info = pretrain(actor, demos, cfg, torch.Generator().manual_seed(0), log=lambda *a: None)
+    assert info["loss_after"] < info["loss_before"] - 0.3
+    assert info["loss_after"] == pytest.approx(cloning_loss(actor, obs, acts).item(), abs=1e-6)
+    assert info["agreement"] > before + 0.2
+
+
+def test_kickstarting_changes_the_updates_and_a_run_is_a_function_of_its_config(tmp_path):
+    def train(out, **kw):
+        t = Trainer(config(**kw), env_fn, out=out, log=lambda *a: None, progress=False)
+        rows = t.train(force=True)
+        return [r["total_reward"] for r in rows], [p.detach().clone() for p in t.actor.parameters()]
+
+    plain, p_plain = train(tmp_path / "a", teacher_weight=0.0)
+    kick, p_kick = train(tmp_path / "b", teacher_weight=1.0)
+    assert (tmp_path / "a" / "teacher.npz").exists()
+    assert plain[0] == kick[0]  # the same cloned actor plays the first update
+    assert any(not torch.equal(a, b) for a, b in zip(p_plain, p_kick, strict=True))
+    # the demonstrations read back from the run's file give the same run, bit for bit
+    again, p_again = train(tmp_path / "b", teacher_weight=1.0)
+    assert again == kick
+    assert all(torch.equal(a, b) for a, b in zip(p_kick, p_again, strict=True))
+
+
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"teacher": "oracle"}, "key 'teacher': must be one of none, planner"),
+        ({"scheme": "rule"}, "key 'teacher': scheme rule does not learn"),
+        ({"teacher_episodes": 0}, "key 'teacher_episodes': must be >= 1"),
+        ({"teacher_weight": -1.0}, "key 'teacher_weight': must be a finite number >= 0"),
+    ],
+)
+def test_bad_teacher_options_name_their_key(kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        config(**kw)
