@@ -113,8 +113,9 @@ class TrainConfig:
     planner (the look-ahead ceiling, ``[model.planner]``, plays ``teacher_episodes`` episodes
     whose decisions the actor clones before the first update and, with ``teacher_weight``,
     beside the policy gradient)"""
-    teacher_episodes: int = 50
-    """episodes the teacher plays (their own reset seeds; 30 rounds x N AMRs decisions each)"""
+    teacher_episodes: int = 0
+    """episodes the teacher plays (their own reset seeds; rounds x N AMRs decisions each); 0:
+    5 % of the run's training episodes, at least 1 (50 at the paper's budget of 1,000)"""
     teacher_steps: int = 300
     """Adam steps of cloning before the first update (learning rate ``actor_lr``)"""
     teacher_batch: int = 1024
@@ -148,6 +149,11 @@ class TrainConfig:
     def episodes(self) -> int:
         """Training episodes of the whole run: ``updates x envs``."""
         return self.updates * self.envs
+
+    @property
+    def demonstration_episodes(self) -> int:
+        """The episodes the teacher plays: ``teacher_episodes``, or 5 % of :attr:`episodes`."""
+        return self.teacher_episodes or max(1, round(0.05 * self.episodes))
 
     @property
     def scenario(self) -> str:
@@ -208,11 +214,10 @@ class TrainConfig:
             ("target_update", 1),
             ("checkpoint_every", 1),
             ("epochs", 1),
-            ("teacher_episodes", 1),
         ):
             if getattr(self, key) < lo:
                 bad(key, f"must be >= {lo}, got {getattr(self, key)}")
-        for key in ("workers", "seed", "teacher_steps", "teacher_batch"):
+        for key in ("workers", "seed", "teacher_episodes", "teacher_steps", "teacher_batch"):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
         for key in ("gamma", "gae_lambda"):

@@ -2,7 +2,7 @@
 gradient (``[train] teacher = "planner"``; docs/learning.md, "The planner as a teacher").
 
 The ceiling scheme :class:`qmarl.planner.PlannerActor` plays ``teacher_episodes`` episodes of
-the run's factory; every decision it takes is one labelled example ``(z^n, a^n_*)``: the AMR's
+the run's factory (by default 5 % of the run's training episodes, on top of them); every decision it takes is one labelled example ``(z^n, a^n_*)``: the AMR's
 own observation and the action the planner chose for it with the whole state and its
 look-ahead. The learner's actor sees only ``z^n``, so what it can clone is the part of the
 planner's play an observation explains (when to ask for quality control, which quantity, which
@@ -62,7 +62,7 @@ def teacher_meta(cfg: TrainConfig) -> dict:
     """The inputs the demonstrations of ``cfg`` are a function of."""
     from qmarl.schemes import get_scheme
 
-    seeds = [TEACHER_SEED_OFFSET + cfg.seed * 1009 + e for e in range(cfg.teacher_episodes)]
+    seeds = [TEACHER_SEED_OFFSET + cfg.seed * 1009 + e for e in range(cfg.demonstration_episodes)]
     planner = get_scheme("planner").resolve(cfg.model.get("planner", {}))
     env = {k: v for k, v in cfg.env.items() if k != "physics_cache"}
     return {
@@ -78,7 +78,7 @@ def demonstrations(
     cfg: TrainConfig, env_fn: Callable, path: str | Path | None, log=print
 ) -> Demonstrations:
     """The teacher's demonstrations for ``cfg``: read from ``path`` when it holds the ones of
-    this config, else played (``cfg.teacher_episodes`` planner episodes) and written there
+    this config, else played (``cfg.demonstration_episodes`` planner episodes) and written there
     (``path`` None: kept in memory only)."""
     from qmarl.ctde import build_models
 

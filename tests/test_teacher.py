@@ -48,6 +48,12 @@ def test_demonstrations_are_the_planners_own_choices_on_their_own_seeds(tmp_path
     np.testing.assert_array_equal(again.actions, demos.actions)
 
 
+def test_the_teacher_plays_five_percent_of_the_budget_unless_told():
+    assert config(teacher_episodes=0, updates=500, envs=2).demonstration_episodes == 50
+    assert config(teacher_episodes=0, updates=1, envs=2).demonstration_episodes == 1
+    assert config(teacher_episodes=7).demonstration_episodes == 7
+
+
 def test_a_shared_file_of_another_run_is_refused_and_kept(tmp_path):
     path = tmp_path / "shared.npz"
     demonstrations(config(), env_fn, path, log=lambda *a: None)
@@ -96,7 +102,7 @@ def test_kickstarting_changes_the_updates_and_a_run_is_a_function_of_its_config(
     [
         ({"teacher": "oracle"}, "key 'teacher': must be one of none, planner"),
         ({"scheme": "rule"}, "key 'teacher': scheme rule does not learn"),
-        ({"teacher_episodes": 0}, "key 'teacher_episodes': must be >= 1"),
+        ({"teacher_episodes": -1}, "key 'teacher_episodes': must be >= 0"),
         ({"teacher_weight": -1.0}, "key 'teacher_weight': must be a finite number >= 0"),
     ],
 )

@@ -9,7 +9,19 @@ from qmarl.cli.common import add_physics_cache_flag
 from qmarl.config import TrainConfig, default_config_path, load_config
 from qmarl.errors import ConfigError
 
-FLAGS = ("scheme", "updates", "envs", "seed", "device", "grad", "workers", "backend", "ray_address")
+FLAGS = (
+    "scheme",
+    "updates",
+    "envs",
+    "seed",
+    "device",
+    "grad",
+    "workers",
+    "backend",
+    "ray_address",
+    "teacher",
+    "teacher_episodes",
+)
 ENV_FLAGS = ("scenario", "drive", "n_amrs", "episode_rounds")
 
 
@@ -57,6 +69,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grad", help="backprop or parameter_shift (quantum circuits)")
     p.add_argument(
         "--drive", help="planar, wheels or abstract (the paper's own factory, no physics)"
+    )
+    p.add_argument(
+        "--teacher",
+        help="none or planner: clone the look-ahead planner's choices first (qmarl.teacher; "
+        "the tuned configs' default, docs/learning.md)",
+    )
+    p.add_argument(
+        "--teacher-episodes",
+        dest="teacher_episodes",
+        type=int,
+        help="episodes the teacher plays before the first update (default: 5 %% of the "
+        "training episodes, at least 1)",
     )
     p.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the floor plan's)")
     p.add_argument("--episode-rounds", dest="episode_rounds", type=int, help="rounds per episode")
