@@ -37,10 +37,10 @@ from learning_ablation import apply_overrides  # noqa: E402
 LEARNERS = ("proposed", "comp1", "comp2", "comp3")
 REFERENCES = ("comp4", "rule", "planner")
 # the same candidates for every learning scheme: (name, [--set overrides on its config])
-ROUND1 = {
-    "tuned": ['model.prior="none"'],  # the configs as they were when the protocol ran
-    "prior1": ['model.prior="rule"', "model.prior_weight=1.0"],
-    "prior3": ['model.prior="rule"', "model.prior_weight=3.0"],
+ROUND1 = {  # (the configs as they were when round 1 ran: no teacher)
+    "tuned": ['model.prior="none"', 'train.teacher="none"'],
+    "prior1": ['model.prior="rule"', "model.prior_weight=1.0", 'train.teacher="none"'],
+    "prior3": ['model.prior="rule"', "model.prior_weight=3.0", 'train.teacher="none"'],
 }
 # round 2: the planner as a teacher (50 of its episodes cloned, then the policy gradient with
 # the cloning loss beside it), without and with the rule prior; its 50 episodes come out of the

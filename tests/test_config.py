@@ -28,7 +28,16 @@ def test_paper_toml_states_table_ii_and_switches_every_option_off():
     }
     # the paper's values are also the code's defaults
     default = TrainConfig()
-    for key in ("advantage", "credit", "epochs", "entropy_coef", "reward_scale", "gamma"):
+    assert cfg.teacher == "none"  # the learner alone, no planner to copy
+    for key in (
+        "advantage",
+        "credit",
+        "epochs",
+        "entropy_coef",
+        "reward_scale",
+        "gamma",
+        "teacher",
+    ):
         assert getattr(default, key) == getattr(cfg, key), key
 
 

@@ -26,6 +26,8 @@ def test_train_without_config_gets_the_tuned_settings_of_the_scheme(tmp_path):
         # the learning options docs/learning.md measured, not the paper's literal loop
         assert (cfg.advantage, cfg.credit, cfg.envs, cfg.epochs) == ("gae", "factors", 2, 8)
         assert cfg.model[scheme]["readout"] == "factored"
+        # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget
+        assert (cfg.teacher, cfg.demonstration_episodes) == ("planner", 15)
     paper = resolve_config(
         _train_args(tmp_path, "--scheme", "proposed", "--config", str(CONFIG_DIR / "paper.toml"))
     )
@@ -101,7 +103,7 @@ def test_results_do_not_depend_on_the_thread_count_or_the_cpus_kernels(tmp_path)
     def train(name, *flags, **env):
         out = tmp_path / name
         argv = [*flags, "train", "--scheme", "proposed", "--updates", "2", "--episode-rounds"]
-        argv += ["3", "--out", str(out), "--quiet", "--physics-cache", "off"]
+        argv += ["3", "--teacher", "none", "--out", str(out), "--quiet", "--physics-cache", "off"]
         probe = (
             "import sys, torch; from qmarl.cli import main; code = main(sys.argv[1:]);"
             "print(torch.backends.cpu.get_cpu_capability()); sys.exit(code)"

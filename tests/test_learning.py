@@ -22,6 +22,7 @@ def test_default_comp1_beats_the_random_walk_after_a_short_run(tmp_path):
     cfg = load_config("configs/comp1.toml")
     # the plain learner: with its default rule prior it would start near the rule
     cfg.model = cfg.model | {"comp1": cfg.model["comp1"] | {"prior": "none"}}
+    cfg.teacher = "none"  # and without the planner as its teacher
     cfg.updates, cfg.envs, cfg.seed = 40, 2, 0  # 80 ten-round episodes
     cfg.env = cfg.env | {"episode_rounds": 10}
     env_fn = env_factory(cfg, physics_cache=str(tmp_path / "rounds.sqlite"))

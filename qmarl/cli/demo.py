@@ -88,10 +88,15 @@ def run(args: argparse.Namespace) -> int:
     # environment workers leave idle (each run is seeded on its own: the same numbers as one
     # after the other)
     refs = [(s, str(out / s), cfgs[s], args.eval_episodes) for s in SCHEMES if s != "proposed"]
+    teacher = (
+        f", after {cfg.demonstration_episodes} episodes of its teacher, the {cfg.teacher}"
+        if cfg.teacher != "none"
+        else ""
+    )
     print(
         f"\n== train proposed: {cfg.updates} update(s) x {cfg.envs} environments "
-        f"on {cfg.scenario} -> {out / 'proposed'}; meanwhile train comp4 and rule (1 update "
-        f"each) and evaluate them on {args.eval_episodes} held-out episodes"
+        f"on {cfg.scenario}{teacher} -> {out / 'proposed'}; meanwhile train comp4 and rule "
+        f"(1 update each) and evaluate them on {args.eval_episodes} held-out episodes"
     )
     with mp.get_context("fork").Pool(1) as pool:
         pending = pool.map_async(_train_and_evaluate, refs)
