@@ -141,7 +141,7 @@ class Trainer:
         if cfg.teacher == "none":
             return None
         path = cfg.teacher_demos or (self.run.path / "teacher.npz" if self.run else None)
-        demos = demonstrations(cfg, self.env_fn, path, log=lambda *a: None)
+        demos = demonstrations(cfg, self.env_fn, path, log=self.log, progress=self.progress)
         self.log(
             f"teacher {cfg.teacher}: {len(demos.actions)} decisions of {len(demos.returns)} "
             f"episodes (its mean total reward {demos.returns.mean():.1f})"

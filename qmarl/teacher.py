@@ -75,11 +75,11 @@ def teacher_meta(cfg: TrainConfig) -> dict:
 
 
 def demonstrations(
-    cfg: TrainConfig, env_fn: Callable, path: str | Path | None, log=print
+    cfg: TrainConfig, env_fn: Callable, path: str | Path | None, log=print, progress=False
 ) -> Demonstrations:
     """The teacher's demonstrations for ``cfg``: read from ``path`` when it holds the ones of
-    this config, else played (``cfg.demonstration_episodes`` planner episodes) and written there
-    (``path`` None: kept in memory only)."""
+    this config, else played (``cfg.demonstration_episodes`` planner episodes, with a progress
+    bar when ``progress``) and written there (``path`` None: kept in memory only)."""
     from qmarl.ctde import build_models
 
     meta = teacher_meta(cfg)
@@ -98,12 +98,17 @@ def demonstrations(
     with EnvPool(env_fn, 1, 0) as pool:
         planner, _, _ = build_models(replace(cfg, scheme="planner"), pool.sizes)
         policy = Policy(planner, cfg.device)
-        for e, seed in enumerate(meta["seeds"]):
+        log(f"teacher: the {cfg.teacher} plays {len(meta['seeds'])} episodes")
+        seeds = meta["seeds"]
+        if progress:
+            from tqdm import tqdm
+
+            seeds = tqdm(seeds, unit="ep", desc="teacher", dynamic_ncols=True)
+        for seed in seeds:
             ep = rollout(pool, policy, [seed], greedy=True)
             obs.append(ep.stacked("obs").reshape(-1, pool.obs_dim))
             actions.append(ep.stacked("actions").reshape(-1))
             returns.append(ep.total_reward())
-            log(f"teacher: episode {e + 1}/{len(meta['seeds'])} scored {returns[-1]:.1f}")
     demos = Demonstrations(
         np.concatenate(obs).astype(np.float32),
         np.concatenate(actions).astype(np.int64),
