@@ -2,9 +2,9 @@
 gradient (``[train] teacher = "planner"``; docs/learning.md, "The planner as a teacher").
 
 The ceiling scheme :class:`qmarl.planner.PlannerActor` plays ``teacher_episodes`` episodes of
-the run's factory (by default 5 % of the run's training episodes, on top of them); every decision it takes is one labelled example ``(z^n, a^n_*)``: the AMR's
-own observation and the action the planner chose for it with the whole state and its
-look-ahead. The learner's actor sees only ``z^n``, so what it can clone is the part of the
+the run's factory (by default 5 % of the run's training episodes, on top of them); every
+decision it takes is one labelled example ``(z^n, a^n_*)``: the AMR's own observation and the
+action the planner chose for it with the whole state and its look-ahead. The learner's actor sees only ``z^n``, so what it can clone is the part of the
 planner's play an observation explains (when to ask for quality control, which quantity, which
 warehouse). The cloning loss is the cross-entropy
 
@@ -89,7 +89,8 @@ def demonstrations(
         if demos.meta == json.loads(json.dumps(meta)):
             return demos
         if cfg.teacher_demos:  # a shared file made for another run: refuse, never overwrite
-            diff = next(k for k in meta if demos.meta.get(k) != json.loads(json.dumps(meta[k])))
+            wanted = json.loads(json.dumps(meta))
+            diff = next((k for k in wanted if demos.meta.get(k) != wanted[k]), "format")
             raise ConfigError(
                 f"{path}: teacher demonstrations of another run (their '{diff}' differs from "
                 f"this config's); remove the file or point train.teacher_demos elsewhere"

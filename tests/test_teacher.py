@@ -97,6 +97,24 @@ def test_kickstarting_changes_the_updates_and_a_run_is_a_function_of_its_config(
     assert all(torch.equal(a, b) for a, b in zip(p_kick, p_again, strict=True))
 
 
+def test_a_resumed_teacher_run_gives_the_rows_of_an_uninterrupted_one(tmp_path):
+    def rows(out, updates, resume=False):
+        t = Trainer(
+            config(updates=updates, teacher_weight=1.0, teacher_batch=16),
+            env_fn,
+            out=out,
+            log=lambda *a: None,
+            progress=False,
+        )
+        return [float(r["total_reward"]) for r in t.train(resume=resume, force=not resume)]
+
+    straight = rows(tmp_path / "a", 3)
+    rows(tmp_path / "b", 2)  # stopped after two updates (cloned once, at the start)
+    assert rows(tmp_path / "b", 3, resume=True) == pytest.approx(straight, rel=1e-6)
+    a, b = ((tmp_path / d / "metrics.csv").read_text() for d in "ab")
+    assert a == b  # the same bytes
+
+
 @pytest.mark.parametrize(
     ("kw", "msg"),
     [
