@@ -82,15 +82,14 @@ def demonstrations(
     bar when ``progress``) and written there (``path`` None: kept in memory only)."""
     from qmarl.ctde import build_models
 
-    meta = teacher_meta(cfg)
+    meta = json.loads(json.dumps(teacher_meta(cfg)))  # as a file holds it (lists, not tuples)
     path = Path(path) if path is not None else None
     if path is not None and path.exists():
         demos = _read(path)
-        if demos.meta == json.loads(json.dumps(meta)):
+        if demos.meta == meta:
             return demos
         if cfg.teacher_demos:  # a shared file made for another run: refuse, never overwrite
-            wanted = json.loads(json.dumps(meta))
-            diff = next((k for k in wanted if demos.meta.get(k) != wanted[k]), "format")
+            diff = next((k for k in meta if demos.meta.get(k) != meta[k]), "format")
             raise ConfigError(
                 f"{path}: teacher demonstrations of another run (their '{diff}' differs from "
                 f"this config's); remove the file or point train.teacher_demos elsewhere"
