@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 CORE_STAMP := $(VENV)/.installed-core
 APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
 
-.PHONY: install install-core sysdeps demo test test-fast lint format bench clean
+.PHONY: install install-core sysdeps demo test test-fast test-avx2 lint format bench clean
 
 install: sysdeps $(STAMP)
 
@@ -36,6 +36,12 @@ demo: install-core
 
 test: install
 	$(BIN)/python -m pytest -q
+
+# the physics-facing tests again on an emulated AVX2 machine (NumPy's AVX-512 loops off, OpenBLAS
+# and Numba at Haswell: tests/cpu_profile.py), so that an AVX-512 machine sees an AVX2 one's bits
+PHYSICS_TESTS := tests/test_jams.py tests/test_fleet.py tests/test_roundcache.py tests/test_cpu_independence.py
+test-avx2: install
+	$(BIN)/python tests/cpu_profile.py $(BIN)/python -m pytest -q $(PHYSICS_TESTS)
 
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"

@@ -2,15 +2,21 @@
 
 Everything a user (and the ``qmarl`` CLI) needs is exported here. Importing the package only
 chooses the headless GL backend (:mod:`factory3d.gl`, which must run before any ``import
-mujoco``) and defines the exceptions; each other export loads its module (and with it MuJoCo,
+mujoco``), keeps Numba off Intel's SVML (see :mod:`factory3d.numerics`) and defines the exceptions; each other export loads its module (and with it MuJoCo,
 dm_control, SciPy, Numba) on first use, so ``import factory3d`` stays cheap for a command that
 never builds a factory.
 """
 
 from __future__ import annotations
 
+import os
 from importlib import import_module
 from typing import TYPE_CHECKING
+
+# Numba vectorises math calls with Intel's SVML when that library is installed, and SVML rounds
+# otherwise than the C library: the controller's kernels must call the C library's functions,
+# the same bits on every x86-64 CPU (factory3d.numerics). Read once, when Numba is imported.
+os.environ.setdefault("NUMBA_DISABLE_INTEL_SVML", "1")
 
 from factory3d.render.gl import configure_gl as _configure_gl
 

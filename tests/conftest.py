@@ -20,3 +20,14 @@ def _no_physics_cache():
         os.environ.pop(factory3d.CACHE_ENV, None)
     else:
         os.environ[factory3d.CACHE_ENV] = old
+
+
+def pytest_sessionstart(session):
+    """A run under the emulated AVX2 profile (``python tests/cpu_profile.py pytest ...``,
+    ``make test-avx2``) stops at once if the profile did not take effect."""
+    from cpu_profile import PROFILE_ENV, profile_facts, profile_problems
+
+    if os.environ.get(PROFILE_ENV) == "avx2":
+        problems = profile_problems(profile_facts())
+        if problems:
+            pytest.exit(f"the emulated AVX2 profile did not take effect: {'; '.join(problems)}", 2)

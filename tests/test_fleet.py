@@ -3,6 +3,7 @@ and the controller's behaviour pinned bit for bit on recorded rounds."""
 
 import hashlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cpu_profile import openblas_core
 
 from factory3d import PhysicsRunner, load_scenario
 from factory3d.fleet.safety import LAG, SafetyEnvelope, footprint_gap
@@ -93,7 +95,7 @@ needs_numpy_fma = pytest.mark.skipif(
 
 @needs_numpy_fma
 def test_compiled_arithmetic_is_numpys():
-    from factory3d.numerics import cabs, cmul, kernel
+    from factory3d.numerics import cabs, cmul, kernel, unit
 
     @kernel
     def apply(a, b, prod, mag, cos, sin):
@@ -112,9 +114,13 @@ def test_compiled_arithmetic_is_numpys():
         apply(a, b, prod, mag, cos, sin)
         assert prod.tobytes() == (a * b).tobytes()
         assert mag.tobytes() == np.abs(a).tobytes()
-        e = np.exp(1j * b.real)
-        assert cos.tobytes() == np.cos(b.real).tobytes() == e.real.tobytes()
-        assert sin.tobytes() == np.sin(b.real).tobytes() == e.imag.tobytes()
+        # a kernel's cos and sin are the C library's (NumPy's own may use other kernels on
+        # AVX-512 CPUs, which is why the controller never calls them: test_cpu_independence)
+        e = unit(b.real)
+        assert cos.tobytes() == np.array([math.cos(t) for t in b.real]).tobytes()
+        assert cos.tobytes() == e.real.tobytes()
+        assert sin.tobytes() == np.array([math.sin(t) for t in b.real]).tobytes()
+        assert sin.tobytes() == e.imag.tobytes()
 
 
 def _pure_pursuit_numpy(look, z, h, v_des, v_now, moving, dv_max):
@@ -395,19 +401,6 @@ def test_recorded_rounds_are_bit_identical():
     assert _recorded_rounds() == want
 
 
-def _openblas_core() -> str | None:
-    """The kernel family NumPy's bundled OpenBLAS chose for this CPU (None without one)."""
-    import ctypes
-    import glob
-
-    libs = glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "libscipy_openblas*"))
-    if not libs:
-        return None
-    get = ctypes.CDLL(libs[0]).scipy_openblas_get_corename64_
-    get.restype = ctypes.c_char_p
-    return get().decode()
-
-
 def _simd_loops() -> list[str]:
     """NumPy's dispatched SIMD targets in use on this CPU."""
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
@@ -418,8 +411,9 @@ def _simd_loops() -> list[str]:
 _PROBE = """
 import json, sys
 sys.path.insert(0, {tests!r})
-from test_fleet import _openblas_core, _recorded_rounds, _simd_loops
-print(json.dumps({{"core": _openblas_core(), "simd": _simd_loops(), "rounds": _recorded_rounds()}}))
+from cpu_profile import openblas_core
+from test_fleet import _recorded_rounds, _simd_loops
+print(json.dumps({{"core": openblas_core(), "simd": _simd_loops(), "rounds": _recorded_rounds()}}))
 """
 
 
@@ -428,7 +422,7 @@ def test_recorded_rounds_do_not_depend_on_the_cpu():
     # planner smoothed routes with np.convolve, a BLAS dot whose OpenBLAS kernel is chosen per
     # CPU. Replayed under OpenBLAS's oldest x86-64 kernel and with every NumPy SIMD loop
     # dispatched down to the baseline, the rounds must keep the recorded bits
-    native = _openblas_core()
+    native = openblas_core()
     env = os.environ | {
         "OPENBLAS_CORETYPE": "Prescott",
         "NPY_DISABLE_CPU_FEATURES": " ".join(_simd_loops()),

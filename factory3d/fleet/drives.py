@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from factory3d.errors import ScenarioError
-from factory3d.numerics import kernel
+from factory3d.numerics import atan2, kernel
 
 __all__ = ["DRIVES", "Drive", "PlanarDrive", "WheelsDrive", "drive_model"]
 
@@ -118,7 +118,7 @@ class WheelsDrive(Drive):
 
     def poses(self, qpos, pose_idx, quat_idx) -> np.ndarray:
         w, x, y, z = qpos[quat_idx].T  # (N, 4) w, x, y, z
-        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        yaw = atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
         out = qpos[pose_idx]
         out[:, 2] = yaw
         return out

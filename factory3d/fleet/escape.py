@@ -25,6 +25,7 @@ import numpy as np
 from factory3d.fleet.safety import MARGIN, footprint_gap
 from factory3d.floorplan.planner import OccupancyGrid
 from factory3d.floorplan.stations import AMR_HALF
+from factory3d.numerics import unit
 
 __all__ = ["ESCAPE_SPEED", "HORIZON", "escape_command"]
 
@@ -74,7 +75,7 @@ def escape_command(
     near = np.flatnonzero((np.abs(z - z[k]) < NEARBY) & (np.arange(z.size) != k))
     if not len(near):
         return None
-    zs, hs = z[near], np.exp(1j * yaw[near])
+    zs, hs = z[near], unit(yaw[near])
     now = _smallest_gap(z[k], complex(math.cos(yaw[k]), math.sin(yaw[k])), zs, hs)
     best, best_gap = None, now + GAIN
     for v, w in CANDIDATES:

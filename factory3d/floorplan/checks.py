@@ -6,6 +6,7 @@ Every problem raises :class:`ScenarioError` naming the file and the ``<site>``.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -71,7 +72,7 @@ def _check_station(s: FloorPlan, st: Station, where: str) -> None:
 def _check_spawns(spawns: list[Station], where: str) -> None:
     for a_i, a in enumerate(spawns):
         for b in spawns[a_i + 1 :]:
-            d = float(np.linalg.norm(a.pos - b.pos))
+            d = math.dist(a.pos, b.pos)  # (no BLAS: the same verdict on every CPU)
             if d < SPAWN_GAP:
                 raise ScenarioError(
                     f"{where}: <site name='{b.name}'>: overlaps <site name='{a.name}'> "

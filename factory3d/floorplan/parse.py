@@ -17,7 +17,7 @@ import numpy as np
 from factory3d.errors import ScenarioError
 from factory3d.floorplan.planner import Footprint
 from factory3d.floorplan.stations import CONSTANTS, MAX_EXTENT, STATION_KINDS, Station
-from factory3d.numerics import place
+from factory3d.numerics import place, unit
 
 __all__ = ["capacity", "check_n_amrs", "parse_mjcf", "read_constants"]
 
@@ -285,13 +285,13 @@ def _primitive_corners(gtype, size) -> np.ndarray:
         sx, sy, sz = size
     elif gtype in (int(T.mjGEOM_CYLINDER), int(T.mjGEOM_CAPSULE)):
         r, h = size[0], size[1] + (size[0] if gtype == int(T.mjGEOM_CAPSULE) else 0)
-        ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
-        ring = np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+        ring = unit(np.linspace(0, 2 * math.pi, 24, endpoint=False))
+        ring = np.column_stack([r * ring.real, r * ring.imag])
         return np.vstack([np.column_stack([ring, np.full(24, z)]) for z in (-h, h)])
     elif gtype == T.mjGEOM_ELLIPSOID:
         sx, sy, sz = size
-        ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
-        ring = np.column_stack([sx * np.cos(ang), sy * np.sin(ang)])
+        ring = unit(np.linspace(0, 2 * math.pi, 24, endpoint=False))
+        ring = np.column_stack([sx * ring.real, sy * ring.imag])
         return np.vstack([np.column_stack([ring, np.full(24, z)]) for z in (-sz, 0, sz)])
     else:  # sphere
         sx = sy = sz = size[0]
