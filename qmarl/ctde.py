@@ -33,7 +33,13 @@ from qmarl.layout import REWARD_TERMS, FactoryLayout
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.nets import count_parameters
 from qmarl.rollout import Policy, Round, rollout
-from qmarl.runlog import RunDir, check_checkpoint, checkpoint_updates, plot_curves
+from qmarl.runlog import (
+    RunDir,
+    check_checkpoint,
+    checkpoint_updates,
+    plot_curves,
+    resume_config,
+)
 from qmarl.schemes import get_scheme
 from qmarl.teacher import cloning_loss, demonstrations, minibatch
 from qmarl.teacher import pretrain as pretrain_on_teacher
@@ -349,6 +355,8 @@ class Trainer:
         path = self.run.checkpoint
         state = self.run.load_checkpoint()
         check_checkpoint(state, path, self.cfg.scheme, self.pool.sizes)
+        for key, value in resume_config(self.cfg, state, path).items():
+            setattr(self.cfg, key, value)  # (before config.toml and the teacher read them)
         try:
             actor.load_state_dict(state["actor"])
             if critic is not None:

@@ -5,14 +5,17 @@ from __future__ import annotations
 import csv
 import io
 import os
+import pickle
 from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from qmarl.config import TrainConfig
 from qmarl.errors import CheckpointError, QmarlError
-from qmarl.io import atomic_write_bytes
+from qmarl.io import atomic_write_bytes, write_errors
 from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
 
 __all__ = [
@@ -20,8 +23,10 @@ __all__ = [
     "RunDir",
     "check_checkpoint",
     "checkpoint_updates",
+    "check_entries",
     "load_checkpoint",
     "plot_curves",
+    "resume_config",
 ]
 
 METRICS = [
@@ -93,8 +98,8 @@ class RunDir:
         csv.DictWriter(buf, fieldnames=METRICS, lineterminator="\n").writerow(
             {k: _fmt(row[k]) for k in METRICS}
         )
-        with open(self.metrics, "a", encoding="utf-8") as fh:
-            fh.write(buf.getvalue())
+        with write_errors(self.metrics), open(self.metrics, "a", encoding="utf-8") as fh:
+            fh.write(buf.getvalue())  # (a row cut short by a full disk is no row: read_metrics)
             fh.flush()
             os.fsync(fh.fileno())
 
@@ -117,19 +122,86 @@ class RunDir:
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Read a checkpoint, or raise :class:`CheckpointError` naming the file and the problem."""
+    """Read a checkpoint, or raise :class:`CheckpointError` naming the file and the problem.
+
+    A checkpoint is data: it loads with ``torch.load(weights_only=True)`` (tensors and plain
+    values only), so a file whose pickle would construct any other object -- an older format
+    or a crafted file -- is refused without running anything; every entry is checked
+    (:func:`check_entries`)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # truncated, not a torch file, ...
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" not in str(exc).lower():
+            raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(exc)})") from None
         raise CheckpointError(
-            f"{path}: unreadable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})"
+            f"{path}: refused: it holds Python objects other than tensors and plain values "
+            "(an older version's or a crafted file); it was not unpickled"
         ) from None
+    except Exception as exc:  # truncated, not a torch file, ...
+        raise CheckpointError(f"{path}: unreadable checkpoint ({_first_line(exc)})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a qmarl checkpoint (format {CHECKPOINT_FORMAT})")
+    check_entries(state, path)
     return state
+
+
+def _first_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:120]}"
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_weights(v) -> bool:
+    """A module's state dict: names to tensors."""
+    return isinstance(v, dict) and all(
+        isinstance(k, str) and isinstance(t, torch.Tensor) for k, t in v.items()
+    )
+
+
+def _is_optimizer(v) -> bool:
+    return isinstance(v, dict) and isinstance(v.get("state"), dict) and "param_groups" in v
+
+
+# what :meth:`qmarl.ctde.Trainer._save` writes: entry -> (check, what it must be)
+ENTRIES = {
+    "scheme": (lambda v: isinstance(v, str), "a scheme name"),
+    "config": (lambda v: isinstance(v, dict), "a table of the run's configuration"),
+    "update": (lambda v: _is_int(v) and v >= 0, "a count of updates"),
+    "sizes": (
+        lambda v: isinstance(v, list | tuple) and len(v) == 4 and all(_is_int(x) for x in v),
+        "[agents, observation size, state size, actions]",
+    ),
+    "actor": (_is_weights, "the actor's weights"),
+    "critic": (lambda v: v is None or _is_weights(v), "the critic's weights"),
+    "target": (lambda v: v is None or _is_weights(v), "the target critic's weights"),
+    "opt_actor": (lambda v: v is None or _is_optimizer(v), "the actor's optimiser state"),
+    "opt_critic": (lambda v: v is None or _is_optimizer(v), "the critic's optimiser state"),
+    "generator": (
+        lambda v: isinstance(v, torch.Tensor) and v.dtype == torch.uint8,
+        "a torch.Generator state",
+    ),
+}
+
+
+def check_entries(state: dict, path) -> None:
+    """Refuse a checkpoint with an entry missing or of the wrong kind, in one line naming it."""
+    if "update" not in state and "episode" in state:
+        raise CheckpointError(
+            f"{path}: written by an older version (it counts 'episode', not 'update'); "
+            "train the run again"
+        )
+    for key, (ok, what) in ENTRIES.items():
+        if key not in state:
+            raise CheckpointError(f"{path}: entry '{key}' is missing")
+        if not ok(state[key]):
+            raise CheckpointError(
+                f"{path}: entry '{key}' must be {what}, got {type(state[key]).__name__}"
+            )
 
 
 def _fmt(v):
@@ -156,13 +228,91 @@ def check_checkpoint(state: dict, path, scheme: str, sizes: list[int]) -> None:
 
 
 def checkpoint_updates(state: dict, path="checkpoint") -> int:
-    """The updates a checkpoint holds (a one-line error for one that counts another way)."""
-    if "update" not in state:
-        raise CheckpointError(
-            f"{path}: written by an older version (it counts 'episode', not 'update'); "
-            "train the run again"
-        )
+    """The updates a checkpoint holds (:func:`load_checkpoint` checked the entry)."""
+    check_entries(state, path)
     return int(state["update"])
+
+
+# how a run is computed, not what it computes: these may differ when a run is resumed
+RESUME_MAY_CHANGE = (
+    "workers",
+    "backend",
+    "ray_address",
+    "worker_timeout",
+    "checkpoint_every",
+    "teacher_demos",
+)
+
+
+def resume_config(cfg: TrainConfig, state: dict, path) -> dict:
+    """Refuse to resume the checkpoint ``state`` with a config other than its own, in one line
+    naming the first key that differs; returns the values to pin in ``cfg`` so that the run
+    stays the one its config.toml describes.
+
+    Only how the run is computed (:data:`RESUME_MAY_CHANGE`) and ``updates`` may change:
+    ``updates`` to no fewer than the checkpoint holds, and not under ``lr_decay`` (the schedule
+    of the updates done depends on it). When the teacher's episodes were the default share of
+    the training episodes, they stay the number the run was cloned on (pinned)."""
+    old = TrainConfig.from_dict(state["config"], str(path))
+    done = int(state["update"])
+
+    def refuse(key, why):
+        raise CheckpointError(
+            f"{path}: key '{key}' {why}; a resumed run keeps its configuration (train into "
+            "another --out, or --force to start this one again)"
+        )
+
+    for key, mine, theirs in _differences(cfg, old):
+        if key == "train.updates":
+            if mine < done:
+                refuse(key, f"is {mine} here, fewer than the {done} updates the checkpoint holds")
+            if cfg.lr_decay:
+                why = "with lr_decay on, it sets the learning rate of the updates done"
+                refuse(key, f"is {mine} here, {theirs} in the checkpoint: {why}")
+            continue
+        here = "here (config.toml or the command line)"
+        refuse(key, f"is {mine!r} {here}, {theirs!r} in the checkpoint")
+    pin = {}
+    if cfg.teacher != "none" and cfg.demonstration_episodes != old.demonstration_episodes:
+        pin["teacher_episodes"] = old.demonstration_episodes
+    return pin
+
+
+def _differences(new: TrainConfig, old: TrainConfig):
+    """``(key, new value, old value)`` of each setting that decides what a run computes."""
+    for f in fields(TrainConfig):
+        if f.name in ("env", "model") or f.name in RESUME_MAY_CHANGE:
+            continue
+        a, b = getattr(new, f.name), getattr(old, f.name)
+        if _plain(a) != _plain(b):
+            yield f"train.{f.name}", a, b
+    env_a = {k: v for k, v in new.env.items() if k != "physics_cache"}
+    env_b = {k: v for k, v in old.env.items() if k != "physics_cache"}
+    for k in sorted(set(env_a) | set(env_b)):
+        if _plain(env_a.get(k)) != _plain(env_b.get(k)):
+            yield f"env.{k}", env_a.get(k), env_b.get(k)
+    schemes = [new.scheme] + (["planner"] if new.teacher != "none" else [])
+    for scheme in schemes:
+        opts_a = new.model_options() if scheme == new.scheme else _options(new, scheme)
+        opts_b = old.model_options() if scheme == old.scheme else _options(old, scheme)
+        for k in sorted(set(opts_a) | set(opts_b)):
+            if _plain(opts_a.get(k)) != _plain(opts_b.get(k)):
+                yield f"model.{scheme}.{k}", opts_a.get(k), opts_b.get(k)
+
+
+def _options(cfg: TrainConfig, scheme: str) -> dict:
+    from qmarl.schemes import get_scheme
+
+    return get_scheme(scheme).resolve(cfg.model.get(scheme, {}))
+
+
+def _plain(v):
+    """``v`` with tuples as lists (a TOML file and a checkpoint hold the same value)."""
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
 
 
 def plot_curves(rows: list[dict], out, title: str = "") -> None:
@@ -185,6 +335,6 @@ def plot_curves(rows: list[dict], out, title: str = "") -> None:
     fig.suptitle(title)
     # fixed margins: tight_layout would draw the whole figure once more just to measure it
     fig.subplots_adjust(left=0.05, right=0.985, bottom=0.06, top=0.93, hspace=0.5, wspace=0.22)
-    tmp = f"{out}.tmp.png"
-    fig.savefig(tmp, dpi=90)
-    os.replace(tmp, out)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
+    atomic_write_bytes(out, png.getvalue())
