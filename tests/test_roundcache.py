@@ -162,7 +162,7 @@ def _fill(tmp_path, n=2):
 
 
 @pytest.mark.parametrize("damage", ["truncated", "text", "foreign sqlite", "old schema"])
-def test_damaged_or_foreign_cache_file_is_refused_and_rebuilt(tmp_path, caplog, damage):
+def test_damaged_file_is_moved_aside_and_rebuilt_a_foreign_one_left_alone(tmp_path, caplog, damage):
     path, errands, results = _fill(tmp_path)
     if damage == "truncated":
         data = path.read_bytes()
@@ -181,12 +181,14 @@ def test_damaged_or_foreign_cache_file_is_refused_and_rebuilt(tmp_path, caplog, 
         db.execute("UPDATE meta SET value = '0' WHERE key = 'schema'")
         db.commit()
         db.close()
+    damaged = damage in ("truncated", "text")  # fails SQLite's integrity check
+    before = path.read_bytes()
     with caplog.at_level(logging.WARNING, logger="factory3d"):
         env = factory3d.make_env("lcd_factory", n_amrs=2, physics_cache=str(path))
     warnings = [r.getMessage() for r in caplog.records if "physics cache" in r.getMessage()]
-    assert len(warnings) == 1 and "damaged or foreign" in warnings[0]
-    assert "\n" not in warnings[0]
-    assert (tmp_path / (CACHE_FILE + ".bad")).exists()
+    assert len(warnings) == 1 and "\n" not in warnings[0]
+    assert ("is damaged" if damaged else "not this version's") in warnings[0]
+    assert (tmp_path / (CACHE_FILE + ".bad")).exists() == damaged
     for (d, q), want in zip(errands, results, strict=True):
         got, cached = env.run_errand(d, q)
         assert not cached  # nothing was taken from the refused file
@@ -196,8 +198,11 @@ def test_damaged_or_foreign_cache_file_is_refused_and_rebuilt(tmp_path, caplog, 
     again = factory3d.make_env("lcd_factory", n_amrs=2, physics_cache=str(path))
     for (d, q), want in zip(errands, results, strict=True):
         got, cached = again.run_errand(d, q)
-        assert cached  # the rebuilt file serves them
+        assert cached == damaged  # the rebuilt file serves them; a foreign one is never used
         assert_same(want, got)
+    again.close()
+    if not damaged:
+        assert path.read_bytes() == before  # another program's (or version's) file: untouched
 
 
 def test_tampered_row_is_ignored_and_resimulated(tmp_path, caplog):

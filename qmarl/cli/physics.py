@@ -221,7 +221,7 @@ def merge(args: argparse.Namespace) -> int:
                 factory3d_log.setLevel(logging.ERROR)  # this command counts what it refuses
                 try:
                     theirs = factory3d.RoundCache(copy, ours.digest, ours.n)
-                    if copy.with_name(copy.name + ".bad").exists():  # refused by RoundCache
+                    if theirs.refused or copy.with_name(copy.name + ".bad").exists():
                         raise QmarlError(
                             f"{other}: not a physics cache of this version (another program's "
                             "or another schema's file, or damaged); nothing merged from it"
