@@ -3,10 +3,11 @@ rules alone left until the time-out, and the static warning for one-lane stretch
 
 import numpy as np
 import pytest
+from jam_rounds import HEAD_ON, JAM_ROUNDS, errands_from_text, run_round
 from plan_helpers import mutated_plan
 
 import factory3d.fleet.controller as controller
-from factory3d import Errand, PhysicsRunner, ScenarioError, Stop, load_scenario
+from factory3d import PhysicsRunner, ScenarioError, load_scenario
 from factory3d.fleet import escape
 from factory3d.fleet.detours import CLEAR, detour, way_out
 from factory3d.fleet.kinematics import CRUISE
@@ -14,21 +15,6 @@ from factory3d.fleet.safety import footprint_gap
 from factory3d.fleet.traffic import Traffic
 from factory3d.floorplan.stations import AMR_RADIUS
 from factory3d.rounds.errands import random_errands
-
-# default plan, planar, 6 AMRs: with yielding and back-offs alone this joint errand timed out
-# after 600 s (amr_2 heading east out of its bay to the QC bay and amr_4 heading west to W1
-# met head-on north of the bays, backed off and met again, until the time-out)
-HEAD_ON = "W1>spawn:0|W1>spawn:1|qc>defect>W1>spawn:2|W2>spawn:3|W1>spawn:4|W1>spawn:5"
-
-
-def _errands(sc, runner, text: str) -> list[Errand]:
-    c = sc.constants
-    by_name = {s.name: s for s in [*sc.warehouses, sc.qc, sc.defect, *runner.homes]}
-    dwell = {"qc": c["dwell_qc"], "defect": c["dwell_qc"]}
-    return [
-        Errand([Stop(by_name[s], dwell.get(s, c["dwell_dock"])) for s in part.split(">")])
-        for part in text.split("|")
-    ]
 
 
 def _straight(x0, x1, y=0.0, step=0.2):
@@ -81,7 +67,7 @@ def _run(monkeypatch, use_detours: bool, timeout: float = 200.0):
         return pts
 
     monkeypatch.setattr(controller, "detour", counted)
-    return runner.run_round(_errands(sc, runner, HEAD_ON)), planned
+    return runner.run_round(errands_from_text(sc, runner, HEAD_ON)), planned
 
 
 def test_a_head_on_jam_that_used_to_time_out_finishes_by_a_detour(monkeypatch):
@@ -196,13 +182,11 @@ def test_a_robot_that_waits_for_nobody_is_never_sent_back():
     assert traffic.backing[0] > 10.0 and traffic.right_of_way[1] > traffic.backing[0]
 
 
-@pytest.mark.parametrize("index, longest", [(656, 120), (688, 120), (2571, 150)])
+@pytest.mark.parametrize("index, longest", [(656, 120), (688, 120)])
 def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch, index, longest):
     # wheel drive, joint errands 656 and 688: back-offs pushed amr_5 into the mouth of bay 3
     # (656) or behind the row of bays (688), 3-4 m from its path; following the old path led
-    # across a parked robot, and both timed out after 600 s. 2571: they pushed it 6 m west
-    # into the mouth of amr_1's bay while amr_1 waited to enter; it found no route out of the
-    # bay's lane, and both waited for each other until the time-out (now: a way out)
+    # across a parked robot, and both timed out after 600 s
     rerouted = []
     reroute = controller.FleetRound._reroute
 
@@ -220,8 +204,9 @@ def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch,
 
 
 def test_a_way_out_of_a_bays_lane_goes_around_the_robots_near_it():
-    # where amr_5 stood in wheels joint errand 2571: in the mouth of bay 1, a cell no route
-    # may cross (the planner has no leg from there), with amr_1 waiting 1.5 m east of it
+    # where back-offs once pushed amr_5 (and where the push of the next test puts it): in the
+    # mouth of bay 1, a cell no route may cross (the planner has no leg from there), with amr_1
+    # waiting 1.5 m east of it
     sc = load_scenario("lcd_factory")
     here, waiting = -10.27 - 0.66j, -8.84 - 1.13j
     assert not sc.planner.drivable[sc.planner.grid.cell((here.real, here.imag))]
@@ -240,19 +225,63 @@ def test_a_way_out_of_a_bays_lane_goes_around_the_robots_near_it():
     assert way_out(sc.planner, here, home, np.array([waiting, entry - 0.3j])) is None
 
 
+def _pushed_round(monkeypatch, name: str, wanted):
+    """Round ``name`` of ``jam_rounds`` (a robot pushed into a bay's lane) with the controller's
+    rule for making way out of a lane (``wanted=None``) or a fixed answer; the result, the
+    mechanism counts and the rule's answers for the pushed robot."""
+    asked = []
+    in_lane = controller.FleetRound._in_lane_wanted
+
+    def answer(self, k):
+        out = in_lane(self, k) if wanted is None else wanted
+        asked.append((k, out))
+        return out
+
+    monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", answer)
+    result, counts, _ = run_round(JAM_ROUNDS[name])
+    return result, counts, asked
+
+
+@pytest.mark.parametrize("rule", [True, False])
+def test_a_robot_pushed_into_a_bays_lane_makes_way_for_the_robot_coming_home(monkeypatch, rule):
+    # wheel drive: amr_5 is pushed into the mouth of bay 1 (off the routes' network, no leg from
+    # there) while amr_1 comes home to it. With the rule, amr_1 drives to that bay, so amr_5
+    # makes way out of the lane, around amr_1, and both get home; refused a way out, it stays
+    # there and amr_1 waits for it until the time-out (as back-offs once left joint errand 2571)
+    res, counts, asked = _pushed_round(
+        monkeypatch, "pushed into a wanted lane (way out)", None if rule else False
+    )
+    assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
+    assert asked and all(k == 5 for k, _ in asked)
+    if rule:
+        assert (5, True) in asked and counts["way_out"] == 1
+        assert not res.timed_out.any(), res.timeout_cause
+        assert res.sim_time < 100
+    else:
+        assert counts["way_out"] == 0 and res.timed_out[5]
+
+
 @pytest.mark.parametrize("only_wanted_lanes", [True, False])
 def test_a_robot_makes_way_only_out_of_a_lane_another_robot_drives_to(
     monkeypatch, only_wanted_lanes
 ):
-    # wheel drive, joint errand 2714: amr_5, pushed into the lane of bay 2 (amr_2 parked in it),
-    # nobody driving there: a way out from there began with a turn that the envelope vetoed for
-    # good (its corner swung towards amr_2) and the round timed out. Making way only out of the
-    # lane of a station another robot drives to (bay 1, for amr_1), it finishes
-    if not only_wanted_lanes:
-        monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", lambda self, k: True)
-    res = _joint_round(2714, drive="wheels")
+    # wheel drive: amr_5 is pushed into the lane of bay 2, amr_2 parked in it, nobody driving
+    # there. A way out from there turns beside the parked robot, where the envelope vetoes the
+    # turn again and again (wheel joint errand 2714 once timed out so); making way only out of
+    # the lane of a station another robot drives to, amr_5 gets out by the ordinary rules first
+    res, counts, asked = _pushed_round(
+        monkeypatch,
+        "pushed beside a parked robot (no way out)",
+        None if only_wanted_lanes else True,
+    )
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
-    assert res.timed_out.any() != only_wanted_lanes, res.timeout_cause
+    assert not res.timed_out.any(), res.timeout_cause
+    assert asked and all(k == 5 for k, _ in asked)
+    if only_wanted_lanes:
+        assert {out for _, out in asked} == {False} and counts["way_out"] == 0
+        assert res.sim_time < 110
+    else:  # ways out that cost half a minute
+        assert counts["way_out"] >= 2 and res.sim_time > 120
 
 
 def test_a_dock_grant_is_handed_over_to_the_queued_robot_in_the_holders_way():
@@ -378,7 +407,9 @@ def test_robots_wait_in_their_bays_while_they_would_find_queue_cap_robots_at_the
     sc = load_scenario("lcd_factory")
     monkeypatch.setitem(sc.constants, "queue_cap", cap)
     runner = PhysicsRunner(sc, drive="planar")
-    res = runner.run_round(_errands(sc, runner, "|".join(f"W1>spawn:{k}" for k in range(6))))
+    res = runner.run_round(
+        errands_from_text(sc, runner, "|".join(f"W1>spawn:{k}" for k in range(6)))
+    )
     assert not res.timed_out.any() and res.robot_contacts.sum() == 0
     first = {k: t for k, t, _ in starts}
     assert sorted(first) == list(range(6))
