@@ -33,7 +33,6 @@ and value, and a row that fails it is ignored (and rewritten). Results are store
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -49,6 +48,11 @@ import numba
 import numpy as np
 
 from factory3d.fleet.errand import RoundResult
+
+try:
+    import fcntl
+except ImportError:  # (no POSIX locks: a damaged file is never taken for unused)
+    fcntl = None
 
 __all__ = [
     "CACHE_ENV",
@@ -304,7 +308,8 @@ class RoundCache:
             ok = db.execute("PRAGMA quick_check").fetchone()[0]
             if ok != "ok":
                 raise _Damaged(f"integrity check: {ok}")
-            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master")}
+            q = "SELECT name FROM sqlite_master WHERE type = 'table'"
+            tables = {r[0] for r in db.execute(q)}
             if tables and "meta" not in tables:
                 raise _Foreign(f"its tables are {', '.join(sorted(tables))}")
             if "meta" in tables:
@@ -474,6 +479,9 @@ def _unused(path: Path):
     this process has no connection to ``path`` (closing this descriptor would drop its
     locks). No ``-shm``: no WAL connection is open."""
     shm = f"{path}-shm"
+    if fcntl is None:
+        yield False
+        return
     try:
         fd = os.open(shm, os.O_RDWR)
     except FileNotFoundError:

@@ -194,8 +194,12 @@ class _Video:
         self.count += 1
 
     def finish(self) -> None:
-        self.writer.close()
-        os.replace(self.tmp, self.out)
+        from qmarl.io import fsync_dir, write_errors
+
+        with write_errors(self.out):
+            self.writer.close()
+            os.replace(self.tmp, self.out)
+            fsync_dir(self.out.parent)
 
     def abort(self) -> None:
         self.writer.close()
