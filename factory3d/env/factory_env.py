@@ -24,10 +24,13 @@ from pettingzoo import ParallelEnv
 
 from factory3d.env import logistics as L
 from factory3d.env import observation as O
+from factory3d.env.codec import ActionCodec
 from factory3d.env.config import FactoryConfig
+from factory3d.env.lookahead import LookaheadMixin
 from factory3d.env.observation import DELAY_SCALE
-from factory3d.errors import ActionError, FactoryError, PhysicsError, ScenarioError
-from factory3d.fleet.errand import Errand, RoundResult, Stop
+from factory3d.env.viewing import ViewingMixin
+from factory3d.errors import ActionError, PhysicsError, ScenarioError
+from factory3d.fleet.errand import RoundResult
 from factory3d.floorplan.numbers import FactoryNumbers
 from factory3d.floorplan.scenario import BUILTIN, Scenario
 from factory3d.rounds.abstract import AbstractRounds
@@ -64,8 +67,10 @@ def make_env(scenario: str = "lcd_factory", **overrides) -> FactoryEnv:
     return FactoryEnv(FactoryConfig(scenario=str(scenario), **overrides))
 
 
-class FactoryEnv(ParallelEnv):
-    """N AMR agents, one shared reward, physics rounds. See the module docstring."""
+class FactoryEnv(LookaheadMixin, ViewingMixin, ParallelEnv):
+    """N AMR agents, one shared reward, physics rounds. See the module docstring; the action
+    codec, the planner's look-ahead and the rendering hooks live in :mod:`factory3d.env.codec`,
+    :mod:`factory3d.env.lookahead` and :mod:`factory3d.env.viewing`."""
 
     metadata = {
         "render_modes": ["rgb_array"],
@@ -88,7 +93,8 @@ class FactoryEnv(ParallelEnv):
         self.n, self.m = sc.n_amrs, sc.n_warehouses
         self.horizon = cfg.episode_rounds or int(sc.constants["episode_rounds"])
         self.levels = np.linspace(cfg.p_min, cfg.p_max, cfg.quantity_levels)
-        self.n_actions = self.m * cfg.quantity_levels * 2
+        self.codec = ActionCodec(self.m, self.levels)
+        self.n_actions = self.codec.n_actions
         self.bits = max(1, math.ceil(math.log2(self.n)))
         self.possible_agents = [f"amr_{k}" for k in range(self.n)]
         self.agents: list[str] = []
@@ -153,7 +159,7 @@ class FactoryEnv(ParallelEnv):
     def step(self, actions: dict):
         if not self.agents:
             raise ActionError("step() called on a finished episode; call reset() first")
-        decoded = self._check_actions(actions)  # raises before anything changes
+        decoded = self.codec.check(actions, self.agents, self.possible_agents)  # before any change
         dest, level, qc = decoded.T
         self.current_errand = (dest, qc)
         try:
@@ -190,11 +196,6 @@ class FactoryEnv(ParallelEnv):
             self.t / self.horizon,
         )
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return self._get_renderer().frame(self)
-
     def close(self) -> None:
         p = self.physics
         if p.rounds_simulated + p.rounds_cached:  # how, not what: a log line, never infos
@@ -209,140 +210,16 @@ class FactoryEnv(ParallelEnv):
             self._renderer.close()
             self._renderer = None
 
-    # -- look-ahead (planners) ----------------------------------------------------------------
-    def snapshot(self) -> dict:
-        """Everything a round changes, as copies. ``restore(snapshot)`` puts the episode back
-        exactly (the same next draws, the same bits), so a planner can try actions with
-        ``step`` and undo them. A round's physics is a pure function of its errands (every
-        round starts docked), so nothing of the rounds' model is in it."""
-        return {
-            "t": self.t,
-            "agents": list(self.agents),
-            "c_amr": self.c_amr.copy(),
-            "p_amr": self.p_amr.copy(),
-            "c_wh": self.c_wh.copy(),
-            "last_delay": self.last_delay.copy(),
-            "reward_total": self._reward_total,
-            "round_reward": self._round_reward,
-            "episode": dict(self._episode),
-            "per_agent": getattr(self, "_per_agent", None),
-            "current_errand": self.current_errand,
-            "rng": self.rng.bit_generator.state,
-        }
-
-    def restore(self, snapshot: dict, seed: int | None = None) -> None:
-        """Return to ``snapshot``. With ``seed`` the draws from here on (outflow, intake,
-        precision) come from a generator seeded with it instead: a sampled future, not the
-        episode's own, which is what a planner that does not see the future may use."""
-        self.t = snapshot["t"]
-        self.agents = list(snapshot["agents"])
-        self.c_amr = snapshot["c_amr"].copy()
-        self.p_amr = snapshot["p_amr"].copy()
-        self.c_wh = snapshot["c_wh"].copy()
-        self.last_delay = snapshot["last_delay"].copy()
-        self._reward_total = snapshot["reward_total"]
-        self._round_reward = snapshot["round_reward"]
-        self._episode = dict(snapshot["episode"])
-        self._per_agent = snapshot["per_agent"]
-        self.current_errand = snapshot["current_errand"]
-        if seed is None:
-            self.rng.bit_generator.state = snapshot["rng"]
-        else:
-            self.rng = np.random.default_rng(seed)
-
-    # -- joint errands (what the physics cache is keyed by) --------------------------------------
-    @property
-    def n_joint_errands(self) -> int:
-        """``(2 M)^N``: every AMR's (destination warehouse, QC request), jointly."""
-        return (2 * self.m) ** self.n
-
-    def joint_errand(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(destinations, qc)`` of joint errand ``index``: base-2M digits, AMR 0 first,
-        each digit ``i * 2 + q``."""
-        if not 0 <= index < self.n_joint_errands:
-            raise ActionError(f"joint errand {index} out of range [0, {self.n_joint_errands})")
-        digits = np.array([(index // (2 * self.m) ** k) % (2 * self.m) for k in range(self.n)])
-        return digits // 2, digits % 2
-
-    def _need_physics(self, what: str) -> None:
-        if self.abstract:
-            raise ActionError(f"{what}: the abstract factory has no errands or physics rounds")
-
-    def round_key(self, dest, qc) -> str:
-        """The physics cache's key of joint errand ``(dest, qc)`` (see ``PhysicsRunner``)."""
-        self._need_physics("round_key")
-        return self.physics.round_key(self.joint_errands(np.asarray(dest), np.asarray(qc)))
-
-    def run_errand(self, dest, qc) -> tuple[RoundResult, bool]:
-        """Drive one joint errand (through the physics cache, as ``step`` does) without
-        touching the episode; returns the result and whether it came from the cache."""
-        dest, qc = np.asarray(dest, dtype=int), np.asarray(qc, dtype=int)
-        if dest.shape != (self.n,) or qc.shape != (self.n,):
-            raise ActionError(f"need {self.n} destinations and {self.n} QC flags")
-        if not ((0 <= dest) & (dest < self.m)).all() or not np.isin(qc, (0, 1)).all():
-            raise ActionError(f"destinations must be in [0, {self.m}) and QC flags 0 or 1")
-        result = self.physics.run_round(self.joint_errands(dest, qc))
-        return result, self.physics.last_cached
-
-    # -- actions ----------------------------------------------------------------------------
+    # -- actions (factory3d.env.codec) ------------------------------------------------------
     def decode_action(self, action: int) -> tuple[int, float, int]:
         """Action index -> (warehouse index i, quantity in kg, QC request q).
 
         ``action = (i * |P| + p) * 2 + q`` with ``i < M``, ``p < |P|``, ``q in {0, 1}``.
         """
-        a = int(action)
-        if not 0 <= a < self.n_actions:
-            raise ActionError(f"action {action!r} out of range [0, {self.n_actions})")
-        i, p, q = self._split(a)
-        return i, float(self.levels[p]), q
-
-    def _split(self, a: int) -> tuple[int, int, int]:
-        """``(i, p, q)`` of ``a = (i * |P| + p) * 2 + q``."""
-        levels = self.config.quantity_levels
-        return a // (2 * levels), (a // 2) % levels, a % 2
+        return self.codec.decode(action)
 
     def encode_action(self, warehouse: int, level: int, qc: int) -> int:
-        return (warehouse * self.config.quantity_levels + level) * 2 + qc
-
-    def _check_actions(self, actions: dict) -> np.ndarray:
-        if not isinstance(actions, dict):
-            raise ActionError(f"actions must be a dict agent -> int, got {type(actions).__name__}")
-        unknown = sorted(set(actions) - set(self.agents))
-        if unknown:
-            raise ActionError(
-                f"unknown agent id {unknown[0]!r}; agents are {self.agents[0]}..{self.agents[-1]}"
-            )
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ActionError(f"missing action for agent {missing[0]!r}")
-        out = np.zeros((self.n, 3), dtype=int)
-        for k, agent in enumerate(self.possible_agents):
-            a = actions[agent]
-            if isinstance(a, np.ndarray) and a.shape == ():
-                a = a.item()
-            if isinstance(a, bool) or not isinstance(a, int | np.integer):
-                raise ActionError(f"action of {agent} must be an integer, got {a!r}")
-            if not 0 <= a < self.n_actions:
-                raise ActionError(f"action {a} of {agent} out of range [0, {self.n_actions})")
-            out[k] = self._split(int(a))
-        return out
-
-    def joint_errands(self, dest, qc) -> list[Errand]:
-        """One :class:`Errand` per AMR k: [QC bay, defect point if ``qc[k]``], the dock of
-        warehouse ``dest[k]``, its home bay: the stops of one decision (docs/model.md)."""
-        self._need_physics("joint_errands")
-        sc, c = self.scenario, self.scenario.constants
-        out = []
-        for k in range(self.n):
-            stops = []
-            if qc[k]:
-                stops += [Stop(sc.qc, c["dwell_qc"]), Stop(sc.defect, c["dwell_qc"])]
-            stops += [
-                Stop(sc.warehouses[dest[k]], c["dwell_dock"]),
-                Stop(self.physics.homes[k], c["dwell_dock"]),
-            ]
-            out.append(Errand(stops))
-        return out
+        return self.codec.encode(warehouse, level, qc)
 
     # -- the paper's model --------------------------------------------------------------------
     def _init_state(self) -> None:
@@ -442,103 +319,3 @@ class FactoryEnv(ParallelEnv):
             self.t,
             episode,
         )
-
-    # -- rendering hooks (factory3d.render.renderer) ------------------------------------------------------
-    def _physics_event(self, kind: str, robots: list[int], sim_time: float) -> None:
-        if kind == "cached":  # a known round: its facts are in the result, no image
-            log.warning(
-                "round %d: a time-out or collision of %s, from the physics cache (no debug "
-                "image; debug_replay re-simulates such rounds to draw one)",
-                self.t + 1,
-                ", ".join(f"amr_{k}" for k in robots),
-            )
-            return
-        path = self._debug_image(kind, robots)
-        if path:
-            log.warning(
-                "round %d: %s of %s at t = %.1f s; debug image %s",
-                self.t + 1,
-                kind,
-                ", ".join(f"amr_{k}" for k in robots),
-                sim_time,
-                path,
-            )
-        # no more images (limit reached, or no GL): stop hooking in, so that rounds with
-        # collisions or time-outs can come from the physics cache too
-        if path is None or len(self.debug_images) >= self.config.max_debug_images:
-            if path is not None:
-                log.warning(
-                    "%d debug images saved, the limit: later collisions and time-outs are "
-                    "reported in infos only",
-                    len(self.debug_images),
-                )
-            self.physics.event_callback = None
-
-    def _debug_image(self, kind: str, robots: list[int]) -> str | None:
-        """Save a PNG of this moment into ``debug_dir`` (None when no debug_dir or no GL)."""
-        if not self.config.debug_dir:
-            return None
-        if len(self.debug_images) >= self.config.max_debug_images:
-            return "(not saved: debug image limit reached)"
-        name = f"round{self.t + 1:03d}_{kind}_t{self.physics.sim_time:07.1f}.png"
-        try:
-            path = self._get_renderer().debug_image(
-                self, robots, Path(self.config.debug_dir) / name
-            )
-        except FactoryError as exc:  # no GL on this machine: say so, keep simulating
-            log.warning("no debug image (%s)", exc)
-            return None
-        self.debug_images.append(path)
-        return path
-
-    def _frame_callback(self, sim_time: float) -> None:
-        if self.render_mode == "rgb_array" and self._renderer is not None:
-            self._renderer.capture(self, sim_time)
-
-    def _get_renderer(self):
-        if self._renderer is None:
-            self._renderer = self.make_renderer()
-        return self._renderer
-
-    def make_renderer(
-        self, width: int = 640, height: int = 480, camera: str = "overview", quality: str = "fast"
-    ):
-        """A renderer of this env: the 3-D :class:`~factory3d.render.renderer.FactoryRenderer`,
-        or the abstract factory's :class:`~factory3d.render.schematic.SchematicRenderer` (which
-        has one view: ``camera`` and ``quality`` do not apply and are refused if not default)."""
-        if self.abstract:
-            from factory3d.render.schematic import SchematicRenderer
-
-            if camera != "overview":
-                raise ScenarioError(
-                    f"camera {camera!r}: the abstract factory has only its schematic view"
-                )
-            return SchematicRenderer(self, width, height)
-        from factory3d.render.renderer import FactoryRenderer
-
-        return FactoryRenderer(self, width, height, camera, quality)
-
-    # -- viewers ------------------------------------------------------------------------------
-    def round_snapshot(self) -> dict:
-        """What a viewer shows now, as copies: the round (1-based) of the horizon, seconds
-        simulated in this round, the reward so far, AMR loads, precisions and errands (None
-        before the first round), warehouse loads and capacities."""
-        dest, qc = self.current_errand if self.current_errand is not None else (None, None)
-        return {
-            "round": min(self.t + 1, self.horizon),
-            "horizon": self.horizon,
-            "round_time": float(self.physics.sim_time),
-            "reward_total": float(self._reward_total),
-            "scheme": self.scheme_name,
-            "amr_load": self.c_amr.copy(),
-            "amr_capacity": self.c_amr_max,
-            "amr_precision": self.p_amr.copy(),
-            "destination": None if dest is None else np.array(dest, int),
-            "qc": None if qc is None else np.array(qc, int),
-            "warehouse_load": self.c_wh.copy(),
-            "warehouse_capacity": self.c_wh_max.copy(),
-        }
-
-    def set_renderer(self, renderer) -> None:
-        """Draw ``render()`` and the frames of rounds in progress with ``renderer``."""
-        self._renderer = renderer
