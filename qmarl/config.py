@@ -4,7 +4,7 @@
 * ``[env]`` -- passed unchanged to ``factory3d.make_env`` (scenario, drive, n_amrs,
   episode_rounds, reward weights w_d / w_b / w_W, quantity levels, precisions, ...); an absent
   key means the floor plan's default, and the CLI records the values actually used;
-* ``[model.<scheme>]`` -- keyword arguments of that scheme's constructor (``qmarl.schemes``);
+* ``[model.<scheme>]`` -- keyword arguments of that scheme's constructor (``qmarl.models.schemes``);
   a key the scheme does not take is an error naming the key.
 
 A file may start with ``extends = "other.toml"`` (relative to itself): its tables are read
@@ -93,7 +93,7 @@ class TrainConfig:
     each agent's share of eq. 6 reported by the env, ``reward_share``, with the value split
     per agent: the VDN heads ``v(z^n)``, else ``V(s) / N``) or factors (as shares, but each
     action factor of each agent is credited with GAE on only the reward terms it moves,
-    ``qmarl.layout.FACTOR_CREDIT``, against a critic that predicts every term; needs a factored
+    ``qmarl.models.codec.FACTOR_CREDIT``, against a critic that predicts every term; needs a factored
     actor, ``readout = "factored"``); shares and factors need advantage = gae"""
     epochs: int = 1
     """passes over each collected batch (the paper: 1)"""
@@ -109,7 +109,7 @@ class TrainConfig:
     lr_decay: bool = False
     """decay both learning rates linearly to 0 over the run"""
     teacher: str = "none"
-    """behaviour cloning of a teacher's choices (:mod:`qmarl.teacher`): none (the paper) or
+    """behaviour cloning of a teacher's choices (:mod:`qmarl.learn.teacher`): none (the paper) or
     planner (the look-ahead ceiling, ``[model.planner]``, plays ``teacher_episodes`` episodes
     whose decisions the actor clones before the first update and, with ``teacher_weight``,
     beside the policy gradient)"""
@@ -162,12 +162,12 @@ class TrainConfig:
 
     def model_options(self) -> dict:
         """The chosen scheme's constructor options, defaults filled in."""
-        from qmarl.schemes import get_scheme
+        from qmarl.models.schemes import get_scheme
 
         return get_scheme(self.scheme).resolve(self.model.get(self.scheme, {}))
 
     def validate(self, where: str = "config") -> TrainConfig:
-        from qmarl.schemes import SCHEMES
+        from qmarl.models.schemes import SCHEMES
 
         def bad(key, msg):
             raise ConfigError(f"{where}: key '{key}': {msg}")

@@ -103,7 +103,7 @@ def train_once(
     MuJoCo and compile kernels), the metrics rows and the loop's env/actor/update split."""
     from qmarl.cli.common import env_factory
     from qmarl.config import default_config_path, load_config
-    from qmarl.ctde import Trainer
+    from qmarl.learn.trainer import Trainer
 
     class Timed(Trainer):
         def _record(self, row, board, update, state):
@@ -167,7 +167,7 @@ def main() -> None:
     try:
         if args.two_node:
             address = start_two_nodes(temp)
-        from qmarl.envpool import init_ray
+        from qmarl.run.envpool import init_ray
 
         init_ray(address, num_cpus=max(ns))
         where = f"{nodes_used()} Ray node(s)" + (f" at {address}" if address else " (local)")

@@ -26,10 +26,10 @@ import torch
 import factory3d  # noqa: F401  (GL backend before mujoco)
 from qmarl.cli.common import env_factory
 from qmarl.config import TrainConfig
-from qmarl.ctde import Policy, build_models
-from qmarl.envpool import env_sizes
-from qmarl.evaluate import EVAL_SEED_OFFSET, load_policy
-from qmarl.layout import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
+from qmarl.learn.trainer import Policy, build_models
+from qmarl.models.codec import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
+from qmarl.run.envpool import env_sizes
+from qmarl.run.evaluate import EVAL_SEED_OFFSET, load_policy
 from qmarl.runtime import configure_torch
 
 SEEDS = 20

@@ -47,8 +47,8 @@ def one_seed(args) -> dict:
     configure_torch()  # one thread, portable kernels: what the CLI runs
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.config import load_config
-    from qmarl.ctde import Trainer
-    from qmarl.evaluate import evaluate_policy
+    from qmarl.learn.trainer import Trainer
+    from qmarl.run.evaluate import evaluate_policy
 
     cfg = apply_overrides(load_config(config), sets)
     cfg.seed = seed

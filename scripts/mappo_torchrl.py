@@ -17,7 +17,7 @@ episode budget and evaluation protocol as ``qmarl train`` + ``qmarl evaluate``:
   ``--envs`` episodes in minibatches of ``--minibatch`` rounds;
 * budget: ``--episodes`` training episodes in total across all environments (300, as our
   schemes);
-* evaluation: ``qmarl.evaluate.evaluate_policy`` itself, 100 held-out episodes (reset seeds
+* evaluation: ``qmarl.run.evaluate.evaluate_policy`` itself, 100 held-out episodes (reset seeds
   ``EVAL_SEED_OFFSET + seed * 1009 + e``), greedy (argmax) and sampled, Table IV metrics from
   ``infos[agent]["factory"]["episode"]``.
 
@@ -114,7 +114,7 @@ def build(env, hidden: int, depth: int):
 
 class GreedyOrSampledActor:
     """``obs (N, O) -> logits (N, A)`` of the trained MultiAgentMLP, the interface our
-    evaluation (:class:`qmarl.rollout.Policy`) drives: argmax when greedy, else a seeded sample."""
+    evaluation (:class:`qmarl.run.rollout.Policy`) drives: argmax when greedy, else a seeded sample."""
 
     def __init__(self, actor_net):
         self.net = actor_net
@@ -136,7 +136,7 @@ def train_one(args, seed: int, out: Path, log) -> dict:
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     import factory3d
-    from qmarl.evaluate import evaluate_policy
+    from qmarl.run.evaluate import evaluate_policy
 
     torch.manual_seed(seed)
     rounds = factory3d.make_env(args.scenario, physics_cache="off", drive="abstract").horizon

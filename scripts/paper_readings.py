@@ -66,10 +66,10 @@ def part1() -> list[dict]:
 def evaluate(scheme: str, env: dict, episodes: int) -> dict:
     from qmarl.cli.common import env_factory
     from qmarl.config import TrainConfig
-    from qmarl.ctde import build_models
-    from qmarl.envpool import env_sizes
-    from qmarl.evaluate import evaluate_policy
+    from qmarl.learn.trainer import build_models
     from qmarl.reproduce import confidence_interval
+    from qmarl.run.envpool import env_sizes
+    from qmarl.run.evaluate import evaluate_policy
 
     cfg = TrainConfig(scheme=scheme, env=env).validate("paper_readings")
     make = env_factory(cfg)

@@ -15,7 +15,7 @@ that exist, so the protocol can be stopped and resumed, and every probe's row is
         --choose-from runs/protocol/abstract
 
 ``--round 2`` (the default) is the protocol's second round: the candidates of round 1 plus two
-with the planner as a teacher (``qmarl.teacher``), the choice among all of them on the same
+with the planner as a teacher (``qmarl.learn.teacher``), the choice among all of them on the same
 tuning seeds, the final table on seeds 40-44, which neither round looked at. ``--round 1``
 reproduces the first round (its final seeds 30-34).
 """
@@ -63,9 +63,9 @@ def task(args) -> dict:
     configure_torch()
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.config import TrainConfig, load_config
-    from qmarl.ctde import Trainer, build_models
-    from qmarl.envpool import env_sizes
-    from qmarl.evaluate import evaluate_policy
+    from qmarl.learn.trainer import Trainer, build_models
+    from qmarl.run.envpool import env_sizes
+    from qmarl.run.evaluate import evaluate_policy
 
     t0 = time.perf_counter()
     res = {"scheme": scheme, "candidate": candidate, "seed": seed, "drive": drive}
@@ -123,7 +123,7 @@ def play_teacher(args) -> str:
     configure_torch()
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.config import load_config
-    from qmarl.teacher import demonstrations
+    from qmarl.learn.teacher import demonstrations
 
     cfg = apply_overrides(load_config("configs/proposed.toml"), [f'env.drive="{drive}"', *TEACHER])
     cfg.seed, cfg.teacher_demos = seed, path

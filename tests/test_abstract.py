@@ -195,7 +195,7 @@ def test_cli_trains_evaluates_and_renders_the_abstract_factory(tmp_path, capsys)
 
 def test_the_learner_tells_the_paper_observation_from_the_full_one_by_the_state_size(tmp_path):
     from qmarl.errors import ConfigError
-    from qmarl.layout import FactoryLayout
+    from qmarl.models.codec import FactoryLayout
 
     # 12 AMRs, 3 warehouses: the paper's z (4 + 1 + 3 = 8) is as long as a full z with one
     # warehouse; the state (15 against 29) tells them apart

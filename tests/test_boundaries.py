@@ -20,7 +20,7 @@ def test_table_iv_keys_are_the_same_list_in_both_packages():
 
 def test_reward_terms_are_the_same_list_in_both_packages_and_sum_to_the_share():
     from factory3d.env.logistics import REWARD_TERMS as FACTORY_TERMS
-    from qmarl.layout import REWARD_TERMS
+    from qmarl.models.codec import REWARD_TERMS
 
     assert FACTORY_TERMS == REWARD_TERMS
     env = factory3d.make_env("lcd_factory", seed=3, episode_rounds=2)
@@ -64,7 +64,7 @@ def _learning_modules() -> list[str]:
 
 def test_learning_code_does_not_import_the_factory_when_loaded():
     modules = _learning_modules()
-    assert "qmarl.ctde" in modules and "qmarl.reproduce.orchestrate" in modules
+    assert "qmarl.learn.trainer" in modules and "qmarl.reproduce.orchestrate" in modules
     code = (
         "import importlib, sys\n"
         f"for name in {modules!r}:\n"

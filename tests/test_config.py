@@ -4,7 +4,7 @@ import pytest
 
 from qmarl.config import TrainConfig, dump_toml, load_config
 from qmarl.errors import ConfigError
-from qmarl.schemes import SCHEMES, get_scheme
+from qmarl.models.schemes import SCHEMES, get_scheme
 
 
 def test_paper_toml_states_table_ii_and_switches_every_option_off():

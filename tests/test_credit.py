@@ -1,17 +1,17 @@
 """Per-factor credit (``credit = "factors"``): each action factor is credited with the reward
-terms it moves (qmarl.layout.FACTOR_CREDIT), against a critic that predicts every term."""
+terms it moves (qmarl.models.codec.FACTOR_CREDIT), against a critic that predicts every term."""
 
 import functools
 
 import pytest
 import torch
 
-from qmarl.advantage import credit_matrix, factor_advantages, factor_log_probs, gae
 from qmarl.config import TrainConfig
-from qmarl.ctde import Trainer, build_models
 from qmarl.errors import ConfigError
-from qmarl.layout import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
-from qmarl.nets import count_parameters
+from qmarl.learn.advantage import credit_matrix, factor_advantages, factor_log_probs, gae
+from qmarl.learn.trainer import Trainer, build_models
+from qmarl.models.codec import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
+from qmarl.models.nets import count_parameters
 
 SIZES = [6, 8, 16, 8]
 LAYOUT = FactoryLayout.from_sizes(6, 8, 8)

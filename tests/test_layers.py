@@ -2,8 +2,9 @@
 below it, and no two modules import each other, directly or through others (every import
 counts: top-level, inside functions and under ``TYPE_CHECKING``)."""
 
-import ast
 from pathlib import Path
+
+from layering import find_cycle, graph, imports, modules
 
 import factory3d
 
@@ -13,33 +14,6 @@ LAYERS = ("core", "floorplan", "fleet", "rounds", "render", "env")
 CORE = {"factory3d.errors", "factory3d.numerics", "factory3d.palette"}
 
 
-def _modules() -> dict[str, Path]:
-    out = {}
-    for f in sorted(ROOT.rglob("*.py")):
-        parts = f.relative_to(ROOT.parent).with_suffix("").parts
-        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-        out[name] = f
-    return out
-
-
-def _imports(path: Path, modules: dict[str, Path]) -> set[str]:
-    """The factory3d modules a file imports (a ``from x import y`` of a submodule y counts as
-    importing x.y)."""
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names = [
-                f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
-                for a in node.names
-            ]
-        else:
-            continue
-        found |= {n for n in names if n in modules}
-    return found
-
-
 def _layer(module: str) -> str:
     if module in CORE:
         return "core"
@@ -47,9 +21,7 @@ def _layer(module: str) -> str:
 
 
 def _graph() -> dict[str, set[str]]:
-    modules = _modules()
-    # the package's own __init__ is the public API over every layer (its exports load lazily)
-    return {m: _imports(p, modules) - {m} for m, p in modules.items() if m != "factory3d"}
+    return graph(ROOT)
 
 
 def test_every_module_belongs_to_a_layer():
@@ -72,26 +44,8 @@ def test_modules_import_only_their_own_or_lower_layers():
 
 
 def test_factory3d_has_no_import_cycle():
-    graph = _graph()
-    state: dict[str, int] = {}  # 1: on the current path, 2: done
-    path: list[str] = []
-
-    def visit(m: str) -> list[str] | None:
-        state[m] = 1
-        path.append(m)
-        for d in sorted(graph.get(m, ())):
-            if state.get(d) == 1:
-                return path[path.index(d) :] + [d]
-            if d not in state and (cycle := visit(d)):
-                return cycle
-        state[m] = 2
-        path.pop()
-        return None
-
-    for m in sorted(graph):
-        if m not in state:
-            cycle = visit(m)
-            assert cycle is None, "import cycle: " + " -> ".join(cycle)
+    cycle = find_cycle(_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
 def test_the_checks_see_a_known_cycle_and_a_known_upward_import(tmp_path):
@@ -102,7 +56,7 @@ def test_the_checks_see_a_known_cycle_and_a_known_upward_import(tmp_path):
         "if TYPE_CHECKING:\n    from factory3d.rounds.physics import PhysicsRunner\n"
         "def f():\n    from factory3d.floorplan import planner\n"
     )
-    assert _imports(src, _modules()) == {
+    assert imports(src, modules(ROOT)) == {
         "factory3d.rounds.physics",
         "factory3d.floorplan.planner",
     }

@@ -13,8 +13,8 @@ import pytest
 
 from qmarl.cli.common import env_factory
 from qmarl.config import load_config
-from qmarl.ctde import Trainer
-from qmarl.evaluate import evaluate_policy
+from qmarl.learn.trainer import Trainer
+from qmarl.run.evaluate import evaluate_policy
 
 
 @pytest.mark.slow
@@ -31,7 +31,7 @@ def test_default_comp1_beats_the_random_walk_after_a_short_run(tmp_path):
     results = {}
     for name, actor in (("comp1", trainer.actor), ("comp4", None)):
         if actor is None:
-            from qmarl.nets import RandomActor
+            from qmarl.models.nets import RandomActor
 
             actor = RandomActor(8, 8)
         for greedy in (True, False):
@@ -46,9 +46,9 @@ def test_rule_beats_the_random_walk_on_every_held_out_episode(tmp_path):
     cfg = load_config("configs/rule.toml")
     cfg.env = cfg.env | {"episode_rounds": 6}
     env_fn = env_factory(cfg, physics_cache=str(tmp_path / "rounds.sqlite"))
-    from qmarl.ctde import build_models
-    from qmarl.envpool import env_sizes
-    from qmarl.nets import RandomActor
+    from qmarl.learn.trainer import build_models
+    from qmarl.models.nets import RandomActor
+    from qmarl.run.envpool import env_sizes
 
     env = env_fn()
     rule, _, _ = build_models(cfg, env_sizes(env))

@@ -6,12 +6,12 @@ import torch
 
 from factory3d import make_env
 from qmarl.config import TrainConfig
-from qmarl.ctde import build_models
-from qmarl.envpool import EnvPool
 from qmarl.errors import ConfigError, QmarlError
-from qmarl.evaluate import evaluate_policy
-from qmarl.nets import count_parameters
-from qmarl.schemes import get_scheme
+from qmarl.learn.trainer import build_models
+from qmarl.models.nets import count_parameters
+from qmarl.models.schemes import get_scheme
+from qmarl.run.envpool import EnvPool
+from qmarl.run.evaluate import evaluate_policy
 
 SIZES = (6, 8, 16, 8)  # the default plan: 6 AMRs, observation 8, state 16, 8 actions
 

@@ -17,9 +17,9 @@ ray = pytest.importorskip("ray")
 import factory3d  # noqa: E402
 from qmarl.cli import main  # noqa: E402
 from qmarl.config import TrainConfig  # noqa: E402
-from qmarl.ctde import Trainer  # noqa: E402
-from qmarl.envpool import EnvPool, init_ray  # noqa: E402
 from qmarl.errors import QmarlError  # noqa: E402
+from qmarl.learn.trainer import Trainer  # noqa: E402
+from qmarl.run.envpool import EnvPool, init_ray  # noqa: E402
 
 # the Ray workers unpickle this module's env constructors by value (tests/ is not importable
 # there)

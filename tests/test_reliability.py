@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from factory3d import ScenarioError
 from factory3d.floorplan.scenario import ASSETS, Scenario
-from qmarl.runlog import load_checkpoint
+from qmarl.run.rundir import load_checkpoint
 
 CONFIG = (
     '[train]\nscheme = "comp2"\nupdates = 6\ncheckpoint_every = 2\nseed = 3\n'

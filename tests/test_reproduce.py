@@ -8,8 +8,8 @@ import sys
 import pytest
 import torch
 
-from qmarl.encoding_experiment import target_function
 from qmarl.reproduce import confidence_interval
+from qmarl.reproduce.encoding import target_function
 
 TINY = [
     "--seeds",

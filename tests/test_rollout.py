@@ -1,4 +1,4 @@
-"""The one action rule and the one episode loop (qmarl.rollout), on the toy target game."""
+"""The one action rule and the one episode loop (qmarl.run.rollout), on the toy target game."""
 
 import os
 import time
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from qmarl.envpool import EnvPool
 from qmarl.errors import QmarlError
-from qmarl.nets import RandomActor
-from qmarl.rollout import Policy, choose_actions, rollout
-from qmarl.toy import TargetGame
+from qmarl.models.nets import RandomActor
+from qmarl.run.envpool import EnvPool
+from qmarl.run.rollout import Policy, choose_actions, rollout
+from qmarl.run.toy_env import TargetGame
 
 
 def test_choose_actions_greedy_is_argmax_and_sampled_follows_pi_with_its_generator():

@@ -1,4 +1,4 @@
-"""The planner as a teacher (qmarl.teacher): its demonstrations, cloning, kickstarting."""
+"""The planner as a teacher (qmarl.learn.teacher): its demonstrations, cloning, kickstarting."""
 
 import functools
 
@@ -8,11 +8,11 @@ import torch
 
 from factory3d import make_env
 from qmarl.config import TrainConfig
-from qmarl.ctde import Trainer, build_models
-from qmarl.envpool import EnvPool
 from qmarl.errors import ConfigError
-from qmarl.rollout import Policy, rollout
-from qmarl.teacher import TEACHER_SEED_OFFSET, cloning_loss, demonstrations, pretrain
+from qmarl.learn.teacher import TEACHER_SEED_OFFSET, cloning_loss, demonstrations, pretrain
+from qmarl.learn.trainer import Trainer, build_models
+from qmarl.run.envpool import EnvPool
+from qmarl.run.rollout import Policy, rollout
 
 ENV = {"drive": "abstract", "episode_rounds": 5}
 env_fn = functools.partial(make_env, "lcd_factory", **ENV)

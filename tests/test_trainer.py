@@ -10,11 +10,11 @@ import torch
 from cli_helpers import tiny_train
 
 from qmarl.config import TrainConfig
-from qmarl.ctde import Trainer, build_models, td_errors
-from qmarl.evaluate import evaluate_policy
-from qmarl.nets import count_parameters
-from qmarl.schemes import SCHEMES
-from qmarl.toy import TargetGame
+from qmarl.learn.trainer import Trainer, build_models, td_errors
+from qmarl.models.nets import count_parameters
+from qmarl.models.schemes import SCHEMES
+from qmarl.run.evaluate import evaluate_policy
+from qmarl.run.toy_env import TargetGame
 
 PAPER_COUNTS = {
     "proposed": 110,

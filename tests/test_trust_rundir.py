@@ -33,7 +33,7 @@ from factory3d.rounds.cache import CACHE_FILE, RoundCache, clear_memory
 from qmarl.cli import main
 from qmarl.config import TrainConfig
 from qmarl.errors import CheckpointError
-from qmarl.runlog import RunDir, load_checkpoint
+from qmarl.run.rundir import RunDir, load_checkpoint
 
 # the paper's own factory (no physics): each command below takes a second or two
 FAST = ("--drive", "abstract", "--physics-cache", "off")
@@ -523,7 +523,7 @@ def test_a_rename_is_followed_by_a_directory_fsync(tmp_path, monkeypatch):
 
 
 def test_curves_go_through_the_atomic_writer(tmp_path, monkeypatch, good_run):
-    import qmarl.runlog as runlog
+    import qmarl.run.rundir as runlog
 
     written = []
     real = runlog.atomic_write_bytes

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from qmarl.config import TrainConfig
-from qmarl.ctde import build_models
 from qmarl.errors import ConfigError
-from qmarl.layout import FactoryLayout
-from qmarl.nets import count_parameters
+from qmarl.learn.trainer import build_models
+from qmarl.models.codec import FactoryLayout
+from qmarl.models.nets import count_parameters
 
 SIZES = [6, 8, 16, 8]  # agents, observation, state, actions of the default floor plan
 LAYOUT = FactoryLayout.from_sizes(6, 8, 8)

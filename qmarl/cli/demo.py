@@ -40,7 +40,7 @@ def _train_and_evaluate(task) -> dict:
     of the run greedy and sampled (quietly: several of these run at once)."""
     from qmarl.cli.common import env_factory
     from qmarl.cli.evaluate import evaluate_run
-    from qmarl.ctde import Trainer
+    from qmarl.learn.trainer import Trainer
 
     scheme, run_dir, cfg, episodes = task
     if scheme != "proposed":
@@ -62,8 +62,8 @@ def run(args: argparse.Namespace) -> int:
     from qmarl.cli.common import env_factory, resolve_env
     from qmarl.cli.evaluate import LABELS
     from qmarl.config import default_config_path, load_config
-    from qmarl.ctde import Trainer
     from qmarl.errors import QmarlError
+    from qmarl.learn.trainer import Trainer
 
     if args.updates < 1 or args.eval_episodes < 1:
         raise QmarlError("--updates and --eval-episodes must be >= 1")

@@ -61,8 +61,8 @@ def evaluate_run(
     """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all.
     ``noise`` and ``shots`` put a quantum actor on a noisy device for this evaluation only."""
     from qmarl.cli.common import env_factory
-    from qmarl.envpool import env_sizes
-    from qmarl.evaluate import evaluate_policy, load_policy, summarize
+    from qmarl.run.envpool import env_sizes
+    from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
 
     def sizes_of(cfg):
         env = env_factory(cfg, **env_kwargs)()

@@ -113,10 +113,10 @@ def _env_and_policy(args: argparse.Namespace, speed: float):
     (the run's trained actor, or an untrained ``--scheme``)."""
     from qmarl.cli.common import env_factory
     from qmarl.config import TrainConfig
-    from qmarl.ctde import build_models
-    from qmarl.envpool import env_sizes
-    from qmarl.evaluate import load_policy
-    from qmarl.rollout import Policy
+    from qmarl.learn.trainer import build_models
+    from qmarl.run.envpool import env_sizes
+    from qmarl.run.evaluate import load_policy
+    from qmarl.run.rollout import Policy
 
     if args.run_dir:
         cfg, actor = load_policy(args.run_dir)
@@ -142,8 +142,8 @@ def _play(env, renderer, policy, episodes: int, seed: int, sink) -> float:
     renderer's frames during each round; returns the simulated seconds."""
     from tqdm import tqdm
 
-    from qmarl.envpool import EnvPool
-    from qmarl.rollout import Round, rollout
+    from qmarl.run.envpool import EnvPool
+    from qmarl.run.rollout import Round, rollout
 
     simulated = 0.0
     pool = EnvPool(lambda: env, 1, 0)  # the one environment, in this process

@@ -72,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--teacher",
-        help="none or planner: clone the look-ahead planner's choices first (qmarl.teacher; "
+        help="none or planner: clone the look-ahead planner's choices first (qmarl.learn.teacher; "
         "the tuned configs' default, docs/learning.md)",
     )
     p.add_argument(
@@ -130,7 +130,7 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 def run(args: argparse.Namespace) -> int:
     from factory3d import FactoryError
     from qmarl.cli.common import env_factory, log_physics, physics_cache_kwargs, resolve_env
-    from qmarl.ctde import Trainer
+    from qmarl.learn.trainer import Trainer
 
     cache = physics_cache_kwargs(args)
     cfg = resolve_config(args)

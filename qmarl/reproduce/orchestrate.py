@@ -139,7 +139,7 @@ def _fig6(out: Path, profile: Profile, runner, log) -> dict:
         by_enc: dict[str, list] = {}
         for (e, _, _), c in zip(calls, curves, strict=True):
             by_enc.setdefault(e, []).append(c)
-        from qmarl.encoding_experiment import summary
+        from qmarl.reproduce.encoding import summary
 
         fig6 = {"curves": by_enc, "final": summary(by_enc)}
         _store(out / "fig6.json", key, fig6)

@@ -12,9 +12,9 @@ from qmarl.runtime import configure_torch
 
 def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn: Callable) -> dict:
     """Train (or resume, or skip) one run and evaluate it greedily; returns its evaluation."""
-    from qmarl.ctde import Trainer
-    from qmarl.evaluate import evaluate_policy, load_policy, summarize
-    from qmarl.runlog import RunDir, checkpoint_updates
+    from qmarl.learn.trainer import Trainer
+    from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
+    from qmarl.run.rundir import RunDir, checkpoint_updates
 
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg = TrainConfig.from_dict(cfg_dict, run_dir)
@@ -47,9 +47,9 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
 def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, options: dict) -> dict:
     """Fig. 5: the trained proposed policy over ``rounds`` rounds in phases of input precision
     (``options`` carries the factory's precision schedule)."""
-    from qmarl.envpool import EnvPool
-    from qmarl.evaluate import load_policy
-    from qmarl.rollout import Policy, rollout
+    from qmarl.run.envpool import EnvPool
+    from qmarl.run.evaluate import load_policy
+    from qmarl.run.rollout import Policy, rollout
 
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg, actor = load_policy(run_dir)
@@ -67,7 +67,7 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
 
 def encoding_run(encoding: str, seed: int, steps: int) -> list[float]:
     """Fig. 6: one MSE curve of the state-encoding mini-experiment."""
-    from qmarl.encoding_experiment import run_encoding_experiment
+    from qmarl.reproduce.encoding import run_encoding_experiment
 
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     return run_encoding_experiment(encoding, seed, steps)

@@ -1,7 +1,7 @@
 """The planner as a teacher: behaviour cloning of its choices, before and beside the policy
 gradient (``[train] teacher = "planner"``; docs/learning.md, "The planner as a teacher").
 
-The ceiling scheme :class:`qmarl.planner.PlannerActor` plays ``teacher_episodes`` episodes of
+The ceiling scheme :class:`qmarl.models.lookahead.PlannerActor` plays ``teacher_episodes`` episodes of
 the run's factory (by default 5 % of the run's training episodes, on top of them); every
 decision it takes is one labelled example ``(z^n, a^n_*)``: the AMR's own observation and the
 action the planner chose for it with the whole state and its look-ahead. The learner's actor sees only ``z^n``, so what it can clone is the part of the
@@ -34,10 +34,10 @@ import numpy as np
 import torch
 
 from qmarl.config import TrainConfig
-from qmarl.envpool import EnvPool
 from qmarl.errors import ConfigError
 from qmarl.io import atomic_write_bytes
-from qmarl.rollout import Policy, rollout
+from qmarl.run.envpool import EnvPool
+from qmarl.run.rollout import Policy, rollout
 
 __all__ = ["TEACHER_SEED_OFFSET", "Demonstrations", "cloning_loss", "demonstrations"]
 
@@ -60,7 +60,7 @@ class Demonstrations:
 
 def teacher_meta(cfg: TrainConfig) -> dict:
     """The inputs the demonstrations of ``cfg`` are a function of."""
-    from qmarl.schemes import get_scheme
+    from qmarl.models.schemes import get_scheme
 
     seeds = [TEACHER_SEED_OFFSET + cfg.seed * 1009 + e for e in range(cfg.demonstration_episodes)]
     planner = get_scheme("planner").resolve(cfg.model.get("planner", {}))
@@ -80,7 +80,7 @@ def demonstrations(
     """The teacher's demonstrations for ``cfg``: read from ``path`` when it holds the ones of
     this config, else played (``cfg.demonstration_episodes`` planner episodes, with a progress
     bar when ``progress``) and written there (``path`` None: kept in memory only)."""
-    from qmarl.ctde import build_models
+    from qmarl.run.build import build_models
 
     meta = json.loads(json.dumps(teacher_meta(cfg)))  # as a file holds it (lists, not tuples)
     path = Path(path) if path is not None else None

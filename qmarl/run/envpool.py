@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from qmarl.errors import QmarlError
-from qmarl.layout import REWARD_TERMS
+from qmarl.models.codec import REWARD_TERMS
 
 __all__ = ["BACKENDS", "EnvPool", "env_sizes", "init_ray"]
 

@@ -7,8 +7,8 @@
 | comp2 | classical | classical, VDN | 76 + 31 = 107 |
 | comp3 | classical | classical, VDN | 20,952 + 19,993 = 40,945 |
 | comp4 | random walk | none | 0 |
-| rule | hand-written heuristic (:class:`qmarl.nets.RuleActor`) | none | 0 |
-| planner | look-ahead in the environment, the rule as base policy (:mod:`qmarl.planner`) | none | 0 |
+| rule | hand-written heuristic (:class:`qmarl.models.nets.RuleActor`) | none | 0 |
+| planner | look-ahead in the environment, the rule as base policy (:mod:`qmarl.models.lookahead`) | none | 0 |
 
 Those are the paper's networks (``configs/paper.toml``). The tuned configs (``credit =
 "factors"``, factored heads, comp1 ``critic_hidden = 2``) give proposed 54 + 54 = 108 (the
@@ -27,8 +27,9 @@ from dataclasses import dataclass
 from torch import nn
 
 from qmarl.errors import ConfigError
-from qmarl.layout import FactoryLayout
-from qmarl.nets import (
+from qmarl.models.codec import FactoryLayout
+from qmarl.models.lookahead import PlannerActor
+from qmarl.models.nets import (
     PRIORS,
     READOUTS,
     ClassicalActor,
@@ -40,7 +41,6 @@ from qmarl.nets import (
     RuleActor,
     VDNCritic,
 )
-from qmarl.planner import PlannerActor
 from qmarl.quantum.noise import NoiseModel
 
 __all__ = ["SCHEMES", "Scheme", "get_scheme"]
@@ -119,7 +119,7 @@ def _rule_actor(sizes: Sizes) -> RuleActor:
 
 def _with_prior(actor: nn.Module, sizes: Sizes, prior: str, weight: float) -> nn.Module:
     """``actor``, or with ``prior = "rule"`` the residual policy on the hand rule
-    (:class:`qmarl.nets.PriorActor`, weight ``prior_weight``)."""
+    (:class:`qmarl.models.nets.PriorActor`, weight ``prior_weight``)."""
     if prior not in PRIORS:
         raise ConfigError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
     return actor if prior == "none" else PriorActor(actor, _rule_actor(sizes), weight)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from qmarl.layout import FACTOR_CREDIT, REWARD_TERMS
+from qmarl.models.codec import FACTOR_CREDIT, REWARD_TERMS
 
 __all__ = [
     "agent_values",

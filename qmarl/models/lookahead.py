@@ -5,7 +5,7 @@ discounted return of the next ``depth + 1`` rounds,
 
     Q(s, a) = E[ r(s, a) + sum_{h=1..depth} gamma^h r(s_h, rule(z_h)) ],
 
-where the rounds after the first are played by the hand rule (:class:`qmarl.nets.RuleActor`,
+where the rounds after the first are played by the hand rule (:class:`qmarl.models.nets.RuleActor`,
 the *base policy* of a rollout algorithm) and the expectation is a mean over ``samples`` sampled
 futures (common random numbers: every candidate sees the same sampled draws). The search is
 coordinate ascent from the rule's own joint action: for each AMR in turn every one of its
@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from qmarl.errors import QmarlError
-from qmarl.nets import RuleActor
+from qmarl.models.nets import RuleActor
 
 __all__ = ["PlannerActor"]
 
@@ -36,7 +36,7 @@ class PlannerActor(nn.Module):
     """The ``planner`` scheme (see the module docstring). ``plan(env, obs)`` chooses a round's
     joint action; it has no parameters and no logits of its own."""
 
-    plans = True  # qmarl.rollout asks it for joint actions through plan(env, obs)
+    plans = True  # qmarl.run.rollout asks it for joint actions through plan(env, obs)
 
     def __init__(
         self,
