@@ -103,16 +103,16 @@ def train_once(
     MuJoCo and compile kernels), the metrics rows and the loop's env/actor/update split."""
     from qmarl.cli.common import env_factory
     from qmarl.config import default_config_path, load_config
+    from qmarl.learn.callbacks import Callback
     from qmarl.learn.trainer import Trainer
 
-    class Timed(Trainer):
-        def _record(self, row, board, update, state):
-            super()._record(row, board, update, state)
+    class Timed(Callback):
+        def on_update_end(self, trainer, update, row):
             if update == 0:
-                self.warm = dict(self.timing)
-                self.pids = self.pool.worker_pids()
+                self.warm = dict(trainer.timing)
+                self.pids = trainer.pool.worker_pids()
                 self.cpu0 = sum(map(cpu_seconds, self.pids))
-            if update + 1 == self.cfg.updates:
+            if update + 1 == trainer.cfg.updates:
                 self.cpu1 = sum(map(cpu_seconds, self.pids))
 
     cfg = load_config(args.config or default_config_path(args.scheme))
@@ -122,10 +122,11 @@ def train_once(
     env = {k: v for k, v in cfg.env.items() if k != "n_amrs"}  # the plan's own fleet
     cfg.env = env | {"scenario": args.scenario, "episode_rounds": args.rounds}
     env_fn = env_factory(cfg, physics_cache="off")
-    trainer = Timed(cfg, env_fn, out=None, log=lambda *a: None, progress=False)
+    timed = Timed()
+    trainer = Trainer(cfg, env_fn, out=None, log=lambda *a: None, progress=False, callbacks=[timed])
     rows = trainer.train()
-    timing = {k: v - trainer.warm[k] for k, v in trainer.timing.items()}
-    timing["worker_cpu"] = trainer.cpu1 - trainer.cpu0
+    timing = {k: v - timed.warm[k] for k, v in trainer.timing.items()}
+    timing["worker_cpu"] = timed.cpu1 - timed.cpu0
     return sum(timing.values()) - timing["worker_cpu"], rows, timing
 
 

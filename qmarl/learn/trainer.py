@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,8 +26,10 @@ import torch
 from qmarl.config import TrainConfig, dump_toml
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
-from qmarl.learn.advantage import factor_advantages, factor_log_probs, gae, td_errors
-from qmarl.learn.teacher import cloning_loss, demonstrations, minibatch
+from qmarl.learn.advantage import gae, td_errors
+from qmarl.learn.callbacks import Callback
+from qmarl.learn.losses import ActorLoss, CriticLoss
+from qmarl.learn.teacher import demonstrations
 from qmarl.learn.teacher import pretrain as pretrain_on_teacher
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.models.codec import FactoryLayout
@@ -56,8 +58,10 @@ class Trainer:
         out: str | Path | None = None,
         log: Callable = print,
         progress: bool = True,
+        callbacks: Sequence[Callback] = (),
     ):
         self.cfg, self.env_fn, self.log, self.progress = cfg, env_fn, log, progress
+        self.callbacks = list(callbacks)  # (qmarl.learn.callbacks)
         self.run = RunDir(out) if out is not None else None
         self._stop_signal: str | None = None
         self.stopped_by: str | None = None  # the signal that ended training early, if any
@@ -91,9 +95,13 @@ class Trainer:
                 self.run.start_metrics(start)
             self._describe(pool)
             self.demos = self._teacher(actor, gen, pretrain=start == 0)
+            self.critic_loss = CriticLoss(cfg, critic, target)
+            self.actor_loss = ActorLoss(cfg, actor, self.layout, self.demos, gen)
             self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
+            for cb in self.callbacks:
+                cb.on_train_start(self, start)
             bar = _progress(range(start, cfg.updates), cfg.updates, start, self.progress)
             try:
                 for update in bar:
@@ -106,6 +114,8 @@ class Trainer:
                     row = _row(update, cfg.envs, batch, infos, losses)
                     rows.append(row)
                     self._record(row, board, update, (actor, critic, target, opt_a, opt_c, gen))
+                    for cb in self.callbacks:
+                        cb.on_update_end(self, update, row)
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(reward=f"{row['total_reward']:.1f}")
                     if self._stop_signal:
@@ -117,6 +127,8 @@ class Trainer:
                     board.close()
             if self.run is not None:
                 self.plot(rows)
+            for cb in self.callbacks:
+                cb.on_train_end(self, rows)
             return rows
 
     def _teacher(self, actor, gen: torch.Generator, pretrain: bool):
@@ -213,78 +225,14 @@ class Trainer:
         if cfg.advantage == "gae":
             adv, returns = gae(self.critic, b, rewards, cfg.gamma, cfg.gae_lambda)
         for _ in range(cfg.epochs):
-            critic_loss, weight = self._critic_loss(b, rewards, adv, returns)
-            actor_loss, entropy, old_logp = self._actor_loss(b, weight, old_logp)
+            critic_loss, weight = self.critic_loss(b, rewards, adv, returns)
+            actor_loss, entropy, old_logp = self.actor_loss(b, weight, old_logp)
             self._step(critic_loss, actor_loss, opt_a, opt_c, update)
         return {
             "actor_loss": actor_loss.item(),
             "critic_loss": critic_loss.item(),
             "entropy": entropy.item(),
         }
-
-    def _critic_loss(self, b: dict, rewards, adv, returns):
-        """(critic loss, actor weight): ``sum_t y_t^2`` and ``y_t`` (td, eq. for L_critic), or
-        ``sum_t (V(s_t) - return_t)^2`` and the GAE advantage ``A_t`` (gae)."""
-        cfg = self.cfg
-        if cfg.advantage == "td":
-            y = td_errors(
-                self.critic,
-                self.target,
-                b["states"],
-                b["obs"],
-                rewards,
-                b["next_states"],
-                b["next_obs"],
-                b["dones"],
-                cfg.gamma,
-            )
-            return (y**2).sum(dim=0).mean(), y.detach()
-        t, k, n, o = b["obs"].shape
-        s, z = b["states"].reshape(t * k, -1), b["obs"].reshape(t * k, n, o)
-        if returns.dim() == 3:  # credit = factors: one value per reward term
-            v = self.critic.term_totals(s, z).reshape(t, k, -1)
-            return ((v - returns) ** 2).sum(dim=(0, 2)).mean(), factor_advantages(adv)
-        v = self.critic(s, z)
-        return ((v.reshape(t, k) - returns) ** 2).sum(dim=0).mean(), adv
-
-    def _actor_loss(self, b: dict, weight: torch.Tensor, old_logp):
-        """(actor loss, entropy, old log-probabilities): MAPG's
-        ``-sum_t sum_n weight_t log pi(a^n_t | z^n_t)`` (eq. for L_actor), or PPO's clipped
-        surrogate (``clip_ratio > 0``, ratios to the first epoch's ``old_logp``), minus the
-        entropy bonus."""
-        cfg = self.cfg
-        t, k, n, o = b["obs"].shape
-        factored = weight.dim() == 4  # credit = factors: (T, K, N, 3), one weight per factor
-        if cfg.normalize_advantage and weight.numel() > 1:
-            dims = tuple(range(weight.dim() - 1)) if factored else None
-            mean = weight.mean() if dims is None else weight.mean(dim=dims)
-            std = weight.std() if dims is None else weight.std(dim=dims)
-            weight = (weight - mean) / (std + 1e-8)
-        log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
-        actions = b["actions"].reshape(-1).long()
-        if factored:
-            logp = factor_log_probs(log_pi, actions, self.layout).reshape(t, k, n, -1)
-        else:
-            logp = log_pi.gather(1, actions[:, None]).reshape(t, k, n)
-        w = weight if weight.dim() >= 3 else weight[..., None]
-        if cfg.clip_ratio > 0:  # PPO's clipped surrogate; at epoch 0 its gradient is MAPG's
-            if old_logp is None:
-                old_logp = logp.detach()
-            ratio = torch.exp(logp - old_logp)
-            clipped = ratio.clamp(1 - cfg.clip_ratio, 1 + cfg.clip_ratio)
-            surrogate = torch.minimum(ratio * w, clipped * w)
-        else:
-            surrogate = w * logp
-        if factored:
-            surrogate = surrogate.sum(dim=-1)
-        actor_loss = -surrogate.sum(dim=(0, 2)).mean()
-        entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
-        if cfg.entropy_coef > 0:
-            actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
-        if cfg.teacher_weight > 0 and self.demos is not None:  # kickstarting (qmarl.learn.teacher)
-            batch = minibatch(*self.demos, cfg.teacher_batch, self.gen)
-            actor_loss = actor_loss + cfg.teacher_weight * cloning_loss(self.actor, *batch) * t * n
-        return actor_loss, entropy, old_logp
 
     def _step(self, critic_loss, actor_loss, opt_a, opt_c, update: int) -> None:
         """Backward both losses (finite, or a one-line error), clip the gradients, Adam steps."""
