@@ -114,7 +114,7 @@ def test_a_killed_ray_worker_is_replaced_and_the_episode_goes_on_with_the_same_b
             _same(local.step(actions), remote.step(actions))
         after = remote.worker_pids()
         assert after[0] != before[0] and after[1] == before[1]
-        assert remote._ray.replaced == 1
+        assert remote.runner.replaced == 1
     finally:
         local.close()
         remote.close()
@@ -164,7 +164,7 @@ def test_a_hung_ray_worker_is_taken_for_dead_after_worker_timeout_and_replaced(t
         assert not marker.exists()  # it did hang
         after = remote.worker_pids()
         assert after[0] == before[0] and after[1] != before[1]
-        assert remote._ray.replaced == 1
+        assert remote.runner.replaced == 1
     finally:
         local.close()
         remote.close()
