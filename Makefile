@@ -54,7 +54,7 @@ format: install
 
 bench: install
 	$(BIN)/python scripts/bench_quantum.py
-	$(BIN)/python scripts/bench_env.py
+	$(BIN)/python scripts/bench/bench_env.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -359,3 +359,24 @@ def dump_toml(cfg: TrainConfig) -> str:
     lines += ["", f"[model.{cfg.scheme}]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.model_options().items()]
     return "\n".join(lines) + "\n"
+
+
+def apply_overrides(cfg: TrainConfig, sets: list[str]) -> TrainConfig:
+    """``table.key=value`` overrides (the value in TOML) onto ``cfg``: ``train.*``, ``env.*``
+    and ``model.*`` (the scheme's options); the result validated."""
+    for item in sets:
+        key, _, raw = item.partition("=")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--set {item!r}: the value is not TOML ({exc})") from None
+        table, _, name = key.partition(".")
+        if table == "train":
+            setattr(cfg, name, value)
+        elif table == "env":
+            cfg.env = cfg.env | {name: value}
+        elif table == "model":
+            cfg.model = cfg.model | {cfg.scheme: cfg.model.get(cfg.scheme, {}) | {name: value}}
+        else:
+            raise ConfigError(f"--set {item!r}: the key must start with train., env. or model.")
+    return cfg.validate("--set")

@@ -6,7 +6,7 @@ The paper-sized circuits (8 qubits: 256 x 256 unitaries, batches of 6-12 agents 
 few hundred rows per update) are far below the size where torch's intra-op threads pay off:
 with a second process on the cores (the reproduction's parallel workers, any other run) two
 threads per process stall on each other and a training run is several times slower, and on a
-quiet machine one and two threads are level (``scripts/bench_train.py`` measures both side by
+quiet machine one and two threads are level (``scripts/bench/bench_train.py`` measures both side by
 side; docs/benchmarks.md has the table). So every ``qmarl`` process uses **one** thread unless
 the user says otherwise: ``qmarl --threads N COMMAND`` or ``$QMARL_THREADS`` (``0``: torch's
 own default, one per core).

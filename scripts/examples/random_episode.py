@@ -1,6 +1,6 @@
 """Run one random-policy episode of a scenario through the PettingZoo API and print Table IV.
 
-python scripts/random_episode.py [--scenario lcd_factory] [--drive planar|wheels] [--seed 0]
+python scripts/examples/random_episode.py [--scenario lcd_factory] [--drive planar|wheels] [--seed 0]
 """
 
 from __future__ import annotations

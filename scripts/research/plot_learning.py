@@ -1,6 +1,6 @@
 """Training curves (mean and 95 % CI over seeds) from learning_ablation.py summaries.
 
-    python scripts/plot_learning.py --out docs/learning/curves.png \\
+    python scripts/research/plot_learning.py --out docs/learning/curves.png \\
         "tuned proposed=runs/learning/tuned_proposed" "tuned comp3=runs/learning/tuned_comp3"
 
 Each curve is the per-update mean training reward; the x axis counts training episodes

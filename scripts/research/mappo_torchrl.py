@@ -26,7 +26,7 @@ the seeds' means, parameter counts and wall time per 100 training episodes; writ
 ``summary.json``, per-seed ``curve.csv`` / ``evaluation.json`` under ``--out`` and, with
 ``--curve-csv``, the training curve over seeds (episode, mean, ci).
 
-    python scripts/mappo_torchrl.py --seeds 3 --out runs/mappo \\
+    python scripts/research/mappo_torchrl.py --seeds 3 --out runs/mappo \\
         --curve-csv docs/learning/mappo_curve.csv
 """
 

@@ -1,15 +1,15 @@
 """Measurements behind docs/learning.md's diagnosis, one subcommand per cause.
 
-    python scripts/diagnose_learning.py returns     # discounted returns vs the critic's range
-    python scripts/diagnose_learning.py reward      # what QC and the large quantity cost
-    python scripts/diagnose_learning.py init        # how far from uniform untrained actors are
-    python scripts/diagnose_learning.py herding RUN_DIR [RUN_DIR ...]  # greedy vs sampled
-    python scripts/diagnose_learning.py factors     # where the rule's margin comes from
-    python scripts/diagnose_learning.py lightcone   # which inputs each readout qubit can see
-    python scripts/diagnose_learning.py capacity    # can each actor represent the rule at all?
-    python scripts/diagnose_learning.py quantity [RUN_DIR ...]  # the quantity's delayed credit
-    python scripts/diagnose_learning.py terms       # each factor's signal in each reward term
-    python scripts/diagnose_learning.py robustness RUN_DIR [RUN_DIR ...]  # Fig. 5 over seeds
+    python scripts/research/diagnose_learning.py returns     # discounted returns vs the critic's range
+    python scripts/research/diagnose_learning.py reward      # what QC and the large quantity cost
+    python scripts/research/diagnose_learning.py init        # how far from uniform untrained actors are
+    python scripts/research/diagnose_learning.py herding RUN_DIR [RUN_DIR ...]  # greedy vs sampled
+    python scripts/research/diagnose_learning.py factors     # where the rule's margin comes from
+    python scripts/research/diagnose_learning.py lightcone   # which inputs each readout qubit can see
+    python scripts/research/diagnose_learning.py capacity    # can each actor represent the rule at all?
+    python scripts/research/diagnose_learning.py quantity [RUN_DIR ...]  # the quantity's delayed credit
+    python scripts/research/diagnose_learning.py terms       # each factor's signal in each reward term
+    python scripts/research/diagnose_learning.py robustness RUN_DIR [RUN_DIR ...]  # Fig. 5 over seeds
 
 Every number is a mean over held-out evaluation seeds; the physics comes from the exact round
 cache when it is warm (``qmarl physics warm``), so each subcommand takes seconds to minutes.

@@ -14,7 +14,7 @@ Three parts, printed as markdown tables (and written as JSON with ``--json``):
 4. **How a quantity level maps to kilograms** (``p_min``, ``p_max``): the random walk and the
    rule with 1-2, 10-30 (ours) and 1-30 LCDs of 6 kg per trip.
 
-    python scripts/paper_readings.py --episodes 100 --json docs/reproduction/readings.json
+    python scripts/research/paper_readings.py --episodes 100 --json docs/reproduction/readings.json
 """
 
 from __future__ import annotations

@@ -9,9 +9,9 @@ way, beside the references (``rule``, ``planner``, ``comp4``: evaluated, never t
 Every (scheme, candidate, seed) result is a JSON file under ``--out``; a rerun skips the ones
 that exist, so the protocol can be stopped and resumed, and every probe's row is kept.
 
-    python scripts/tuning_protocol.py tune --drive abstract --out runs/protocol/abstract
-    python scripts/tuning_protocol.py final --drive abstract --out runs/protocol/abstract
-    python scripts/tuning_protocol.py final --drive planar --out runs/protocol/planar \\
+    python scripts/research/tuning_protocol.py tune --drive abstract --out runs/protocol/abstract
+    python scripts/research/tuning_protocol.py final --drive abstract --out runs/protocol/abstract
+    python scripts/research/tuning_protocol.py final --drive planar --out runs/protocol/planar \\
         --choose-from runs/protocol/abstract
 
 ``--round 2`` (the default) is the protocol's second round: the candidates of round 1 plus two
@@ -31,8 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from learning_ablation import apply_overrides  # noqa: E402
+from qmarl.config import apply_overrides  # noqa: E402
 
 LEARNERS = ("proposed", "comp1", "comp2", "comp3")
 REFERENCES = ("comp4", "rule", "planner")

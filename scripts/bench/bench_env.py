@@ -9,7 +9,7 @@ The raw baseline replays each round's recorded controls open-loop from the same 
 same way. The overhead ratio is round wall time / raw replay wall time for the same simulated
 time.
 
-    python scripts/bench_env.py [--rounds 6] [--sizes 6,12,24] [--repeats 3]
+    python scripts/bench/bench_env.py [--rounds 6] [--sizes 6,12,24] [--repeats 3]
 """
 
 from __future__ import annotations

@@ -14,9 +14,9 @@ physics cache, side by side in one run:
 Each cell is the median of ``--repeats`` runs; the ratio column compares a row with the first
 row (one thread, no debug images, alone). Warm the cache first (``qmarl physics warm``).
 
-    python scripts/bench_train.py [--config configs/proposed.toml] [--updates 50] [--repeats 3]
-    python scripts/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
-    python scripts/bench_train.py --drives --updates 50   # the abstract factory vs the planar drive
+    python scripts/bench/bench_train.py [--config configs/proposed.toml] [--updates 50] [--repeats 3]
+    python scripts/bench/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
+    python scripts/bench/bench_train.py --drives --updates 50   # the abstract factory vs the planar drive
 
 ``--drives`` compares the environment time per training episode of the paper's abstract
 factory (``--drive abstract``) with the planar drive's on a warm cache, on a cold one (a fresh

@@ -15,9 +15,9 @@ measured time per environment round (serial: it does not shrink with more worker
 "cores the workers got" is the workers' CPU time over the environment time: on a machine with a
 free core per worker it is N; where other work holds the cores it says how many they got.
 
-    python scripts/bench_distributed.py                        # a local Ray instance, 2 CPUs
-    python scripts/bench_distributed.py --two-node             # starts 2 `ray start` nodes here
-    python scripts/bench_distributed.py --address auto         # a cluster you started
+    python scripts/bench/bench_distributed.py                        # a local Ray instance, 2 CPUs
+    python scripts/bench/bench_distributed.py --two-node             # starts 2 `ray start` nodes here
+    python scripts/bench/bench_distributed.py --address auto         # a cluster you started
 """
 
 from __future__ import annotations

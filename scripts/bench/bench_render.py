@@ -2,7 +2,7 @@
 whole 30-round episode rendered by ``qmarl render`` with its default time-lapse, beside the
 old default (10 frames per simulated second) measured on a few rounds of the same run.
 
-    python scripts/bench_render.py [--frames 40] [--rounds 30] [--baseline-rounds 2]
+    python scripts/bench/bench_render.py [--frames 40] [--rounds 30] [--baseline-rounds 2]
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ then home. Round ``i`` of a configuration draws from ``default_rng([seed, i])``,
 versions of the controller) drive the same errands; ``--save FILE`` keeps every round's facts and
 ``--baseline FILE`` adds, per configuration, the travel-time cost on the rounds both runs drove.
 
-    python scripts/bench_fleet.py [--configs lcd_factory:planar:6,...] [--rounds 1000]
+    python scripts/bench/bench_fleet.py [--configs lcd_factory:planar:6,...] [--rounds 1000]
         [--workers 2] [--save now.json] [--baseline before.json]
 
 A configuration is ``plan:drive:amrs[:rounds[:first]]`` (its own round count overrides

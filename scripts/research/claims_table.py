@@ -4,7 +4,7 @@ Reads the ``results.json`` of ``qmarl reproduce --profile paper`` runs (one fold
 setting) and prints a markdown table: for every claim, whether it holds in that setting and the
 numbers behind it (greedy evaluation, mean +- 95 % CI across seeds).
 
-    python scripts/claims_table.py docs/reproduction/abstract-paper docs/reproduction/...
+    python scripts/research/claims_table.py docs/reproduction/abstract-paper docs/reproduction/...
 """
 
 from __future__ import annotations

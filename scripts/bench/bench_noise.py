@@ -20,7 +20,7 @@ noiseless and with ``[model.proposed] noise = "nisq"``, alternating in fresh pro
 training loop's time (env + actor + update, as the CLI reports them) and the projection of a
 1,000-episode run (500 updates: the start-up once, the loop scaled by 500 / U).
 
-    python scripts/bench_noise.py [--batches 12,360] [--repeats 7] [--dtype float32]
+    python scripts/bench/bench_noise.py [--batches 12,360] [--repeats 7] [--dtype float32]
         [--reference] [--train-updates 50] [--train-repeats 1] [--noise nisq]
 """
 
@@ -41,7 +41,7 @@ from qmarl.quantum.density import density_probs
 from qmarl.quantum.noise import NoiseModel
 from qmarl.quantum.paper import paper_circuit
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPLIT = re.compile(r"time env ([0-9.]+) s .*actor ([0-9.]+) s, update ([0-9.]+) s")
 
 

@@ -4,7 +4,7 @@ Prints one row: mean total reward with a 95 % confidence interval (Student t ove
 means), greedy and sampled, and the normalised score ``(R - R_comp4) / (R_rule - R_comp4)``
 when those references are given. Each run's metrics.csv and evaluation land in ``--out``.
 
-    python scripts/learning_ablation.py --config configs/proposed.toml --seeds 3 \\
+    python scripts/research/learning_ablation.py --config configs/proposed.toml --seeds 3 \\
         --set train.entropy_coef=0 --label "no entropy bonus" --out runs/ablation/no-entropy
 """
 
@@ -15,29 +15,12 @@ import json
 import multiprocessing as mp
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from qmarl.config import apply_overrides
 from qmarl.reproduce import confidence_interval as mean_ci
-
-
-def apply_overrides(cfg, sets: list[str]):
-    """``table.key=value`` (TOML value) onto a TrainConfig: train.*, env.*, model.*."""
-    for item in sets:
-        key, _, raw = item.partition("=")
-        value = tomllib.loads(f"v = {raw}")["v"]
-        table, _, name = key.partition(".")
-        if table == "train":
-            setattr(cfg, name, value)
-        elif table == "env":
-            cfg.env = cfg.env | {name: value}
-        elif table == "model":
-            cfg.model = cfg.model | {cfg.scheme: cfg.model.get(cfg.scheme, {}) | {name: value}}
-        else:
-            raise SystemExit(f"--set {item!r}: the key must start with train., env. or model.")
-    return cfg.validate("--set")
 
 
 def one_seed(args) -> dict:

@@ -8,11 +8,11 @@ runs (``--classical``) have no circuit: evaluated once, they are flat references
 written after every evaluation (``--out``: noise_study.json, atomically), so a stopped study
 loses nothing; ``--combine`` merges earlier JSON files and redraws.
 
-    python scripts/noise_study.py runs/a/proposed_s0 runs/a/proposed_s1 ... \\
+    python scripts/research/noise_study.py runs/a/proposed_s0 runs/a/proposed_s1 ... \\
         --classical runs/b/comp2_s0 ... --episodes 100 --shots 0,1024,128,16 --out docs/noise
-    python scripts/noise_study.py runs/c/proposed_s0 ... --label "proposed, trained at p=0.1" \\
+    python scripts/research/noise_study.py runs/c/proposed_s0 ... --label "proposed, trained at p=0.1" \\
         --rates 0,0.1 --shots 0 --out docs/noise/trained
-    python scripts/noise_study.py --combine docs/noise/noise_study.json docs/noise/trained/... \\
+    python scripts/research/noise_study.py --combine docs/noise/noise_study.json docs/noise/trained/... \\
         --out docs/noise
 """
 

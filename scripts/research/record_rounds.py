@@ -9,8 +9,8 @@ SHA-256 of their bytes; floats as ``float.hex``) and the SHA-256 of every contro
 ``ctrl`` vector (the runner's ``control_log``), so a comparison names the first tick at which
 two controllers differ.
 
-    python scripts/record_rounds.py record FILE [--configs plan:drive:amrs:rounds,...]
-    python scripts/record_rounds.py compare FILE
+    python scripts/research/record_rounds.py record FILE [--configs plan:drive:amrs:rounds,...]
+    python scripts/research/record_rounds.py compare FILE
 
 ``compare`` re-simulates the configurations stored in FILE and exits non-zero on the first
 difference.
