@@ -70,7 +70,7 @@ class TrainConfig:
     grad: str = "backprop"
     """gradients of the quantum circuits: backprop (autograd) or parameter_shift"""
     gamma: float = 0.99
-    """discount factor"""
+    """discount factor (the paper gives none: our reading, docs/model.md)"""
     actor_lr: float = 1e-2
     """Adam learning rate of the actor"""
     critic_lr: float = 1e-3
@@ -78,7 +78,8 @@ class TrainConfig:
     weight_decay: float = 1e-5
     """Adam weight decay"""
     target_update: int = 10
-    """updates between copies of the critic into the target critic (advantage = td)"""
+    """updates between copies of the critic into the target critic (advantage = td; the paper
+    gives no period: our reading, docs/model.md)"""
     checkpoint_every: int = 1
     """updates between checkpoints (a checkpoint of these models is a few kB)"""
     normalize_advantage: bool = False
