@@ -28,8 +28,9 @@ from qmarl.cli.common import env_factory
 from qmarl.config import TrainConfig
 from qmarl.learn.trainer import Policy, build_models
 from qmarl.models.codec import FACTOR_CREDIT, REWARD_TERMS, FactoryLayout
-from qmarl.run.envpool import env_sizes
+from qmarl.run.envpool import EnvPool, env_sizes
 from qmarl.run.evaluate import EVAL_SEED_OFFSET, load_policy
+from qmarl.run.rollout import rollout
 from qmarl.runtime import configure_torch
 
 SEEDS = 20
@@ -37,35 +38,25 @@ SEEDS = 20
 
 def play(env, choose, seeds=SEEDS, gamma=0.99, offset=EVAL_SEED_OFFSET, rng_offset=0):
     """Episodes of ``choose(obs (N, O), rng) -> actions`` (reset seed ``offset + e``, action
-    rng seeded ``rng_offset + e``); per episode the total reward, the discounted return at
+    rng seeded ``rng_offset + e``), played by the project's one episode loop
+    (:func:`qmarl.run.rollout.rollout`); per episode the total reward, the discounted return at
     t = 0 and t = T/2, and per round the observations, actions and each AMR's reward share."""
     out = []
+    pool = EnvPool(lambda: env, 1)  # (not closed: the caller's env plays on)
     for e in range(seeds):
         rng = np.random.default_rng(rng_offset + e)
-        obs, _ = env.reset(seed=offset + e)
-        rewards, xs, acts, shares, terms = [], [], [], [], []
-        while env.agents:
-            x = np.stack([obs[a] for a in env.possible_agents])
-            a = np.asarray(choose(x, rng))
-            xs.append(x)
-            acts.append(a)
-            obs, r, _, _, infos = env.step(
-                {ag: int(a[k]) for k, ag in enumerate(env.possible_agents)}
-            )
-            rewards.append(r[env.possible_agents[0]])
-            shares.append([infos[ag]["reward_share"] for ag in env.possible_agents])
-            terms.append([list(infos[ag]["reward_terms"].values()) for ag in env.possible_agents])
-        r = np.asarray(rewards)
+        ep = rollout(pool, None, [offset + e], remote=lambda flat, rng=rng: choose(flat, rng))
+        r = ep.stacked("rewards")[:, 0]
         disc = [sum(gamma**i * x for i, x in enumerate(r[t:])) for t in (0, len(r) // 2)]
         out.append(
             {
                 "total": r.sum(),
                 "G0": disc[0],
                 "Gmid": disc[1],
-                "obs": np.array(xs),
-                "actions": np.array(acts),
-                "shares": np.array(shares),
-                "terms": np.array(terms),
+                "obs": ep.stacked("obs")[:, 0],
+                "actions": ep.stacked("actions")[:, 0],
+                "shares": ep.stacked("shares")[:, 0],
+                "terms": ep.stacked("terms")[:, 0],
             }
         )
     return out
