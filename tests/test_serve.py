@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 pytest.importorskip("fastapi")
-pytest.importorskip("uvicorn")
+pytest.importorskip("httptools")
 
 from qmarl.client import PolicyClient, free_port  # noqa: E402
-from qmarl.ctde import Policy  # noqa: E402
 from qmarl.errors import QmarlError  # noqa: E402
-from qmarl.evaluate import load_policy  # noqa: E402
+from qmarl.run.evaluate import load_policy  # noqa: E402
+from qmarl.run.rollout import Policy  # noqa: E402
 
-TOKEN = "s3cret-token"
+TOKEN = "s3cret-token-of-the-tests"
 
 
 @pytest.fixture(scope="module")
@@ -207,8 +207,8 @@ def test_committed_openapi_schema_matches_the_server(server):
 
     url, _ = server
     committed = json.loads((Path(__file__).parent.parent / "docs" / "openapi.json").read_text())
-    with urllib.request.urlopen(url + "/openapi.json", timeout=10) as resp:
-        live = json.loads(resp.read())
+    code, live = _raw(url, "/openapi.json", None, method="GET")  # behind the token, too
+    assert code == 200, live
     assert (
         sorted(committed["paths"])
         == sorted(live["paths"])

@@ -18,12 +18,12 @@ import torch
 from cli_helpers import tiny_train
 
 pytest.importorskip("fastapi")
-pytest.importorskip("uvicorn")
+pytest.importorskip("httptools")
 
 from qmarl.cli import main  # noqa: E402
 from qmarl.client import PolicyClient, free_port  # noqa: E402
-from qmarl.ctde import Policy  # noqa: E402
-from qmarl.evaluate import load_policy  # noqa: E402
+from qmarl.run.evaluate import load_policy  # noqa: E402
+from qmarl.run.rollout import Policy  # noqa: E402
 from qmarl.serve import MicroBatcher  # noqa: E402
 
 

@@ -1,14 +1,16 @@
-"""``qmarl serve``: serve a trained run's actor over HTTP (FastAPI + uvicorn, extra ``serve``)."""
+"""``qmarl serve``: serve a trained run's actor over HTTP(S) (FastAPI + httptools, extra ``serve``)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from qmarl.errors import QmarlError
 
 MAX_PROCESSES = 64
 MAX_RESTARTS = 10  # per server process, before qmarl serve gives up
+MIN_TOKEN_LENGTH = 16
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,8 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument(
-        "--token-file", default=None, help="require 'Authorization: Bearer <token>' from this file"
+        "--token-file",
+        default=None,
+        help=f"require 'Authorization: Bearer <token>' on every path (the docs too), the token "
+        f"from this file: one word of at least {MIN_TOKEN_LENGTH} printable ASCII characters",
     )
+    p.add_argument("--tls-cert", default=None, help="serve HTTPS: this PEM certificate (chain)")
+    p.add_argument("--tls-key", default=None, help="the PEM private key of --tls-cert")
     p.add_argument(
         "--max-batch", type=int, default=1024, help="largest batch of observations per forward"
     )
@@ -31,10 +38,47 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"server processes behind the one port (SO_REUSEPORT), each batching the requests "
         f"of its connections; 1..{MAX_PROCESSES} (default 1)",
     )
+    from qmarl.serve.limits import Limits  # a dataclass: qmarl --help stays quick
+
+    d = Limits()
+    p.add_argument(
+        "--header-timeout",
+        type=float,
+        default=d.header_timeout,
+        help="seconds a connection has to send a request's headers (from opening, or from its "
+        f"previous answer), and then its body; then it is closed (default {d.header_timeout:g})",
+    )
+    p.add_argument(
+        "--max-body-bytes",
+        type=int,
+        default=d.max_body_bytes,
+        help=f"largest request body, counted as it arrives; 413 past it (default {d.max_body_bytes})",
+    )
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        default=d.max_connections,
+        help=f"open connections per server process (default {d.max_connections})",
+    )
+    p.add_argument(
+        "--max-client-connections",
+        type=int,
+        default=d.max_client_connections,
+        help="open connections from one client address per server process "
+        f"(default {d.max_client_connections})",
+    )
+    p.add_argument(
+        "--shutdown-timeout",
+        type=float,
+        default=d.shutdown_timeout,
+        help="seconds answers in progress get on SIGTERM before the connections close "
+        f"(default {d.shutdown_timeout:g})",
+    )
     p.set_defaults(run=run)
 
 
-def read_token(path: str | None) -> str | None:
+def read_token(path: str | None, min_length: int = 1) -> str | None:
+    """The bearer token in file ``path`` (one word of printable ASCII), or None without one."""
     if path is None:
         return None
     p = Path(path)
@@ -43,16 +87,94 @@ def read_token(path: str | None) -> str | None:
     token = p.read_text().strip()
     if not token or any(c.isspace() for c in token):
         raise QmarlError(f"{path}: the token must be one non-empty word")
+    if not (token.isascii() and token.isprintable()):
+        raise QmarlError(f"{path}: the token must be printable ASCII (it goes in an HTTP header)")
+    if len(token) < min_length:
+        raise QmarlError(
+            f"{path}: the token has {len(token)} characters, it needs at least {min_length} "
+            "characters (e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))')"
+        )
     return token
+
+
+def tls_context(cert: str | None, key: str | None):
+    """The server's TLS context of a PEM certificate and key, or None for plain HTTP."""
+    if cert is None and key is None:
+        return None
+    if cert is None or key is None:
+        raise QmarlError("--tls-cert and --tls-key go together")
+    import ssl
+
+    for path in (cert, key):
+        if not Path(path).is_file():
+            raise QmarlError(f"{path}: not found")
+    ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    try:
+        ctx.load_cert_chain(cert, key)
+    except (ssl.SSLError, OSError) as exc:
+        reason = getattr(exc, "reason", None) or exc.strerror or str(exc)
+        raise QmarlError(
+            f"{cert}, {key}: cannot load them as a TLS certificate and its key ({reason})"
+        ) from None
+    return ctx
+
+
+def exposure_warnings(host: str, token: str | None, tls) -> list[str]:
+    """What to warn of when ``host`` is reachable from beyond this machine."""
+    import ipaddress
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        loopback = all(ipaddress.ip_address(i[4][0].split("%")[0]).is_loopback for i in infos)
+    except (socket.gaierror, ValueError):
+        return []  # listen() says what is wrong with it
+    if loopback:
+        return []
+    if token is None:
+        return [
+            f"--host {host} is not loopback and there is no --token-file: anyone who can reach "
+            "the port can ask the policy"
+        ]
+    if tls is None:
+        return [
+            f"--host {host} is not loopback and there is no --tls-cert: the bearer token "
+            "crosses the network in clear text"
+        ]
+    return []
+
+
+def server_limits(args: argparse.Namespace):
+    """The server's :class:`~qmarl.serve.limits.Limits` of the command line, each checked."""
+    from qmarl.serve.limits import Limits
+
+    for flag, value, low in [
+        ("--header-timeout", args.header_timeout, 0.0),
+        ("--max-body-bytes", args.max_body_bytes, 0),
+        ("--max-connections", args.max_connections, 0),
+        ("--max-client-connections", args.max_client_connections, 0),
+    ]:
+        if not value > low:  # NaN too
+            raise QmarlError(f"{flag} must be > {low:g}, got {value}")
+    if not args.shutdown_timeout >= 0:
+        raise QmarlError(f"--shutdown-timeout must be >= 0, got {args.shutdown_timeout}")
+    return Limits(
+        max_body_bytes=args.max_body_bytes,
+        header_timeout=args.header_timeout,
+        max_connections=args.max_connections,
+        max_client_connections=args.max_client_connections,
+        shutdown_timeout=args.shutdown_timeout,
+    )
 
 
 def load_served(run_dir: str, device: str = "cpu"):
     """``(actor, meta, decode, agents)`` of a run directory: what :func:`create_app` serves."""
     from qmarl import __version__
     from qmarl.cli.common import env_factory
-    from qmarl.evaluate import load_policy
-    from qmarl.nets import count_parameters
-    from qmarl.runlog import checkpoint_updates, load_checkpoint
+    from qmarl.models.nets import count_parameters
+    from qmarl.run.evaluate import load_policy
+    from qmarl.run.rundir import checkpoint_updates, load_checkpoint
 
     cfg, actor = load_policy(run_dir, device=device)
     env = env_factory(cfg)()
@@ -104,39 +226,23 @@ def listen(host: str, port: int, reuse_port: bool):
     return sock
 
 
-def _serve(app, sock) -> None:
+def _serve(app, sock, limits, tls) -> None:
     import gc
 
-    import uvicorn
+    from qmarl.serve.server import serve
 
-    from qmarl.serve import fast_protocol
-
-    config = uvicorn.Config(
-        app.state.asgi,
-        log_level="warning",
-        limit_concurrency=2048,
-        access_log=False,
-        server_header=False,
-        proxy_headers=False,
-        http=fast_protocol(app),
-    )
     # the objects built so far (torch, the factory, the app) live as long as the server: keep
     # them out of the cyclic collector, whose full passes over them were the latency tail
     gc.collect()
     gc.freeze()
-    uvicorn.Server(config).run(sockets=[sock])
+    serve(app.state.asgi, sock, limits, tls)
 
 
-def _serve_child(served, args, token, stats, slot, sock) -> None:
-    import signal
-
-    from qmarl.serve import create_app
-
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the supervisor's handlers
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+def _app(served, args, token, stats=None, slot: int = 0):
+    from qmarl.serve.app import create_app
 
     actor, meta, decode, agents = served
-    app = create_app(
+    return create_app(
         actor,
         meta,
         decode,
@@ -147,25 +253,34 @@ def _serve_child(served, args, token, stats, slot, sock) -> None:
         args.max_wait_ms,
         stats=stats,
         slot=slot,
+        max_body_bytes=args.max_body_bytes,
     )
-    _serve(app, sock)
 
 
-def _supervise(served, args, token, socks) -> None:
+def _serve_child(served, args, token, limits, tls, stats, slot, sock) -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the supervisor's (the server sets its own)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _serve(_app(served, args, token, stats, slot), sock, limits, tls)
+
+
+def _supervise(served, args, token, limits, tls, socks) -> None:
     """Fork one server process per socket; restart one that dies (killed, crashed), stop all on
     SIGTERM or SIGINT, or when one exits cleanly (it was asked to stop)."""
     import multiprocessing as mp
     import signal
-    import sys
     from multiprocessing.connection import wait
 
-    from qmarl.serve import shared_stats
+    from qmarl.serve.batcher import shared_stats
 
     ctx = mp.get_context("fork")
     stats = shared_stats(len(socks))
 
     def start(k: int):
-        p = ctx.Process(target=_serve_child, args=(served, args, token, stats, k, socks[k]))
+        p = ctx.Process(
+            target=_serve_child, args=(served, args, token, limits, tls, stats, k, socks[k])
+        )
         p.start()
         return p
 
@@ -203,41 +318,78 @@ def _supervise(served, args, token, socks) -> None:
     except KeyboardInterrupt:
         stop()
     finally:
-        for p in procs.values():
-            p.join(10)
+        for p in procs.values():  # each has limits.shutdown_timeout to finish its answers
+            p.join(limits.shutdown_timeout + 5)
             if p.is_alive():
                 p.kill()
+
+
+def _file_limit(limits) -> None:
+    """Raise this process's open-file limit to what ``limits`` may hold, or say it cannot."""
+    import resource
+
+    want = limits.max_connections + 256  # the connections, and torch's and the logs' files
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        if new < want:
+            _warn(
+                f"the open-file limit ({hard}) holds fewer than --max-connections "
+                f"{limits.max_connections}: connections beyond it wait to be accepted"
+            )
+
+
+def _warn(message: str) -> None:
+    print(f"qmarl serve: warning: {message}", file=sys.stderr, flush=True)
+
+
+def _log_to_stderr() -> None:
+    """The server's own log lines (refused connections, internal errors) as one-liners."""
+    import logging
+
+    class OneLine(logging.Formatter):
+        def format(self, record: logging.LogRecord) -> str:
+            return f"qmarl serve: {record.levelname.lower()}: {record.getMessage()}"
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(OneLine())
+    log = logging.getLogger("qmarl.serve")
+    log.addHandler(handler)
+    log.setLevel(logging.WARNING)
+    log.propagate = False
 
 
 def run(args: argparse.Namespace) -> int:
     from importlib.util import find_spec
 
-    if find_spec("uvicorn") is None or find_spec("fastapi") is None:
+    if find_spec("httptools") is None or find_spec("fastapi") is None:
         raise QmarlError(
-            "qmarl serve needs FastAPI and uvicorn: pip install 'qmarl-factory[serve]'"
+            "qmarl serve needs FastAPI and httptools: pip install 'qmarl-factory[serve]'"
         )
     if not 0 < args.port < 65536:
         raise QmarlError(f"--port must be in 1..65535, got {args.port}")
     if not 1 <= args.processes <= MAX_PROCESSES:
         raise QmarlError(f"--processes must be in 1..{MAX_PROCESSES}, got {args.processes}")
-    token = read_token(args.token_file)
+    limits = server_limits(args)
+    token = read_token(args.token_file, MIN_TOKEN_LENGTH)
+    tls = tls_context(args.tls_cert, args.tls_key)
+    for warning in exposure_warnings(args.host, token, tls):
+        _warn(warning)
     served = load_served(args.run_dir, args.device)
     if args.processes > 1:  # the port must be free, not another server's SO_REUSEPORT group
         listen(args.host, args.port, False).close()
     socks = [listen(args.host, args.port, args.processes > 1) for _ in range(args.processes)]
+    _file_limit(limits)
+    _log_to_stderr()
+    scheme = "http" if tls is None else "https"
     print(
-        f"serving {args.run_dir} on http://{args.host}:{args.port} with {args.processes} "
+        f"serving {args.run_dir} on {scheme}://{args.host}:{args.port} with {args.processes} "
         "process(es) (POST /act, /act_batch; GET /policy, /health)",
         flush=True,
     )
     if args.processes == 1:
-        from qmarl.serve import create_app
-
-        actor, meta, decode, agents = served
-        app = create_app(
-            actor, meta, decode, agents, token, args.device, args.max_batch, args.max_wait_ms
-        )
-        _serve(app, socks[0])
+        _serve(_app(served, args, token), socks[0], limits, tls)
     else:
-        _supervise(served, args, token, socks)
+        _supervise(served, args, token, limits, tls, socks)
     return 0
