@@ -7,6 +7,8 @@ never has two requests in flight). Reports throughput, p50/p99 latency, errors, 
 the server formed (from ``GET /health``) and where the CPU went during each wave: the server's
 processes, this load generator, and the whole machine (other work on it included), each as a
 share of all cores. Several ``--processes`` values are measured one after the other in one run.
+The robots all come from one address, so the server is started with a per-client connection
+limit above their number and a header timeout longer than their connecting takes.
 
     python scripts/load_test.py RUN_DIR [--robots 6,60,600] [--processes 1,2] [--rounds 20]
         [--baseline OLD_CHECKOUT]
@@ -144,15 +146,17 @@ async def wave(port: int, n: int, rounds: int, seconds: float) -> dict:
 
 
 def start_server(
-    run_dir: str, processes: int, source: str | None = None
+    run_dir: str, processes: int, source: str | None = None, robots: int = 1024
 ) -> tuple[subprocess.Popen, PolicyClient]:
-    """``qmarl serve`` on a free port; ``source``: the qmarl of another checkout (its root)."""
+    """``qmarl serve`` on a free port for up to ``robots`` robots of this machine; ``source``:
+    the qmarl of another checkout (its root)."""
     port = free_port()
     cmd = [sys.executable, "-m", "qmarl", "serve", os.path.abspath(run_dir), "--port", str(port)]
     env = dict(os.environ)
     if source is None:
-        cmd += ["--processes", str(processes)]
-    else:  # an older server may not know --processes
+        cmd += ["--processes", str(processes), "--max-client-connections", str(robots + 16)]
+        cmd += ["--max-connections", str(max(4096, robots + 64)), "--header-timeout", "120"]
+    else:  # an older server may know neither --processes nor the limits
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [source, env.get("PYTHONPATH")]))
     # (python -m puts the working directory first on the path: run from the source's root)
     server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env=env, cwd=source)
@@ -197,8 +201,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     configs = [(1, args.baseline)] if args.baseline else []
     configs += [(int(v), None) for v in args.processes.split(",")]
+    most = max(int(v) for v in args.robots.split(","))
     for processes, source in configs:
-        server, client = start_server(args.run_dir, processes, source)
+        server, client = start_server(args.run_dir, processes, source, most)
         label = f"{processes} (baseline)" if source else str(processes)
         port = int(client.url.rsplit(":", 1)[1])
         try:

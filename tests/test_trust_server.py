@@ -315,6 +315,71 @@ def test_sigterm_stops_a_server_holding_half_sent_connections(run_dir, tmp_path)
     assert code == 0, s.stderr()
 
 
+class _Unread:
+    """A transport whose client reads nothing: its buffer is full after the first write."""
+
+    def __init__(self, protocol):
+        self.protocol, self.writes, self.reading, self.aborted, self.closing = protocol, 0, 1, 0, 0
+
+    def get_extra_info(self, name, default=None):
+        return ("10.0.0.1", 40000) if name in ("peername", "sockname") else default
+
+    def write(self, data) -> None:
+        self.writes += 1
+        if self.writes == 1:
+            self.protocol.pause_writing()
+
+    def pause_reading(self) -> None:
+        self.reading = False
+
+    def resume_reading(self) -> None:
+        self.reading = True
+
+    def is_closing(self) -> bool:
+        return bool(self.closing)
+
+    def can_write_eof(self) -> bool:
+        return False
+
+    def close(self) -> None:  # what is buffered would go out first: the client reads nothing
+        self.closing = True
+
+    def abort(self) -> None:
+        self.aborted = self.closing = True
+        self.protocol.connection_lost(None)
+
+
+def test_a_client_that_reads_no_answers_is_given_up_after_the_header_timeout():
+    import asyncio
+
+    from qmarl.serve.limits import Limits
+    from qmarl.serve.server import _Connection, _Server, _Slot
+
+    async def app(scope, receive, send):  # an answer in two parts
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"x" * 100, "more_body": True})
+        await send({"type": "http.response.body", "body": b"y" * 100})
+
+    async def go():
+        server = _Server(app, Limits(header_timeout=0.05), None)
+        assert server.admit("10.0.0.1") is None
+        conn = _Connection(server, _Slot(server, "10.0.0.1"))
+        transport = _Unread(conn)
+        conn.connection_made(transport)
+        conn.data_received(b"GET /big HTTP/1.1\r\nHost: x\r\n\r\n")
+        for _ in range(WAIT * 100):  # the answer's first part is written, then it waits
+            if transport.aborted:
+                break
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.01)
+        return server, conn, transport
+
+    server, conn, transport = asyncio.run(go())
+    assert transport.writes == 1 and transport.reading is False  # nothing more read from it
+    assert transport.aborted, "a client that reads nothing holds its connection"
+    assert server.open == 0 and conn.exchange is None  # its slot is free, the app is done
+
+
 def _self_signed(tmp: Path) -> tuple[Path, Path]:
     """A certificate for 127.0.0.1 and its key, made with the openssl command line."""
     openssl = shutil.which("openssl")
@@ -334,8 +399,9 @@ def _self_signed(tmp: Path) -> tuple[Path, Path]:
 
 def test_tls_carries_the_token_and_plain_http_is_not_answered(run_dir, tmp_path):
     cert, key = _self_signed(tmp_path)
-    flags = ("--tls-cert", str(cert), "--tls-key", str(key))
+    flags = ("--tls-cert", str(cert), "--tls-key", str(key), "--header-timeout", "2")
     with serving(run_dir, tmp_path, *flags, token=TOKEN, scheme="https", cafile=str(cert)) as s:
+        silent = _connect(s.port)  # opens TCP, never starts its TLS handshake
         client = PolicyClient(s.url, TOKEN, timeout=WAIT, cafile=str(cert))
         assert client.act([0.1] * 8)["action"] in range(client.policy()["actions"])
         with pytest.raises(QmarlError, match="HTTP 401"):
@@ -346,6 +412,8 @@ def test_tls_carries_the_token_and_plain_http_is_not_answered(run_dir, tmp_path)
         ctx = ssl.create_default_context(cafile=str(cert))
         with ctx.wrap_socket(_connect(s.port), server_hostname="127.0.0.1") as tls:
             assert _request(s.port, _act(token=TOKEN), sock=tls)[0] == 200
+        assert _closed(silent), "a connection without a handshake stays open"
+        silent.close()
         assert "warning" not in s.stderr()
 
 

@@ -258,8 +258,11 @@ class _Connection(asyncio.Protocol):
         return True if self.server.tls is None else None  # TLS cannot stay half-open
 
     def pause_writing(self) -> None:
-        self.drained = self.loop.create_future()
+        """The client does not read its answers: read no more from it, and give it up if it
+        takes none of them for ``header_timeout`` seconds."""
+        drained = self.drained = self.loop.create_future()
         self._pause()
+        self.loop.call_later(self.limits.header_timeout, self._abort_if_stuck, drained)
 
     def resume_writing(self) -> None:
         drained, self.drained = self.drained, None
@@ -444,6 +447,10 @@ class _Connection(asyncio.Protocol):
 
     def _abort_if_open(self) -> None:
         if not self.lost.done():
+            self.transport.abort()
+
+    def _abort_if_stuck(self, drained: asyncio.Future) -> None:
+        if self.drained is drained and not self.lost.done():
             self.transport.abort()
 
 
