@@ -127,6 +127,10 @@ class TrainConfig:
     teacher_demos: str = ""
     """a demonstrations file several runs share (played and written when absent, refused when it
     was made for another env, planner or seed); empty: ``teacher.npz`` in the run directory"""
+    teacher_workers: int = 0
+    """processes that play the teacher's episodes when its demonstrations are not in the run
+    directory or the cache (``qmarl.learn.teacher``; 0: one per core this process may use, 1: in
+    this process); the demonstrations are the same bits either way"""
     env: dict = field(default_factory=dict)
     """``[env]``: keyword arguments of ``factory3d.make_env`` (absent: the floor plan's default)"""
     model: dict = field(default_factory=dict)
@@ -218,7 +222,14 @@ class TrainConfig:
         ):
             if getattr(self, key) < lo:
                 bad(key, f"must be >= {lo}, got {getattr(self, key)}")
-        for key in ("workers", "seed", "teacher_episodes", "teacher_steps", "teacher_batch"):
+        for key in (
+            "workers",
+            "seed",
+            "teacher_episodes",
+            "teacher_steps",
+            "teacher_batch",
+            "teacher_workers",
+        ):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")
         for key in ("gamma", "gae_lambda"):

@@ -6,6 +6,8 @@ import pytest
 
 import factory3d
 
+TEACHER_CACHE_ENV = "QMARL_TEACHER_CACHE"  # qmarl.learn.teacher.CACHE_ENV (without torch's import)
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _no_physics_cache():
@@ -20,6 +22,19 @@ def _no_physics_cache():
         os.environ.pop(factory3d.CACHE_ENV, None)
     else:
         os.environ[factory3d.CACHE_ENV] = old
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_teacher_cache():
+    """Nor into the user's cache of teacher demonstrations (``qmarl.learn.teacher``): tests of
+    that cache pass their own folder (``tests/test_teacher.py``)."""
+    old = os.environ.get(TEACHER_CACHE_ENV)
+    os.environ[TEACHER_CACHE_ENV] = "off"
+    yield
+    if old is None:
+        os.environ.pop(TEACHER_CACHE_ENV, None)
+    else:
+        os.environ[TEACHER_CACHE_ENV] = old
 
 
 def pytest_sessionstart(session):

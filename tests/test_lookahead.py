@@ -89,6 +89,19 @@ def test_planner_never_scores_its_choice_below_the_rules_and_leaves_the_env_as_i
     assert joint.shape == (6,) and ((0 <= joint) & (joint < 8)).all()
 
 
+def test_a_fresh_planner_that_skips_rounds_draws_what_one_that_planned_them_draws():
+    planned, _ = get_scheme("planner").build(SIZES, seed=4, options={"depth": 0})
+    env = abstract_env(episode_rounds=3)
+    obs, _ = env.reset(seed=1)
+    for _ in range(3):  # an episode of three planned rounds
+        joint = planned.plan(env, np.stack([obs[a] for a in env.possible_agents]))
+        obs, *_ = env.step({a: int(joint[k]) for k, a in enumerate(env.possible_agents)})
+    fresh, _ = get_scheme("planner").build(SIZES, seed=4, options={"depth": 0})
+    assert fresh.rng.bit_generator.state != planned.rng.bit_generator.state
+    fresh.skip(3)
+    assert fresh.rng.bit_generator.state == planned.rng.bit_generator.state
+
+
 def test_planner_beats_the_rule_on_held_out_episodes():
     def evaluate(scheme):
         cfg = TrainConfig(scheme=scheme, env={"drive": "abstract", "episode_rounds": 8})

@@ -1,6 +1,7 @@
 """The planner as a teacher (qmarl.learn.teacher): its demonstrations, cloning, kickstarting."""
 
 import functools
+import os
 
 import numpy as np
 import pytest
@@ -9,7 +10,16 @@ import torch
 from factory3d import make_env
 from qmarl.config import TrainConfig
 from qmarl.errors import ConfigError
-from qmarl.learn.teacher import TEACHER_SEED_OFFSET, cloning_loss, demonstrations, pretrain
+from qmarl.learn import teacher
+from qmarl.learn.teacher import (
+    TEACHER_SEED_OFFSET,
+    cache_key,
+    cloning_loss,
+    demonstrations,
+    pretrain,
+    resolve_cache_dir,
+    teacher_meta,
+)
 from qmarl.learn.trainer import Trainer, build_models
 from qmarl.run.envpool import EnvPool
 from qmarl.run.rollout import Policy, rollout
@@ -113,6 +123,97 @@ def test_a_resumed_teacher_run_gives_the_rows_of_an_uninterrupted_one(tmp_path):
     assert rows(tmp_path / "b", 3, resume=True) == pytest.approx(straight, rel=1e-6)
     a, b = ((tmp_path / d / "metrics.csv").read_text() for d in "ab")
     assert a == b  # the same bytes
+
+
+def test_the_episodes_played_in_worker_processes_are_the_bits_of_one_process():
+    here = demonstrations(config(teacher_episodes=3, teacher_workers=1), env_fn, None, log=quiet)
+    spread = demonstrations(config(teacher_episodes=3, teacher_workers=2), env_fn, None, log=quiet)
+    assert len(here.returns) == 3 and len(set(here.returns.tolist())) == 3
+    for key in ("obs", "actions", "returns"):
+        a, b = getattr(here, key), getattr(spread, key)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), key
+
+
+def test_metrics_are_the_same_bytes_with_the_shared_cache_off_cold_and_warm(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+
+    def metrics(out, **kw):
+        t = Trainer(config(teacher_weight=1.0, **kw), env_fn, out=out, log=quiet, progress=False)
+        t.train(force=True)
+        return (out / "metrics.csv").read_bytes()
+
+    monkeypatch.setenv(teacher.CACHE_ENV, "off")
+    off = metrics(tmp_path / "off", teacher_workers=1)
+    assert not cache.exists()
+    monkeypatch.setenv(teacher.CACHE_ENV, str(cache))
+    cold = metrics(tmp_path / "cold", teacher_workers=2)  # played in two processes, cached
+    assert len(list(cache.glob("*.npz"))) == 1
+    played = []
+    monkeypatch.setattr(teacher, "_play", lambda *a, **k: played.append(1))
+    warm = metrics(tmp_path / "warm")  # read from the cache (a played one would fail)
+    other_scheme = demonstrations(config(scheme="comp1"), env_fn, None, log=quiet)
+    assert off == cold == warm and not played
+    assert other_scheme.meta == teacher_meta(config())  # another scheme, the same file
+    # the run directory keeps its own copy: a resume needs no cache
+    assert (tmp_path / "warm" / "teacher.npz").exists()
+
+
+def test_a_damaged_or_foreign_cache_file_is_ignored_in_one_line_and_replaced(tmp_path):
+    cfg, lines = config(teacher_episodes=1), []
+    made = demonstrations(cfg, env_fn, None, log=quiet, cache=tmp_path)
+    (path,) = tmp_path.glob("*.npz")
+    good = path.read_bytes()
+
+    def again():
+        lines.clear()
+        demos = demonstrations(cfg, env_fn, None, log=lines.append, cache=tmp_path)
+        assert demos.actions.tobytes() == made.actions.tobytes()
+        assert path.read_bytes() != b"" and teacher._read_cached(path, path.stem, made.meta, quiet)
+        return [line for line in lines if "ignored" in line]
+
+    path.write_bytes(good[: len(good) // 2])  # truncated
+    (line,) = again()
+    assert line.startswith(f"teacher: cache file {path} ignored (unreadable") and "\n" not in line
+    with np.load(path) as f:  # tampered: another action, the old checksum
+        arrays = {k: f[k] for k in f.files}
+    arrays["actions"] = (arrays["actions"] + 1) % 8
+    np.savez(path, **arrays)
+    assert "its checksum does not match its contents" in again()[0]
+    # a well-formed file of other inputs under this name
+    demonstrations(config(teacher_episodes=1, seed=5), env_fn, None, log=quiet, cache=tmp_path)
+    newest = max(tmp_path.glob("*.npz"), key=lambda p: p.stat().st_mtime_ns)
+    newest.replace(path)
+    assert "made for another key" in again()[0]
+    assert again() == []  # replaced by a good one
+
+
+def test_the_cache_key_follows_every_input_and_the_variable_moves_or_disables_it(
+    tmp_path, monkeypatch
+):
+    def key(**kw):
+        return cache_key(teacher_meta(config(**kw)), env_fn)
+
+    assert os.environ[teacher.CACHE_ENV] == "off"  # in tests, unless a test gives a folder
+    base = key()
+    assert key(scheme="comp1", teacher_weight=3.0, updates=9) == base  # not what the teacher plays
+    changed = [
+        key(seed=1),
+        key(teacher_episodes=3),
+        key(model={"planner": {"samples": 3}}),
+        key(env=dict(ENV, w_d=0.2)),
+    ]
+    assert len({base, *changed}) == 5
+    monkeypatch.setenv(teacher.CACHE_ENV, "off")
+    assert resolve_cache_dir() is None and resolve_cache_dir(tmp_path) == tmp_path
+    monkeypatch.setenv(teacher.CACHE_ENV, str(tmp_path / "d"))
+    assert resolve_cache_dir() == tmp_path / "d"
+    monkeypatch.delenv(teacher.CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert resolve_cache_dir() == tmp_path / "qmarl-factory" / "teacher-demos"
+
+
+def quiet(*args):
+    pass
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from qmarl.cli.common import add_physics_cache_flag
@@ -21,6 +22,7 @@ FLAGS = (
     "ray_address",
     "teacher",
     "teacher_episodes",
+    "teacher_workers",
 )
 ENV_FLAGS = ("scenario", "drive", "n_amrs", "episode_rounds")
 
@@ -82,6 +84,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="episodes the teacher plays before the first update (default: 5 %% of the "
         "training episodes, at least 1)",
     )
+    p.add_argument(
+        "--teacher-workers",
+        dest="teacher_workers",
+        type=int,
+        help="processes playing the teacher's episodes when they are not cached (default 0: one "
+        "per core; the same demonstrations either way)",
+    )
+    p.add_argument(
+        "--teacher-cache",
+        dest="teacher_cache",
+        metavar="DIR|off",
+        help="the teacher's demonstrations shared by every run that asks for the same ones: a "
+        "folder, or off (default $QMARL_TEACHER_CACHE, else "
+        "~/.cache/qmarl-factory/teacher-demos)",
+    )
     p.add_argument("--n-amrs", dest="n_amrs", type=int, help="AMRs (default: the floor plan's)")
     p.add_argument("--episode-rounds", dest="episode_rounds", type=int, help="rounds per episode")
     p.add_argument("--out", default="runs/latest", help="run directory (default runs/latest)")
@@ -133,6 +150,10 @@ def run(args: argparse.Namespace) -> int:
     from qmarl.learn.trainer import Trainer
 
     cache = physics_cache_kwargs(args)
+    if args.teacher_cache is not None:  # (the variable: so that every process of it sees it)
+        from qmarl.learn.teacher import CACHE_ENV
+
+        os.environ[CACHE_ENV] = args.teacher_cache
     cfg = resolve_config(args)
     try:
         cfg = resolve_env(cfg)
@@ -155,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
             f"done: {len(rows)} updates, {last['episodes']} training episodes in {args.out}; "
             f"last total reward {float(last['total_reward']):.2f}; "
             f"time env {t['env']:.2f} s ({100 * t['env'] / total:.0f} %), actor {t['actor']:.2f} s, "
-            f"update {t['update']:.2f} s"
+            f"update {t['update']:.2f} s, teacher {t['teacher']:.2f} s, "
+            f"cloning {t['cloning']:.2f} s"
         )
     return 130 if trainer.stopped_by else 0

@@ -94,10 +94,11 @@ class Trainer:
                 atomic_write_text(self.run.config, dump_toml(cfg))
                 self.run.start_metrics(start)
             self._describe(pool)
+            # seconds by phase (how, never what: printed and logged, never in metrics.csv)
+            self.timing = {"teacher": 0.0, "cloning": 0.0, "env": 0.0, "actor": 0.0, "update": 0.0}
             self.demos = self._teacher(actor, gen, pretrain=start == 0)
             self.critic_loss = CriticLoss(cfg, critic, target)
             self.actor_loss = ActorLoss(cfg, actor, self.layout, self.demos, gen)
-            self.timing = {"env": 0.0, "actor": 0.0, "update": 0.0}
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
             for cb in self.callbacks:
@@ -138,13 +139,17 @@ class Trainer:
         if cfg.teacher == "none":
             return None
         path = cfg.teacher_demos or (self.run.path / "teacher.npz" if self.run else None)
+        t0 = time.perf_counter()
         demos = demonstrations(cfg, self.env_fn, path, log=self.log, progress=self.progress)
+        self.timing["teacher"] += time.perf_counter() - t0
         self.log(
             f"teacher {cfg.teacher}: {len(demos.actions)} decisions of {len(demos.returns)} "
             f"episodes (its mean total reward {demos.returns.mean():.1f})"
         )
         if pretrain:
+            t0 = time.perf_counter()
             pretrain_on_teacher(actor, demos, cfg, gen, log=self.log)
+            self.timing["cloning"] += time.perf_counter() - t0
         dev = torch.device(cfg.device)
         return torch.as_tensor(demos.obs, device=dev), torch.as_tensor(demos.actions, device=dev)
 

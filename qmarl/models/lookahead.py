@@ -69,7 +69,7 @@ class PlannerActor(nn.Module):
         """The joint action (N,) for ``env``'s current round, whose observations are ``obs``
         (N, O); ``env`` is left exactly as it was."""
         snap = env.snapshot()
-        seeds = [int(s) for s in self.rng.integers(0, 2**63 - 1, self.samples)]
+        seeds = self._futures()
         best = self.rule.choose(obs).astype(int)
         best_q = self._q(env, snap, seeds, best)
         for _ in range(self.passes):
@@ -87,6 +87,17 @@ class PlannerActor(nn.Module):
                 break
         env.restore(snap)
         return best
+
+    def _futures(self) -> list[int]:
+        """The seeds of one round's ``samples`` sampled futures, the next draws of ``rng``."""
+        return [int(s) for s in self.rng.integers(0, 2**63 - 1, self.samples)]
+
+    def skip(self, rounds: int) -> None:
+        """Draw what ``rounds`` calls of :meth:`plan` would draw, so that a planner fresh from
+        its seed continues where one that planned ``rounds`` rounds stands (the teacher's
+        episodes played in several processes: ``qmarl.learn.teacher``)."""
+        for _ in range(rounds):
+            self._futures()
 
     def _q(self, env, snap: dict, seeds: list[int], joint: np.ndarray) -> float:
         """``Q(s, joint)``: the mean over the sampled futures of the discounted return of

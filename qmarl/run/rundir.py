@@ -241,6 +241,7 @@ RESUME_MAY_CHANGE = (
     "worker_timeout",
     "checkpoint_every",
     "teacher_demos",
+    "teacher_workers",
 )
 
 
