@@ -283,7 +283,9 @@ class _Connection(asyncio.Protocol):
     def on_header(self, name: bytes, value: bytes) -> None:
         # llhttp keeps trailing whitespace, which RFC 9110 section 5.5 excludes from the value
         self.headers.append((name.lower(), value.rstrip(b" \t")))
-        self._count_head(len(name) + len(value) + 4)
+        self.head += len(name) + len(value) + 4
+        if self.head > self.limits.max_header_bytes:
+            self._count_head(0)
 
     def on_headers_complete(self) -> None:
         if self.closing:
@@ -324,13 +326,14 @@ class _Connection(asyncio.Protocol):
     # the requests
 
     def _exchange(self) -> _Exchange | None:
-        p = self.parser
-        try:
-            url = httptools.parse_url(self.url)
-        except httptools.HttpParserInvalidURLError:
-            self.refuse(400, "malformed URL")
-            return None
-        raw = url.path or b"/"
+        p, raw, query = self.parser, self.url, b""
+        if raw[:1] != b"/" or b"?" in raw or b"%" in raw or b"#" in raw:  # else a plain path
+            try:
+                url = httptools.parse_url(raw)
+            except httptools.HttpParserInvalidURLError:
+                self.refuse(400, "malformed URL")
+                return None
+            raw, query = url.path or b"/", url.query or b""
         path = raw.decode("utf-8", "replace")
         if "%" in path:
             from urllib.parse import unquote_to_bytes
@@ -344,7 +347,7 @@ class _Connection(asyncio.Protocol):
             "scheme": self.server.scheme,
             "path": path,
             "raw_path": raw,
-            "query_string": url.query or b"",
+            "query_string": query,
             "root_path": "",
             "headers": self.headers,
             "client": self.client,
