@@ -102,6 +102,13 @@ def _random_vqc(n, rng, dtype):
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
 @pytest.mark.parametrize("batch", [1, 7, 32, 256])
 def test_fast_paths_equal_gate_by_gate_reference(dtype, tol, batch):
+    """Every fast path against the gate-by-gate reference of the same precision; the light
+    cone in float32 against the complex128 reference instead, because it is the more accurate
+    of the two float32 paths (a few hundred real products per output against 2^n complex64
+    amplitudes through every gate: at 10 qubits the complex64 reference itself is ~1.2e-6 off
+    the complex128 one, the light cone ~1.5e-7)."""
+    import copy
+
     import numpy as np
 
     rng = np.random.default_rng(batch)
@@ -110,8 +117,14 @@ def test_fast_paths_equal_gate_by_gate_reference(dtype, tol, batch):
         x = torch.rand(batch, vqc.n_inputs, dtype=dtype, generator=torch.Generator().manual_seed(n))
         theta = torch.stack([vqc.theta.detach(), vqc.theta.detach() * -0.7])
         ref = vqc.expectations(x, theta, "reference")
-        for method in ("adjoint", "layered", "fused", "auto"):
+        for method in ("adjoint", "layered", "fused"):
             fast = vqc.expectations(x, theta, method)
+            assert (fast - ref).abs().max().item() < tol, (n, method)
+        if dtype == torch.float32:
+            v64 = copy.deepcopy(vqc).double()
+            ref = v64.expectations(x.double(), theta.double(), "reference")
+        for method in ("lightcone", "auto") if vqc.lightcone.available else ("auto",):
+            fast = vqc.expectations(x, theta, method).to(ref.dtype)
             assert (fast - ref).abs().max().item() < tol, (n, method)
 
 
@@ -124,47 +137,61 @@ def _values_and_grads(vqc, x, theta, weights, method):
     return out.detach(), g_theta, g_x
 
 
+@pytest.mark.parametrize("method", ["adjoint", "lightcone"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
 @pytest.mark.parametrize("batch", [1, 7, 32, 256])
-def test_adjoint_values_and_gradients_equal_reference(dtype, tol, batch):
-    """The hand-written adjoint backward against autograd through the gate-by-gate reference.
+def test_hand_written_backwards_equal_reference(method, dtype, tol, batch):
+    """The hand-written backwards (the adjoint sweep; the light cone's paths) against autograd
+    through the gate-by-gate reference.
 
     Random circuits of 1-10 qubits with every encoder and readout (theta a batch of 2 parameter
     sets, the input differentiated too); the loss is a weighted mean so gradients are O(1).
     Where the reference's autograd is slow (batch * 2**n > 2**13) the autograd of the
     ``layered`` path stands in for it: a second, independent implementation whose values match
-    the reference in the test above.
+    the reference in the test above. Circuits whose light cone is too large for the light-cone
+    path are skipped by it (most of these shallow ones are not).
     """
     import copy
 
     import numpy as np
 
     rng = np.random.default_rng(100 + batch)
+    taken = 0
     for n in range(1, 11):
         vqc = _random_vqc(n, rng, dtype)
+        if method == "lightcone" and not vqc.lightcone.available:
+            continue
+        taken += 1
         g = torch.Generator().manual_seed(n)
         x = torch.rand(batch, vqc.n_inputs, dtype=dtype, generator=g)
         theta = torch.stack([vqc.theta.detach(), vqc.theta.detach() * -0.7])
         weights = torch.randn(2, batch, vqc.n_outputs, dtype=dtype, generator=g)
         weights /= batch * vqc.n_outputs
         ref_method = "reference" if batch * 2**n <= 2**13 else "layered"
-        ref = _values_and_grads(vqc, x, theta, weights, ref_method)
-        fast = _values_and_grads(vqc, x, theta, weights, "adjoint")
+        if method == "lightcone" and dtype == torch.float32:  # the more accurate float32 path:
+            v64 = copy.deepcopy(vqc).double()  # against the float64 reference (see above)
+            ref = _values_and_grads(v64, x.double(), theta.double(), weights.double(), ref_method)
+        else:
+            ref = _values_and_grads(vqc, x, theta, weights, ref_method)
+        fast = _values_and_grads(vqc, x, theta, weights, method)
         names = ("value", "d/dtheta", "d/dx")
         for name, a, b in zip(names, fast, ref, strict=True):
-            assert (a - b).abs().max().item() < tol, (n, name, ref_method)
+            assert (a.to(b.dtype) - b).abs().max().item() < tol, (n, name, ref_method)
         if dtype == torch.float32:  # and against the float64 truth
             v64 = copy.deepcopy(vqc).double()
             truth = _values_and_grads(v64, x.double(), theta.double(), weights.double(), "layered")
             for name, a, b in zip(names[1:], fast[1:], truth[1:], strict=True):
                 assert (a.double() - b).abs().max().item() < tol, (n, name, "float64")
+    assert taken >= 6, taken
 
 
+@pytest.mark.parametrize("method", ["auto", "adjoint"])
 @pytest.mark.parametrize("kind", ["actor", "critic"])
 @pytest.mark.parametrize("batch", [1, 7, 32, 256])
-def test_paper_circuits_adjoint_equals_reference(kind, batch):
-    """Both paper circuits through ``forward`` (what the networks call) against the float64
-    gate-by-gate reference: to 1e-12 in float64 and 1e-6 in float32, values and gradients."""
+def test_paper_circuits_fast_paths_equal_reference(kind, batch, method):
+    """Both paper circuits through ``forward`` (what the networks call; ``auto`` is the light
+    cone) against the float64 gate-by-gate reference: to 1e-12 in float64 and 1e-6 in float32,
+    values and gradients."""
     g = torch.Generator().manual_seed(1)
     x = torch.rand(batch, 16 if kind == "critic" else 8, dtype=torch.float64, generator=g)
     ref = None
@@ -175,19 +202,20 @@ def test_paper_circuits_adjoint_equals_reference(kind, batch):
             vqc.method = "reference"
             out = vqc(x)
             ref = (out.detach(), torch.autograd.grad((out * w).sum(), vqc.theta)[0])
-            vqc.method = "auto"
-        assert vqc.resolve(batch) == "adjoint"
+        vqc.method = method
+        assert vqc.resolve(batch) == ("lightcone" if method == "auto" else method)
         out = vqc(x.to(dtype))
         fast = (out.detach(), torch.autograd.grad((out * w).sum(), vqc.theta)[0])
         for a, b in zip(fast, ref, strict=True):
             assert (a.double() - b).abs().max().item() < tol, dtype
 
 
-def test_plan_cache_follows_every_parameter_change():
+@pytest.mark.parametrize("method", ["lightcone", "adjoint"])
+def test_plan_cache_follows_every_parameter_change(method):
     """The cached theta-dependent part is reused while theta is unchanged and never stale."""
-    vqc = paper_circuit("actor", seed=2, dtype=torch.float64)
+    vqc = paper_circuit("actor", seed=2, dtype=torch.float64, method=method)
     x = torch.rand(5, 8, dtype=torch.float64)
-    engine = vqc.engine
+    engine = vqc.lightcone if method == "lightcone" else vqc.engine
 
     def check():  # the cached path against a fresh gate-by-gate evaluation
         ref = vqc.expectations(x, vqc.theta.detach()[None], "reference")[0]
@@ -235,9 +263,11 @@ def test_plan_made_under_inference_mode_serves_training():
     assert (g_theta - r_theta).abs().max() < 1e-12 and (g_x - r_x).abs().max() < 1e-12
 
 
-def test_adjoint_gradient_equals_parameter_shift():
-    """The two analytic gradients of the paper's critic: adjoint sweep and parameter shift."""
-    vqc = paper_circuit("critic", seed=5, dtype=torch.float64)
+@pytest.mark.parametrize("method", ["lightcone", "adjoint"])
+def test_hand_written_gradients_equal_parameter_shift(method):
+    """The analytic gradients of the paper's critic: the light cone's or the adjoint sweep's
+    backward, and the parameter shift (the shifted circuits through the same method)."""
+    vqc = paper_circuit("critic", seed=5, dtype=torch.float64, method=method)
     x = torch.rand(9, 16, dtype=torch.float64)
     (g_adj,) = torch.autograd.grad(vqc(x).square().sum(), vqc.theta)
     vqc.grad = "parameter_shift"
@@ -245,9 +275,15 @@ def test_adjoint_gradient_equals_parameter_shift():
     assert (g_adj - g_ps).abs().max().item() < 1e-12
 
 
-def test_auto_uses_the_adjoint_path_up_to_its_qubit_limit():
-    assert VQC(8, 8).resolve(1) == "adjoint" and VQC(8, 8).resolve(4096) == "adjoint"
-    assert VQC(13, 13, n_rotations=3).resolve(1) == "layered"
+def test_auto_uses_the_light_cone_then_the_adjoint_path_up_to_its_qubit_limit():
+    """Shallow circuits (the paper's) take the light cone at every batch size; circuits whose
+    light cone is too large the adjoint path up to 12 qubits, then the layered one."""
+    assert paper_circuit("actor").resolve(1) == "lightcone"
+    assert paper_circuit("critic").resolve(4096) == "lightcone"
+    deep = VQC(8, 8, n_rotations=120)
+    assert not deep.lightcone.available and deep.resolve(1) == "adjoint"
+    assert VQC(13, 13, n_rotations=3).resolve(1) == "lightcone"
+    assert VQC(13, 13, n_rotations=13 * 12).resolve(1) == "layered"
     assert VQC(8, 8, method="fused").resolve(1) == "fused"
 
 
@@ -429,7 +465,7 @@ def test_cuda_matches_cpu():
     (g_cpu,) = torch.autograd.grad(cpu.sum(), vqc.theta)
     gpu = vqc.to("cuda")(x.cuda())
     (g_gpu,) = torch.autograd.grad(gpu.sum(), vqc.theta)
-    assert gpu.device.type == "cuda" and vqc.resolve(32) == "adjoint"
+    assert gpu.device.type == "cuda" and vqc.resolve(32) == "lightcone"
     assert torch.allclose(cpu, gpu.cpu(), atol=1e-12)
     assert torch.allclose(g_cpu, g_gpu.cpu(), atol=1e-12)
 

@@ -63,6 +63,62 @@ class Encoding:
             for j in range(n_inputs)
         ]
 
+    def bloch(self, x: torch.Tensor) -> torch.Tensor:
+        """Bloch vectors ``(<X>, <Y>, <Z>)`` (B, n_qubits, 3) of the encoded qubits, real and in
+        closed form: ``RY(a)|0> -> (sin a, 0, cos a)``, ``RX(a)|0> -> (0, -sin a, cos a)``,
+        ``RZ(a)|0> -> (0, 0, 1)``; dense2 ``RY(b) RX(a)|0> -> (cos a sin b, -sin a, cos a cos b)``;
+        other encoders from their qubit states."""
+        b, k = x.shape
+        self.check(k)
+        if self.kind == "dense4":
+            qs = self.qubit_states(x)
+            a0, a1 = qs[..., 0], qs[..., 1]
+            cross = a0.conj() * a1
+            z = a0.real**2 + a0.imag**2 - a1.real**2 - a1.imag**2
+            return torch.stack([2 * cross.real, 2 * cross.imag, z], -1)
+        pad = self.capacity - k
+        if pad:
+            x = torch.cat([x, x.new_zeros(b, pad)], dim=1)
+        angles = self.scale * x.reshape(b, self.n_qubits, self.slots)
+        if self.kind == "dense2":
+            c, s = torch.cos(angles), torch.sin(angles)
+            ca, cb, sa, sb = c[..., 0], c[..., 1], s[..., 0], s[..., 1]
+            return torch.stack([ca * sb, -sa, ca * cb], -1)
+        a = angles[..., 0]
+        zero = torch.zeros_like(a)
+        if self.axis == "ry":
+            return torch.stack([torch.sin(a), zero, torch.cos(a)], -1)
+        if self.axis == "rx":
+            return torch.stack([zero, -torch.sin(a), torch.cos(a)], -1)
+        still = 0 * a  # RZ on |0> is a phase: no dependence, but the input stays in the graph
+        return torch.stack([still, still, still + 1], -1)
+
+    def pauli_rows(self, x: torch.Tensor, letters: list[int]) -> torch.Tensor:
+        """``Tr(rho_q P)`` for the Pauli letters ``letters`` (0 I, 1 X, 2 Y, 3 Z) of every encoded
+        qubit, (n_qubits, len(letters), B) with the batch last (:meth:`bloch`'s closed forms)."""
+        b, k = x.shape
+        if self.kind == "dense4" or k < self.capacity:
+            bloch = self.bloch(x).permute(1, 2, 0)  # (n, 3, B)
+            rows = [
+                bloch.new_ones(self.n_qubits, b) if u == 0 else bloch[:, u - 1] for u in letters
+            ]
+            return torch.stack(rows, 1)
+        a = self.scale * x.T.reshape(self.n_qubits, self.slots, b)
+        if self.kind == "dense2":
+            c, s = torch.cos(a), torch.sin(a)
+            ca, sa, cb, sb = c[:, 0], s[:, 0], c[:, 1], s[:, 1]
+            values = {1: lambda: ca * sb, 2: lambda: -sa, 3: lambda: ca * cb}
+        else:
+            a = a[:, 0]
+            s = torch.sin(a) if self.axis != "rz" else None
+            values = {
+                "ry": {1: lambda: s, 2: lambda: 0 * a, 3: lambda: torch.cos(a)},
+                "rx": {1: lambda: 0 * a, 2: lambda: -s, 3: lambda: torch.cos(a)},
+                "rz": {1: lambda: 0 * a, 2: lambda: 0 * a, 3: lambda: 0 * a + 1},
+            }[self.axis]
+        one = a.new_ones(self.n_qubits, b)
+        return torch.stack([one if u == 0 else values[u]() for u in letters], 1)
+
     def qubit_states(self, x: torch.Tensor) -> torch.Tensor:
         """Per-qubit states (B, n_qubits, 2) of the encoded product state, no gate simulation."""
         b, k = x.shape

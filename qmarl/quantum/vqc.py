@@ -49,6 +49,7 @@ from qmarl.quantum.ansatz import Ansatz
 from qmarl.quantum.circuit import Circuit
 from qmarl.quantum.density import density_probs
 from qmarl.quantum.encoding import Encoding
+from qmarl.quantum.lightcone import LightconeEngine
 from qmarl.quantum.measure import Readout, expectations, sample_expectations
 from qmarl.quantum.noise import NoiseModel
 from qmarl.quantum.pauli import HeisenbergEngine
@@ -56,7 +57,7 @@ from qmarl.quantum.statevector import basis_bits, product_state
 
 __all__ = ["VQC"]
 
-METHODS = ("auto", "adjoint", "layered", "fused", "reference")
+METHODS = ("auto", "lightcone", "adjoint", "layered", "fused", "reference")
 FUSED_MAX_QUBITS = 10  # a fused unitary of 2**10 x 2**10 complex64 is 8 MiB
 ADJOINT_MAX_QUBITS = 12  # its plan holds 2**(n/2) right factors of 2**(n/2) x 2**(n/2) per block
 GRADS = ("backprop", "parameter_shift")
@@ -123,6 +124,7 @@ class VQC(nn.Module):
         self.register_buffer("observable", self.readout.matrix(n_qubits, dtype), persistent=False)
         self.register_buffer("cz", self.ansatz.cz_sign(dtype=dtype), persistent=False)
         self.engine = LayeredAdjoint(self.ansatz)
+        self.lightcone = LightconeEngine(self.ansatz, self.encoder, n_inputs, self.readout)
         self.seed = seed
         self.shot_generator: torch.Generator | None = None  # made on the data's device
         h = n_qubits // 2
@@ -240,7 +242,13 @@ class VQC(nn.Module):
         """The simulation method used for a batch of ``batch`` inputs."""
         method = method or self.method
         if method == "auto":
+            if self.lightcone.available:
+                return "lightcone"
             return "adjoint" if self.n_qubits <= ADJOINT_MAX_QUBITS else "layered"
+        if method == "lightcone" and not self.lightcone.available:
+            raise ValueError(
+                f"method 'lightcone' does not take this circuit: {self.lightcone.structure.reason}"
+            )
         return method
 
     @property
@@ -295,6 +303,8 @@ class VQC(nn.Module):
             how = "fused" if self.noise_method == "density" else "reference"
             return torch.stack([density_probs(c, x, t, self.noise, how) for t in theta])
         method = self.resolve(x.shape[0], method)
+        if method == "lightcone":  # it outputs the readout only: probabilities by the adjoint path
+            method = "adjoint"
         if method == "adjoint":
             if torch.is_grad_enabled() and (theta.requires_grad or x.requires_grad):
                 method = "layered"  # the adjoint node outputs expectations, not probabilities
@@ -312,9 +322,15 @@ class VQC(nn.Module):
         """Exact outputs (S, B, n_out) for a parameter batch ``theta`` (S, P)."""
         if self.noise_method == "heisenberg":
             return self.heisenberg().expectations(x, theta, self.observable)
-        if self.noise is not None or self.resolve(x.shape[0], method) != "adjoint":
+        how = None if self.noise is not None else self.resolve(x.shape[0], method)
+        if how == "lightcone":
+            return self._lightcone(x, theta)
+        if how != "adjoint":
             return expectations(self.probs(x, theta, method), self.observable)
         return self._adjoint(x, theta, self.observable)
+
+    def _lightcone(self, x: torch.Tensor, theta: torch.Tensor):
+        return self.lightcone.expectations(x, theta)
 
     def _adjoint(self, x: torch.Tensor, theta: torch.Tensor, observable: torch.Tensor):
         plan = self.engine.plan(theta)

@@ -1,0 +1,521 @@
+"""The circuit in the Heisenberg picture, on its light cone: every output a few hundred Pauli terms.
+
+The paper's output is ``<O> = <0| U_enc^dagger U_VQC^dagger M U_VQC U_enc |0>`` (§IV-C, eqs.
+for ``<O_a>`` and ``<O_c>``). Read from the middle, ``U_VQC^dagger M U_VQC`` does not depend on
+the input: it is computed once per parameter value and then met by every sample's encoded
+product state. On the Pauli basis that is cheap for shallow circuits, because a measured ``Z_q``
+only spreads over its light cone:
+
+* a block's rotations ``R = RZ(c) RY(b) RX(a)`` on qubit ``q`` map a Pauli letter
+  ``sigma_u -> R^dagger sigma_u R = sum_v R_q[u, v] sigma_v``, with ``R_q = Rz(c) Ry(b) Rx(a)``
+  the 3 x 3 rotation of the Bloch sphere (``Tr(sigma_v R^dagger sigma_u R) / 2`` is its entry);
+  the identity letter stays;
+* a CZ is a signed permutation of Pauli strings (``X_a -> X_a Z_b``, ``X_a X_b -> Y_a Y_b``, ...),
+  so the ring between two blocks only renames terms; the last block's ring commutes with the
+  diagonal readout and is dropped;
+* the encoded state is a product of one-qubit states with Bloch vectors ``r_q``, so a string's
+  expectation is ``prod_q r_q[P(q)]`` (``r[I] = 1``); letters an encoder cannot reach (``Y``
+  after RY angle encoding, ``X`` and ``Y`` on a qubit without input) have expectation 0 and
+  their terms are dropped.
+
+Hence ``<O_o>(x) = sum_t T_ot(theta) m_t(x)`` with ``m_t = prod_q r_q[P_t(q)]``: for the paper's
+actor 368 terms over all 8 outputs on at most 5 qubits each, for the critic 381, against
+2^8 = 256 amplitudes per sample and a 2^8 x 2^8 unitary in the Schrödinger picture. The
+coefficients ``T`` depend on the parameters only and the monomials ``m`` on the inputs only, so
+a forward is one matrix product of the two over the whole batch, and the parameters' gradient
+is ``dL/dT = m g`` (one more) followed by a batch-independent sweep: no per-sample backward
+unless the input itself needs a gradient.
+
+**Structure and values.** Which terms arise, along which Pauli paths, is a property of the
+circuit (qubits, rotation count, encoder, readout), found once by propagating strings
+symbolically (:class:`Structure`); the coefficients are products of rotation entries along
+the paths, one gather and one product per layer (:class:`Plan`). Consecutive block layers are
+composed into one when that adds no entries, so for the paper's circuits the whole ansatz is
+one layer of ~3,100 paths. A circuit whose light cone holds more than :data:`MAX_TERMS` terms
+or :data:`MAX_ENTRIES` path entries per layer (deep circuits, a probability readout) has no
+structure here and is left to the Schrödinger-picture paths.
+
+**The batch.** Each sample's monomials are products of the Kronecker products of the reachable
+letters ``(1, r_q[...])`` of four-qubit chunks (3^4 = 81 entries per chunk for RY encoding,
+4^4 = 256 for dense), gathered at the terms' letters. Tensors over the batch keep the batch as
+the last (contiguous) axis, so every gather copies whole rows and the outputs are one GEMM
+``T^T (S * n_out, N) @ m (N, B)``.
+
+**Backward.** ``T(theta)`` is one autograd node (:class:`Coefficients`) with a hand-written
+backward: through the paths' products (each factor's gradient is the product of the others)
+to the rotation entries, and to the angles by ``dR = [n]_x R dtheta`` with ``n`` the rotation's
+axis carried to the front of its block (``Rz Ry x``, ``Rz y`` and ``z``, as in
+:mod:`qmarl.quantum.adjoint`): ``dL/dtheta = n . axial(G R^T)`` for ``G = dL/dR``. The rest is
+plain autograd. All of it is real arithmetic; nothing is complex.
+
+Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
+are unchanged (compared by value, as the adjoint path's plan).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from qmarl.quantum.ansatz import Ansatz
+from qmarl.quantum.encoding import Encoding
+from qmarl.quantum.measure import Readout
+from qmarl.quantum.pauli import ptm_of_unitary
+
+__all__ = [
+    "MAX_ENTRIES",
+    "MAX_TERMS",
+    "LightconeEngine",
+    "LightconeExpectation",
+    "Plan",
+    "Structure",
+]
+
+MAX_TERMS = 4096
+"""the most Pauli terms (output, string) of a circuit the light-cone path takes"""
+MAX_ENTRIES = 16384
+"""the most path entries (products of rotation entries) of one block layer"""
+CHUNK = 4
+"""qubits per Kronecker chunk of the per-sample monomials"""
+
+_AXIS_LETTER = {"rx": 1, "ry": 2, "rz": 3}  # the Pauli letter (1 X, 2 Y, 3 Z) a rotation keeps
+
+
+def _spread(letters: set[int], axes: list[str]) -> set[int]:
+    """The letters reached from ``letters`` by rotations about ``axes`` (either picture: a
+    rotation about P keeps I and P and mixes the two other letters)."""
+    for axis in axes:
+        keep = _AXIS_LETTER[axis]
+        letters = {w for v in letters for w in ((v,) if v in (0, keep) else (v, 6 - keep - v))}
+    return letters
+
+
+def _cz_table() -> dict[tuple[int, int], tuple[int, int, int]]:
+    """``(P_a, P_b) -> (P'_a, P'_b, sign)`` with ``CZ (P_a P_b) CZ = sign P'_a P'_b``."""
+    cz = ptm_of_unitary(torch.diag(torch.tensor([1, 1, 1, -1], dtype=torch.complex128)))
+    table = {}
+    for j in range(16):
+        i = int(cz[:, j].abs().argmax())
+        table[(j // 4, j % 4)] = (i // 4, i % 4, int(round(float(cz[i, j]))))
+    return table
+
+
+_CZ = _cz_table()
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class _Layer:
+    """One sparse step ``T_new[dst_e] += w_e prod_j table[factors_e, j] T_old[src_e]``."""
+
+    def __init__(self, dst, src, weight, factors, n_out):
+        self.dst, self.src, self.weight, self.factors = dst, src, weight, factors
+        self.n_out = n_out
+
+    def __len__(self) -> int:
+        return len(self.dst)
+
+    def _by_dst(self) -> list[list[int]]:
+        out: list[list[int]] = [[] for _ in range(self.n_out)]
+        for e, d in enumerate(self.dst):
+            out[d].append(e)
+        return out
+
+    def composed_size(self, other: _Layer) -> int:
+        fan = [len(es) for es in self._by_dst()]
+        return sum(fan[s] for s in other.src)
+
+    def then(self, other: _Layer) -> _Layer:
+        """This layer followed by ``other`` (whose ``src`` indexes this one's outputs) as one."""
+        by_dst = self._by_dst()
+        dst, src, weight, factors = [], [], [], []
+        for e, s in enumerate(other.src):
+            for a in by_dst[s]:
+                dst.append(other.dst[e])
+                src.append(self.src[a])
+                weight.append(self.weight[a] * other.weight[e])
+                factors.append(self.factors[a] + other.factors[e])
+        return _Layer(dst, src, weight, factors, other.n_out)
+
+
+class Structure:
+    """Which Pauli terms the circuit's outputs reach, and along which paths (parameter-free).
+
+    ``terms[t] = (output, string)`` with ``string[q]`` the letter (0 I, 1 X, 2 Y, 3 Z) on qubit
+    ``q``; ``letters[q]`` the letters qubit ``q``'s encoded state can have. ``available`` is
+    False (with ``reason``) when the light cone is too large for this path."""
+
+    def __init__(self, ansatz: Ansatz, encoder: Encoding, n_inputs: int, readout: Readout):
+        self.n = ansatz.n_qubits
+        self.n_outputs = readout.n_outputs
+        self.letters = [sorted(self._reach(encoder, n_inputs, q)) for q in range(self.n)]
+        self.available, self.reason = True, ""
+        self.layers: list[_Layer] = []
+        self.terms: list[tuple[int, tuple[int, ...]]] = []
+        try:
+            self._build(ansatz, readout)
+        except _TooLarge as err:
+            self.available, self.reason = False, str(err)
+            self.layers, self.terms = [], []
+
+    @staticmethod
+    def _reach(encoder: Encoding, n_inputs: int, q: int) -> set[int]:
+        """Letters with a possibly nonzero expectation on qubit ``q`` after the encoder (|0> has
+        I and Z)."""
+        gates = [g for s, g in enumerate(encoder.gates) if q * encoder.slots + s < n_inputs]
+        return _spread({0, 3}, gates)
+
+    def _initial(self, readout: Readout) -> list[tuple[int, tuple[int, ...]]]:
+        if readout.kind == "probs":
+            raise _TooLarge("a probability readout is a sum of 2^n Pauli strings")
+        out = []
+        for o, m in enumerate(readout.measured_qubits):
+            s = [0] * self.n
+            for q in m if isinstance(m, tuple) else (m,):
+                s[q] = 3
+            out.append((o, tuple(s)))
+        return out
+
+    def _build(self, ansatz: Ansatz, readout: Readout) -> None:
+        n, per, ring = self.n, 3 * self.n, ansatz.ring()
+        terms = self._initial(readout)
+        layers = []
+        for block in range(ansatz.n_blocks - 1, -1, -1):
+            axes = [
+                [
+                    a
+                    for k, a in enumerate(("rx", "ry", "rz"))
+                    if block * per + k * n + q < ansatz.n_rotations
+                ]
+                for q in range(n)
+            ]
+            index: dict[tuple[int, tuple[int, ...]], int] = {}
+            dst, src, weight, factors = [], [], [], []
+            for i, (o, s) in enumerate(terms):
+                choices = []
+                for q, u in enumerate(s):
+                    targets = sorted(_spread({u}, axes[q][::-1]))
+                    if block == 0:  # the letters the encoded state has
+                        targets = [v for v in targets if v in self.letters[q]]
+                    if u == 0 or not axes[q]:
+                        choices.append([(v, None) for v in targets])
+                    else:
+                        base = (block * n + q) * _ENTRIES + (u - 1) * 3 - 1
+                        choices.append([(v, base + v) for v in targets])
+                for combo in itertools.product(*choices):
+                    new = [v for v, _ in combo]
+                    sign = 1
+                    if block:  # the CZ ring after block - 1 (every block before the last is whole)
+                        for a, b in ring:
+                            new[a], new[b], sg = _CZ[(new[a], new[b])]
+                            sign *= sg
+                    j = index.setdefault((o, tuple(new)), len(index))
+                    dst.append(j)
+                    src.append(i)
+                    weight.append(float(sign))
+                    factors.append([f for _, f in combo if f is not None])
+                    if len(dst) > MAX_ENTRIES:
+                        raise _TooLarge(f"more than {MAX_ENTRIES} path entries in block {block}")
+            if len(index) > MAX_TERMS:
+                raise _TooLarge(f"more than {MAX_TERMS} Pauli terms after block {block}")
+            layers.append(_Layer(dst, src, weight, factors, len(index)))
+            terms = sorted(index, key=index.get)
+        merged: list[_Layer] = []
+        for layer in layers:  # compose where that adds no entries (the paper's: all into one)
+            if merged and merged[-1].composed_size(layer) <= len(merged[-1]) + len(layer):
+                merged[-1] = merged[-1].then(layer)
+            else:
+                merged.append(layer)
+        self.layers, self.terms = merged, terms
+
+    @property
+    def n_terms(self) -> int:
+        return len(self.terms)
+
+    def summary(self) -> dict:
+        """Term and path counts, for tests, benchmarks and docs."""
+        return {
+            "available": self.available,
+            "reason": self.reason,
+            "terms": self.n_terms,
+            "terms_per_output": [
+                sum(1 for o, _ in self.terms if o == j) for j in range(self.n_outputs)
+            ],
+            "paths_per_layer": [len(layer) for layer in self.layers],
+            "max_support": max((sum(1 for u in s if u) for _, s in self.terms), default=0),
+        }
+
+
+# Per block and qubit, the entries of the Bloch rotation Rz(c) Ry(b) Rx(a), row by row, are
+# linear in the 27 products (1|cos|sin)(c) (1|cos|sin)(b) (1|cos|sin)(a) (index 9 i_c + 3 i_b
+# + i_a); so are their derivatives in a, b and c (d/da turns (1, cos a, sin a) into
+# (0, -sin a, cos a)). One GEMM of the products gives the table a path's factors are read
+# from: the 9 entries, their 27 derivatives (dR/da, dR/db, dR/dc) and a constant 1 (padding).
+_ROTATION_TERMS = (
+    ((12, 1),),  # R00 = cc cb
+    ((17, 1), (19, -1)),  # R01 = cc sb sa - sc ca
+    ((16, 1), (20, 1)),  # R02 = cc sb ca + sc sa
+    ((21, 1),),  # R10 = sc cb
+    ((26, 1), (10, 1)),  # R11 = sc sb sa + cc ca
+    ((25, 1), (11, -1)),  # R12 = sc sb ca - cc sa
+    ((6, -1),),  # R20 = -sb
+    ((5, 1),),  # R21 = cb sa
+    ((4, 1),),  # R22 = cb ca
+)
+_ENTRIES = 9 + 27 + 1  # per block and qubit
+_ONE = _ENTRIES - 1  # a table position that holds exactly 1
+
+
+def _rotation_map(device, dtype) -> torch.Tensor:
+    """(27, 37): trig products -> [R (9) | dR/da, dR/db, dR/dc (27) | 1]."""
+    rot = torch.zeros(27, 9, dtype=torch.float64)
+    for col, terms in enumerate(_ROTATION_TERMS):
+        for row, w in terms:
+            rot[row, col] = w
+    eye = torch.eye(3, dtype=torch.float64)
+    d = torch.tensor([[0, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=torch.float64)  # d/dt of (1, c, s)
+    derivs = [
+        torch.kron(torch.kron(eye, eye), d),  # a: the last (fastest) factor
+        torch.kron(torch.kron(eye, d), eye),
+        torch.kron(torch.kron(d, eye), eye),
+    ]
+    one = torch.zeros(27, 1, dtype=torch.float64)
+    one[0, 0] = 1
+    return torch.cat([rot, *(k.T @ rot for k in derivs), one], 1).to(device, dtype)
+
+
+class Plan:
+    """The ``theta``-dependent part: rotations and the terms' coefficients, for ``theta`` (S, P).
+
+    ``dense`` (S * n_out, N) holds each term's coefficient in its output's row, so that the
+    outputs of monomials ``m`` (N, B) are ``dense @ m``."""
+
+    def __init__(self, engine: LightconeEngine, theta: torch.Tensor):
+        self.theta = theta.detach().clone()
+        c = engine.constants(theta.device, theta.dtype)
+        s = theta.shape[0]
+        ang = engine.ansatz.block_angles(self.theta)  # (S, L, 3, n)
+        trig = torch.stack([torch.ones_like(ang), torch.cos(ang), torch.sin(ang)], -1)
+        a, b, cc = trig.unbind(2)  # (S, L, n, 3) each
+        products = cc[..., :, None, None] * (b[..., :, None] * a[..., None, :])[..., None, :, :]
+        self.entries = products.flatten(-3) @ c["rotation_map"]  # (S, L, n, 37)
+        table = self.entries.view(s, -1)
+        coeff = None
+        self.saved = []  # per layer: the gathered factors (S, E, k)
+        for layer in c["layers"]:
+            full = table if coeff is None else torch.cat([table, coeff], 1)
+            g = full.index_select(1, layer["flat_index"]).view(s, -1, layer["k"])
+            v = g.prod(-1) * layer["weight"]
+            if layer["dst"] is not None:
+                v = v.new_zeros(s, layer["n_out"]).index_add_(1, layer["dst"], v)
+            coeff = v
+            self.saved.append((full.shape[1], g))
+        self.width = table.shape[1]
+        self.coeff = coeff  # (S, N)
+        self.dense = (coeff[:, None, :] * c["onehot_t"]).view(-1, coeff.shape[1])
+
+    def backward(self, engine: LightconeEngine, grad_coeff: torch.Tensor) -> torch.Tensor:
+        """``dL/dtheta`` (S, P) from ``dL/dT`` (S, N)."""
+        c = engine.constants(self.theta.device, self.theta.dtype)
+        s = self.theta.shape[0]
+        grad_table, grad = 0, grad_coeff
+        for layer, (width, g) in zip(reversed(c["layers"]), reversed(self.saved), strict=True):
+            gv = grad if layer["dst"] is None else grad[:, layer["dst"]]
+            contrib = ((gv * layer["weight"])[..., None] * _others(g)).view(s, -1)
+            full = contrib.new_zeros(s, width).index_add_(1, layer["inner_index"], contrib)
+            grad_table = grad_table + full[:, : self.width]
+            grad = full[:, self.width :]
+        grad_rot = grad_table.view(self.entries.shape)[..., None, :9]  # (S, L, n, 1, 9)
+        jac = self.entries[..., 9:36].unflatten(-1, (3, 9))  # (S, L, n, 3 angles, 9)
+        grad_angles = (jac * grad_rot).sum(-1)  # (S, L, n, 3)
+        return grad_angles.transpose(-1, -2).reshape(s, -1)[:, : self.theta.shape[1]]
+
+
+class LightconeExpectation(torch.autograd.Function):
+    """``<O>`` (S, B, n_out) = the plan's coefficients against monomials (N, B)."""
+
+    @staticmethod
+    def forward(ctx, mono, theta, engine: LightconeEngine, plan: Plan):
+        ctx.engine, ctx.plan = engine, plan
+        ctx.save_for_backward(mono)
+        return (plan.dense @ mono).view(theta.shape[0], -1, mono.shape[1]).transpose(1, 2)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        (mono,) = ctx.saved_tensors
+        plan, engine = ctx.plan, ctx.engine
+        g = grad_out.transpose(1, 2).reshape(-1, mono.shape[1])  # (S * O, B)
+        grad_mono = plan.dense.T @ g if ctx.needs_input_grad[0] else None
+        grad_theta = None
+        if ctx.needs_input_grad[1]:
+            c = engine.constants(mono.device, mono.dtype)
+            grad_dense = (g @ mono.T).view(plan.theta.shape[0], -1)  # (S, O * N)
+            grad_coeff = grad_dense.index_select(1, c["pick"])  # each term's own output
+            grad_theta = plan.backward(engine, grad_coeff)
+        return grad_mono, grad_theta, None, None
+
+
+class LightconeEngine:
+    """Exact expectations of an encoder + :class:`Ansatz` + diagonal readout, light cone only."""
+
+    def __init__(self, ansatz: Ansatz, encoder: Encoding, n_inputs: int, readout: Readout):
+        self.ansatz, self.encoder, self.n_inputs, self.readout = ansatz, encoder, n_inputs, readout
+        self.n = ansatz.n_qubits
+        self._structure: Structure | None = None
+        self._constants: dict = {}
+        self._plan: Plan | None = None
+        self.plans_built = 0  # cache misses, for tests and benchmarks
+
+    @property
+    def structure(self) -> Structure:
+        """The circuit's terms and paths, found on first use."""
+        if self._structure is None:
+            self._structure = Structure(self.ansatz, self.encoder, self.n_inputs, self.readout)
+        return self._structure
+
+    @property
+    def available(self) -> bool:
+        return self.structure.available
+
+    def constants(self, device, dtype: torch.dtype) -> dict:
+        """Index and weight tensors on ``device`` for real dtype ``dtype``, made once."""
+        key = (device, dtype)
+        c = self._constants.get(key)
+        if c is None:
+            with torch.inference_mode(False):
+                c = self._make_constants(torch.device(device), dtype)
+            self._constants[key] = c
+        return c
+
+    def _make_constants(self, device, dtype) -> dict:
+        st, n = self.structure, self.n
+        width_table = self.ansatz.n_blocks * n * _ENTRIES
+        layers = []
+        for i, layer in enumerate(st.layers):
+            rows = [
+                f if i == 0 else [*f, width_table + s]
+                for f, s in zip(layer.factors, layer.src, strict=True)
+            ]
+            k = max(len(r) for r in rows) + 2  # a constant 1 before and after every path's factors
+            index = torch.tensor([[_ONE, *r] + [_ONE] * (k - 1 - len(r)) for r in rows])
+            identity = layer.dst == list(range(len(layer.dst)))
+            layers.append(
+                {
+                    "flat_index": index.reshape(-1).to(device),
+                    "inner_index": index[:, 1:-1].reshape(-1).to(device),
+                    "k": k,
+                    # the readout's own coefficients (1 for every Z string) are folded in
+                    "weight": torch.tensor(layer.weight, dtype=dtype, device=device),
+                    "dst": None if identity else torch.tensor(layer.dst, device=device),
+                    "n_out": layer.n_out,
+                }
+            )
+        # the per-sample monomials: chunks of ``width`` qubits, ``d`` letters per qubit
+        chunks = math.ceil(n / CHUNK)
+        width = math.ceil(n / chunks)
+        d = max(len(ls) for ls in st.letters)
+        letters = torch.zeros(chunks * width, d, dtype=torch.long)  # unused rows: qubit 0's 1
+        position: list[dict[int, int]] = [{0: 0} for _ in range(chunks * width)]
+        for q, ls in enumerate(st.letters):
+            for j, u in enumerate(ls):
+                letters[q, j] = 4 * q + u
+                position[q][u] = j
+        gather = torch.zeros(chunks, st.n_terms, dtype=torch.long)
+        for t, (_, s) in enumerate(st.terms):
+            padded = list(s) + [0] * (chunks * width - n)
+            for ch in range(chunks):
+                idx = 0
+                for q in range(ch * width, (ch + 1) * width):
+                    idx = d * idx + position[q][padded[q]]
+                gather[ch, t] = ch * d**width + idx
+        outputs = torch.tensor([o for o, _ in st.terms])
+        onehot_t = torch.zeros(st.n_outputs, st.n_terms, dtype=dtype)
+        onehot_t[outputs, torch.arange(st.n_terms)] = 1
+        same = all(ls == st.letters[0] for ls in st.letters)
+        return {
+            "layers": layers,
+            "rotation_map": _rotation_map(device, dtype),
+            "onehot_t": onehot_t.to(device),
+            "pick": (outputs * st.n_terms + torch.arange(st.n_terms)).to(device),
+            "chunks": chunks,
+            "width": width,
+            "d": d,
+            "shared_letters": st.letters[0] if same and chunks * width == n else None,
+            "letters": letters.reshape(-1).to(device),
+            "gather": gather.reshape(-1).to(device),
+        }
+
+    def plan(self, theta: torch.Tensor) -> Plan:
+        """The cached plan for ``theta`` (S, P), rebuilt only when its values changed."""
+        p = self._plan
+        if (
+            p is None
+            or p.theta.shape != theta.shape
+            or p.theta.dtype != theta.dtype
+            or p.theta.device != theta.device
+            or not torch.equal(p.theta, theta)
+        ):
+            with torch.inference_mode(False), torch.no_grad():  # usable later with autograd
+                p = Plan(self, theta)
+            self._plan = p
+            self.plans_built += 1
+        return p
+
+    def letter_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``(1, <X>, <Y>, <Z>)`` of every encoded qubit restricted to the letters its state can
+        have, (n', d, B) with the batch last (n' = the register padded to whole chunks)."""
+        c = self.constants(x.device, x.dtype)
+        shared = c["shared_letters"]
+        if shared is not None:  # every qubit has the same letters: the encoder gives just those
+            return self.encoder.pauli_rows(x, shared)
+        rows = self.encoder.pauli_rows(x, [0, 1, 2, 3]).view(4 * self.n, -1)
+        return rows.index_select(0, c["letters"]).view(-1, c["d"], x.shape[0])
+
+    def monomials(self, x: torch.Tensor) -> torch.Tensor:
+        """Every term's ``prod_q r_q[P_t(q)]`` (N, B) of the encoded inputs ``x`` (B, n_inputs)."""
+        c = self.constants(x.device, x.dtype)
+        chunks, width, b = c["chunks"], c["width"], x.shape[0]
+        rows = self.letter_rows(x)
+        picked = rows.view(chunks, width, -1, b)  # (C, w, d, B)
+        if width == 4:  # both pairs in one broadcast, then the pair of pairs
+            pairs = picked.view(chunks, 2, 2, -1, b)
+            pairs = (pairs[:, :, 0, :, None] * pairs[:, :, 1, None]).flatten(2, 3)
+            kron = (pairs[:, 0, :, None] * pairs[:, 1, None]).reshape(-1, b)
+        else:
+            kron = _kron(picked, 0, width).reshape(-1, b)  # (C * d^w, B)
+        parts = kron.index_select(0, c["gather"]).view(chunks, -1, b)  # (C, N, B)
+        out = parts[0]
+        for ch in range(1, chunks):
+            out = out * parts[ch]
+        return out
+
+    def expectations(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """``<O>`` (S, B, n_out) for inputs ``x`` (B, n_inputs) and parameters ``theta`` (S, P)."""
+        mono = self.monomials(x)
+        plan = self.plan(theta)
+        if torch.is_grad_enabled() and (theta.requires_grad or mono.requires_grad):
+            return LightconeExpectation.apply(mono, theta, self, plan)
+        return (plan.dense @ mono).view(theta.shape[0], -1, x.shape[0]).transpose(1, 2)
+
+
+def _others(g: torch.Tensor) -> torch.Tensor:
+    """``prod_{j' != j} g[..., j']`` (..., k - 2) for the inner factors ``j`` of ``g`` (..., k),
+    whose first and last entries are 1: prefix times suffix products, no division (a factor
+    may be exactly 0)."""
+    k = g.shape[-1]
+    return g[..., : k - 2].cumprod(-1) * g[..., 2:].flip(-1).cumprod(-1).flip(-1)
+
+
+def _kron(picked: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
+    """Kronecker products (C, d^(hi-lo), B) of the letter rows ``picked[:, lo:hi]``, the first
+    qubit most significant, as a balanced tree of broadcasts."""
+    if hi - lo == 1:
+        return picked[:, lo]
+    mid = (lo + hi) // 2
+    left, right = _kron(picked, lo, mid), _kron(picked, mid, hi)
+    return (left[:, :, None] * right[:, None, :]).flatten(1, 2)
