@@ -82,8 +82,9 @@ def test_per_term_gae_sums_to_gae_on_the_shares(scheme):
     adv_terms, ret_terms = gae(critic, b, terms, 0.99, 0.95)
     adv, ret = gae(critic, b, terms.sum(dim=-1), 0.99, 0.95)
     assert adv_terms.shape == terms.shape and ret_terms.shape == (5, 2, 4)
-    torch.testing.assert_close(adv_terms.sum(dim=-1), adv, atol=1e-5, rtol=0)
-    torch.testing.assert_close(ret_terms.sum(dim=-1), ret, atol=1e-5, rtol=0)
+    # (float32: the values are up to beta_c = 35 per term, a few ulps of 1e-5 apart at most)
+    torch.testing.assert_close(adv_terms.sum(dim=-1), adv, atol=1e-5, rtol=1e-6)
+    torch.testing.assert_close(ret_terms.sum(dim=-1), ret, atol=1e-5, rtol=1e-6)
 
 
 def test_a_factor_is_blind_to_the_terms_it_does_not_move():
