@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from qmarl.client import PolicyClient, free_port
+from qmarl.serve.client import PolicyClient, free_port
 
 TICK = os.sysconf("SC_CLK_TCK")
 

@@ -14,10 +14,10 @@ import pytest
 pytest.importorskip("fastapi")
 pytest.importorskip("httptools")
 
-from qmarl.client import PolicyClient, free_port  # noqa: E402
 from qmarl.errors import QmarlError  # noqa: E402
 from qmarl.run.evaluate import load_policy  # noqa: E402
 from qmarl.run.rollout import Policy  # noqa: E402
+from qmarl.serve.client import PolicyClient, free_port  # noqa: E402
 
 TOKEN = "s3cret-token-of-the-tests"
 

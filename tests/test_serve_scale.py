@@ -21,10 +21,10 @@ pytest.importorskip("fastapi")
 pytest.importorskip("httptools")
 
 from qmarl.cli import main  # noqa: E402
-from qmarl.client import PolicyClient, free_port  # noqa: E402
 from qmarl.run.evaluate import load_policy  # noqa: E402
 from qmarl.run.rollout import Policy  # noqa: E402
 from qmarl.serve import MicroBatcher  # noqa: E402
+from qmarl.serve.client import PolicyClient, free_port  # noqa: E402
 
 
 class Counting(torch.nn.Module):

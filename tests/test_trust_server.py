@@ -25,10 +25,10 @@ pytest.importorskip("fastapi")
 pytest.importorskip("httptools")
 
 from qmarl.cli import main  # noqa: E402
-from qmarl.client import PolicyClient, free_port  # noqa: E402
 from qmarl.errors import QmarlError  # noqa: E402
 from qmarl.run.evaluate import load_policy  # noqa: E402
 from qmarl.run.rollout import Policy  # noqa: E402
+from qmarl.serve.client import PolicyClient, free_port  # noqa: E402
 
 TOKEN = "trust-server-token-0123456789"
 WAIT = 60  # seconds a socket or a process may take before the test calls it a hang

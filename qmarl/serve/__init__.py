@@ -12,7 +12,8 @@ traceback.
 * :mod:`~qmarl.serve.server`: the HTTP/1.1 server that runs it, where the network's limits
   (:mod:`~qmarl.serve.limits`) hold: header timeout, connections per client, body bytes as
   they arrive, TLS, a bounded shutdown;
-* :mod:`~qmarl.serve.schemas`: the request bodies (the OpenAPI schema, docs/openapi.json).
+* :mod:`~qmarl.serve.schemas`: the request bodies (the OpenAPI schema, docs/openapi.json);
+* :mod:`~qmarl.serve.client`: :class:`PolicyClient`, the robots' side (standard library only).
 
 Several server processes can share one port and their counters (:func:`shared_stats`,
 ``qmarl serve --processes``). docs/distributed.md has the measurements. The names below load
@@ -26,6 +27,7 @@ _HOME = {
     "FastPath": "fastpath",
     "Limits": "limits",
     "MicroBatcher": "batcher",
+    "PolicyClient": "client",
     "serve": "server",
     "shared_stats": "batcher",
 }
