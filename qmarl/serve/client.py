@@ -31,13 +31,14 @@ class PolicyClient:
         self, url: str, token: str | None = None, timeout: float = 30.0, cafile: str | None = None
     ):
         self.url, self.token, self.timeout = url.rstrip("/"), token, timeout
-        try:
-            context = ssl.create_default_context(cafile=cafile)
-        except (OSError, ssl.SSLError) as exc:
-            raise QmarlError(f"{cafile}: cannot load it as CA certificates ({exc})") from None
-        self._opener = urllib.request.build_opener(
-            _NoRedirect, urllib.request.HTTPSHandler(context=context)
-        )
+        handlers = [_NoRedirect]
+        if cafile is not None or self.url.lower().startswith("https:"):
+            try:
+                context = ssl.create_default_context(cafile=cafile)
+            except (OSError, ssl.SSLError) as exc:
+                raise QmarlError(f"{cafile}: cannot load it as CA certificates ({exc})") from None
+            handlers.append(urllib.request.HTTPSHandler(context=context))
+        self._opener = urllib.request.build_opener(*handlers)
 
     def _call(self, method: str, path: str, body: dict | None = None) -> dict:
         data = None if body is None else json.dumps(body).encode()
