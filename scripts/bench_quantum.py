@@ -1,15 +1,20 @@
 """Benchmark the paper's actor and critic circuits: samples/second, forward and forward+backward.
 
 Paths: our gate-by-gate ``reference``, ``layered`` and ``fused`` (autograd through the
-simulator), ``auto`` (what a VQC uses by default: the ``adjoint`` path, a single autograd node
-with a hand-written adjoint backward and a cached parameter plan), plus -- when installed, never
-a dependency -- PennyLane ``default.qubit`` (torch interface, backprop, parameter broadcasting)
-and TensorCircuit-NG (JAX backend, jit, timed after warm-up).
+simulator), ``adjoint`` (the layered forward as one autograd node with a hand-written adjoint
+backward), ``auto`` (what a VQC uses by default: for these circuits the ``lightcone`` path, the
+ansatz fused into Pauli coefficients in the Heisenberg picture and met by the batch in one
+GEMM), plus -- when installed, never a dependency -- PennyLane ``default.qubit`` (torch
+interface, backprop, parameter broadcasting) and TensorCircuit-NG (JAX backend, jit, timed
+after warm-up).
 
 Every forward+backward of ours is preceded by an in-place parameter update (what a training
 step does), so the plan cache misses on every call; forwards run with unchanged parameters (what
 a policy server does between updates). Timing windows of all paths are interleaved round-robin
 for each batch, so a noisy machine slows every path alike; the table quotes medians.
+
+The learner's step is timed too: a forward+backward of actor and critic together on one
+update's batch (``--learner-batch``, 360 = T x N x K decisions), for ``adjoint`` and ``auto``.
 
     python scripts/bench_quantum.py [--threads 2] [--batches 1,8,32,256,1024,4096] [--repeats 7]
     python scripts/bench_quantum.py --peers-python /path/to/venv/bin/python   # peers live there
@@ -30,8 +35,10 @@ import torch
 
 from qmarl.quantum import paper_circuit
 
-OURS = ("reference", "layered", "fused", "auto")
+OURS = ("reference", "layered", "fused", "adjoint", "lightcone", "auto")
 PEERS = ("pennylane", "tensorcircuit")
+DEFAULT_PATHS = ("layered", "fused", "adjoint", "auto", *PEERS)
+FLOORS = {"pennylane": (50.0, 32), "tensorcircuit": (3.0, 256)}  # ratio, from this batch up
 
 
 def window(fn, min_time: float) -> float:
@@ -181,7 +188,7 @@ def profile(kinds: list[str], batches: list[int]) -> None:
     print("| circuit | path | batch | aten calls fwd (no grad) | aten calls fwd+bwd (new theta) |")
     print("|---|---|---|---|---|")
     for kind in kinds:
-        for method in ("layered", "auto"):
+        for method in ("layered", "adjoint", "auto"):
             for b in batches:
                 fwd, fwd_bwd = ours(kind, method)(b)
                 fwd(), fwd_bwd()
@@ -228,6 +235,32 @@ def latency_b1(kind: str, repeats: int) -> tuple[float, float]:
     return t["cached"], t["updated"]
 
 
+def learner_step(batch: int, repeats: int, min_time: float) -> dict[str, float]:
+    """Seconds per forward+backward of the paper's actor and critic together at ``batch`` (an
+    update's minibatch), parameters updated before each, for ``adjoint`` and ``auto``."""
+    fns = {}
+    for method in ("adjoint", "auto"):
+        actor, critic = paper_circuit("actor", seed=0), paper_circuit("critic", seed=1)
+        actor.method = critic.method = method
+        obs, state = torch.rand(batch, actor.n_inputs), torch.rand(batch, critic.n_inputs)
+        step = [1e-3]
+
+        def fwd_bwd(actor=actor, critic=critic, obs=obs, state=state, step=step):
+            with torch.no_grad():
+                actor.theta.add_(step[0])
+                critic.theta.add_(step[0])
+                step[0] = -step[0]
+            actor.theta.grad = critic.theta.grad = None
+            logits = 3.0 * actor(obs)
+            loss = (
+                torch.log_softmax(logits, -1)[:, 0].mean() + (35.0 * critic(state)).square().mean()
+            )
+            loss.backward()
+
+        fns[method] = fwd_bwd
+    return interleaved(fns, repeats, min_time, 20.0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -236,7 +269,8 @@ def main() -> None:
     ap.add_argument("--min-time", type=float, default=0.05, help="seconds per timing window")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per path and cell")
     ap.add_argument("--kinds", default="actor,critic")
-    ap.add_argument("--paths", default=",".join(OURS + PEERS))
+    ap.add_argument("--paths", default=",".join(DEFAULT_PATHS))
+    ap.add_argument("--learner-batch", type=int, default=360, help="0: skip the learner's step")
     ap.add_argument("--peers-python", help="interpreter of a venv that has the peers installed")
     ap.add_argument("--profile", action="store_true", help="operator counts instead of timings")
     args = ap.parse_args()
@@ -297,13 +331,28 @@ def main() -> None:
                     for b in batches
                 )
                 print(f"  auto / {p}: {cells}")
-        own = [p for p in paths if p in ("layered", "fused", "auto")]
+        for peer, (floor, start) in FLOORS.items():
+            if peer in paths:
+                cells = [(b, fb["auto"][b] / fb[peer][b]) for b in batches if b >= start]
+                worst = min((r for _, r in cells), default=float("nan"))
+                print(
+                    f"  floor auto >= {floor:g}x {peer} (fwd+bwd, batch >= {start}): "
+                    f"lowest {worst:.1f}x -> {'met' if worst >= floor else 'NOT met'}"
+                )
+        own = [p for p in paths if p in ("layered", "fused", "adjoint", "lightcone", "auto")]
         best = ", ".join(f"b={b}: {max(own, key=lambda p: fb[p][b])}" for b in batches)
         print(f"  fastest of our paths (fwd+bwd): {best}")
         cached, updated = latency_b1(kind, args.repeats)
         print(
             f"  auto forward latency at batch 1: {1e3 * cached:.3f} ms (parameters unchanged), "
             f"{1e3 * updated:.3f} ms (just updated: the plan is rebuilt)"
+        )
+    if args.learner_batch:
+        t = learner_step(args.learner_batch, args.repeats, args.min_time)
+        print(
+            f"\nlearner step (actor + critic forward+backward, batch {args.learner_batch}): "
+            f"adjoint {1e3 * t['adjoint']:.2f} ms, auto {1e3 * t['auto']:.2f} ms "
+            f"({t['adjoint'] / t['auto']:.1f}x)"
         )
 
 

@@ -254,7 +254,8 @@ class Structure:
 # linear in the 27 products (1|cos|sin)(c) (1|cos|sin)(b) (1|cos|sin)(a) (index 9 i_c + 3 i_b
 # + i_a); so are their derivatives in a, b and c (d/da turns (1, cos a, sin a) into
 # (0, -sin a, cos a)). One GEMM of the products gives the table a path's factors are read
-# from: the 9 entries, their 27 derivatives (dR/da, dR/db, dR/dc) and a constant 1 (padding).
+# from: the 9 entries, their 27 derivatives (dR/da, dR/db, dR/dc) and the constants 1 (padding)
+# and -1 (a path's sign, its first factor).
 _ROTATION_TERMS = (
     ((12, 1),),  # R00 = cc cb
     ((17, 1), (19, -1)),  # R01 = cc sb sa - sc ca
@@ -266,12 +267,12 @@ _ROTATION_TERMS = (
     ((5, 1),),  # R21 = cb sa
     ((4, 1),),  # R22 = cb ca
 )
-_ENTRIES = 9 + 27 + 1  # per block and qubit
-_ONE = _ENTRIES - 1  # a table position that holds exactly 1
+_ENTRIES = 9 + 27 + 2  # per block and qubit
+_ONE, _MINUS_ONE = _ENTRIES - 2, _ENTRIES - 1  # table positions that hold exactly 1 and -1
 
 
 def _rotation_map(device, dtype) -> torch.Tensor:
-    """(27, 37): trig products -> [R (9) | dR/da, dR/db, dR/dc (27) | 1]."""
+    """(27, 38): trig products -> [R (9) | dR/da, dR/db, dR/dc (27) | 1 | -1]."""
     rot = torch.zeros(27, 9, dtype=torch.float64)
     for col, terms in enumerate(_ROTATION_TERMS):
         for row, w in terms:
@@ -283,16 +284,15 @@ def _rotation_map(device, dtype) -> torch.Tensor:
         torch.kron(torch.kron(eye, d), eye),
         torch.kron(torch.kron(d, eye), eye),
     ]
-    one = torch.zeros(27, 1, dtype=torch.float64)
-    one[0, 0] = 1
-    return torch.cat([rot, *(k.T @ rot for k in derivs), one], 1).to(device, dtype)
+    signs = torch.zeros(27, 2, dtype=torch.float64)
+    signs[0] = torch.tensor([1.0, -1.0])
+    return torch.cat([rot, *(k.T @ rot for k in derivs), signs], 1).to(device, dtype)
 
 
 class Plan:
-    """The ``theta``-dependent part: rotations and the terms' coefficients, for ``theta`` (S, P).
-
-    ``dense`` (S * n_out, N) holds each term's coefficient in its output's row, so that the
-    outputs of monomials ``m`` (N, B) are ``dense @ m``."""
+    """The ``theta``-dependent part, for ``theta`` (S, P): the rotation table and ``dense``
+    (S * n_out, N), each term's coefficient in its output's row, so that the outputs of
+    monomials ``m`` (N, B) are ``dense @ m``."""
 
     def __init__(self, engine: LightconeEngine, theta: torch.Tensor):
         self.theta = theta.detach().clone()
@@ -302,34 +302,34 @@ class Plan:
         trig = torch.stack([torch.ones_like(ang), torch.cos(ang), torch.sin(ang)], -1)
         a, b, cc = trig.unbind(2)  # (S, L, n, 3) each
         products = cc[..., :, None, None] * (b[..., :, None] * a[..., None, :])[..., None, :, :]
-        self.entries = products.flatten(-3) @ c["rotation_map"]  # (S, L, n, 37)
+        self.entries = products.flatten(-3) @ c["rotation_map"]  # (S, L, n, 38)
         table = self.entries.view(s, -1)
         coeff = None
-        self.saved = []  # per layer: the gathered factors (S, E, k)
+        self.saved = []  # per layer: the gathered factors (S, E, k) and their products (S, E)
         for layer in c["layers"]:
             full = table if coeff is None else torch.cat([table, coeff], 1)
             g = full.index_select(1, layer["flat_index"]).view(s, -1, layer["k"])
-            v = g.prod(-1) * layer["weight"]
+            v = g.prod(-1)  # the sign is the first factor
+            self.saved.append((full.shape[1], g, v))
             if layer["dst"] is not None:
                 v = v.new_zeros(s, layer["n_out"]).index_add_(1, layer["dst"], v)
             coeff = v
-            self.saved.append((full.shape[1], g))
         self.width = table.shape[1]
-        self.coeff = coeff  # (S, N)
-        self.dense = (coeff[:, None, :] * c["onehot_t"]).view(-1, coeff.shape[1])
+        self.dense = coeff.view(-1, engine.structure.n_terms)  # the last layer's layout
 
-    def backward(self, engine: LightconeEngine, grad_coeff: torch.Tensor) -> torch.Tensor:
-        """``dL/dtheta`` (S, P) from ``dL/dT`` (S, N)."""
+    def backward(self, engine: LightconeEngine, grad_dense: torch.Tensor) -> torch.Tensor:
+        """``dL/dtheta`` (S, P) from ``dL/d dense`` (S, n_out * N)."""
         c = engine.constants(self.theta.device, self.theta.dtype)
         s = self.theta.shape[0]
-        grad_table, grad = 0, grad_coeff
-        for layer, (width, g) in zip(reversed(c["layers"]), reversed(self.saved), strict=True):
-            gv = grad if layer["dst"] is None else grad[:, layer["dst"]]
-            contrib = ((gv * layer["weight"])[..., None] * _others(g)).view(s, -1)
-            full = contrib.new_zeros(s, width).index_add_(1, layer["inner_index"], contrib)
-            grad_table = grad_table + full[:, : self.width]
+        grad_table, grad = None, grad_dense
+        for layer, (width, g, v) in zip(reversed(c["layers"]), reversed(self.saved), strict=True):
+            gv = grad if layer["dst"] is None else grad.index_select(1, layer["dst"])
+            contrib = (gv[..., None] * _others(g, v)).view(s, -1)
+            full = contrib.new_zeros(s, width).index_add_(1, layer["flat_index"], contrib)
+            head = full[:, : self.width]
+            grad_table = head if grad_table is None else grad_table + head
             grad = full[:, self.width :]
-        grad_rot = grad_table.view(self.entries.shape)[..., None, :9]  # (S, L, n, 1, 9)
+        grad_rot = grad_table.reshape(self.entries.shape)[..., None, :9]  # (S, L, n, 1, 9)
         jac = self.entries[..., 9:36].unflatten(-1, (3, 9))  # (S, L, n, 3 angles, 9)
         grad_angles = (jac * grad_rot).sum(-1)  # (S, L, n, 3)
         return grad_angles.transpose(-1, -2).reshape(s, -1)[:, : self.theta.shape[1]]
@@ -348,15 +348,13 @@ class LightconeExpectation(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         (mono,) = ctx.saved_tensors
-        plan, engine = ctx.plan, ctx.engine
+        plan = ctx.plan
         g = grad_out.transpose(1, 2).reshape(-1, mono.shape[1])  # (S * O, B)
         grad_mono = plan.dense.T @ g if ctx.needs_input_grad[0] else None
         grad_theta = None
         if ctx.needs_input_grad[1]:
-            c = engine.constants(mono.device, mono.dtype)
             grad_dense = (g @ mono.T).view(plan.theta.shape[0], -1)  # (S, O * N)
-            grad_coeff = grad_dense.index_select(1, c["pick"])  # each term's own output
-            grad_theta = plan.backward(engine, grad_coeff)
+            grad_theta = plan.backward(ctx.engine, grad_dense)
         return grad_mono, grad_theta, None, None
 
 
@@ -395,24 +393,28 @@ class LightconeEngine:
     def _make_constants(self, device, dtype) -> dict:
         st, n = self.structure, self.n
         width_table = self.ansatz.n_blocks * n * _ENTRIES
+        outputs = [o for o, _ in st.terms]
         layers = []
         for i, layer in enumerate(st.layers):
-            rows = [
-                f if i == 0 else [*f, width_table + s]
-                for f, s in zip(layer.factors, layer.src, strict=True)
-            ]
-            k = max(len(r) for r in rows) + 2  # a constant 1 before and after every path's factors
-            index = torch.tensor([[_ONE, *r] + [_ONE] * (k - 1 - len(r)) for r in rows])
-            identity = layer.dst == list(range(len(layer.dst)))
+            last = i == len(st.layers) - 1
+            rows = []
+            for f, src, w in zip(layer.factors, layer.src, layer.weight, strict=True):
+                # the sign (the readout's coefficients, 1 for a Z string, times the CZs' signs)
+                # first, then the rotation entries, padded with 1
+                sign = {1.0: _ONE, -1.0: _MINUS_ONE}[w]
+                rows.append([sign, *f] if i == 0 else [sign, *f, width_table + src])
+            k = max(len(r) for r in rows)
+            index = torch.tensor([r + [_ONE] * (k - len(r)) for r in rows])  # (E, k)
+            if last:  # scattered straight into each term's row of its output: ``dense``
+                dst = [outputs[t] * st.n_terms + t for t in layer.dst]
+            else:
+                dst = None if layer.dst == list(range(len(layer.dst))) else layer.dst
             layers.append(
                 {
                     "flat_index": index.reshape(-1).to(device),
-                    "inner_index": index[:, 1:-1].reshape(-1).to(device),
                     "k": k,
-                    # the readout's own coefficients (1 for every Z string) are folded in
-                    "weight": torch.tensor(layer.weight, dtype=dtype, device=device),
-                    "dst": None if identity else torch.tensor(layer.dst, device=device),
-                    "n_out": layer.n_out,
+                    "dst": None if dst is None else torch.tensor(dst, device=device),
+                    "n_out": st.n_outputs * st.n_terms if last else layer.n_out,
                 }
             )
         # the per-sample monomials: chunks of ``width`` qubits, ``d`` letters per qubit
@@ -433,15 +435,10 @@ class LightconeEngine:
                 for q in range(ch * width, (ch + 1) * width):
                     idx = d * idx + position[q][padded[q]]
                 gather[ch, t] = ch * d**width + idx
-        outputs = torch.tensor([o for o, _ in st.terms])
-        onehot_t = torch.zeros(st.n_outputs, st.n_terms, dtype=dtype)
-        onehot_t[outputs, torch.arange(st.n_terms)] = 1
         same = all(ls == st.letters[0] for ls in st.letters)
         return {
             "layers": layers,
             "rotation_map": _rotation_map(device, dtype),
-            "onehot_t": onehot_t.to(device),
-            "pick": (outputs * st.n_terms + torch.arange(st.n_terms)).to(device),
             "chunks": chunks,
             "width": width,
             "d": d,
@@ -503,12 +500,17 @@ class LightconeEngine:
         return (plan.dense @ mono).view(theta.shape[0], -1, x.shape[0]).transpose(1, 2)
 
 
-def _others(g: torch.Tensor) -> torch.Tensor:
-    """``prod_{j' != j} g[..., j']`` (..., k - 2) for the inner factors ``j`` of ``g`` (..., k),
-    whose first and last entries are 1: prefix times suffix products, no division (a factor
-    may be exactly 0)."""
-    k = g.shape[-1]
-    return g[..., : k - 2].cumprod(-1) * g[..., 2:].flip(-1).cumprod(-1).flip(-1)
+def _others(g: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
+    """For every path ``e`` and factor ``j`` of ``g`` (S, E, k), the product of the path's other
+    factors, given their product ``total`` (S, E): one division where no path's product is 0 (a
+    few ulp of rounding); prefix times suffix products where one is (a factor exactly 0: theta
+    at 0 or a multiple of pi/2, say; or an underflow)."""
+    if not bool((total == 0).any()):
+        return total[..., None] / g
+    one = g.new_ones(*g.shape[:-1], 1)
+    before = torch.cat([one, g[..., :-1].cumprod(-1)], -1)
+    after = torch.cat([g[..., 1:].flip(-1).cumprod(-1).flip(-1), one], -1)
+    return before * after
 
 
 def _kron(picked: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
