@@ -18,6 +18,16 @@ row (one thread, no debug images, alone). Warm the cache first (``qmarl physics 
     python scripts/bench/bench_train.py --first-contact    # qmarl --help, a one-episode comp4 run
     python scripts/bench/bench_train.py --drives --updates 50   # the abstract factory vs the planar drive
 
+``--split`` prints where a default run's time goes, as the user runs it: ``qmarl train
+--config configs/proposed.toml`` with its teacher's demonstrations played in one process and no
+demonstrations cache (before the cache), played in worker processes into a fresh cache (cold),
+read from that cache (warm), beside ``configs/comp4.toml`` (no teacher); the columns are the
+CLI's own split (teacher: the demonstrations played or read; cloning; env; actor; update) and
+start-up (everything else: imports, environments, checkpoints, the plot), the last one the wall
+time per training episode over comp4's.
+
+    python scripts/bench/bench_train.py --split --updates 100 --repeats 3
+
 ``--drives`` compares the environment time per training episode of the paper's abstract
 factory (``--drive abstract``) with the planar drive's on a warm cache, on a cold one (a fresh
 cache file) and with the cache off; the abstract factory with and without a cache.
@@ -36,6 +46,8 @@ import time
 from pathlib import Path
 
 SPLIT = re.compile(r"time env ([0-9.]+) s .*actor ([0-9.]+) s, update ([0-9.]+) s")
+TEACHER = re.compile(r"teacher ([0-9.]+) s, cloning ([0-9.]+) s")
+EPISODES = re.compile(r"done: [0-9]+ updates, ([0-9]+) training episodes")
 
 
 def _start(argv: list[str], env: dict | None = None) -> tuple[subprocess.Popen, float]:
@@ -52,7 +64,18 @@ def _finish(proc: subprocess.Popen, t0: float) -> dict:
         raise SystemExit(f"{' '.join(proc.args)} failed:\n{err[-2000:]}")
     m = SPLIT.search(out)
     env, actor, update = (float(x) for x in m.groups()) if m else (float("nan"),) * 3
-    return {"wall": wall, "env": env, "actor": actor, "update": update}
+    m = TEACHER.search(out)
+    teacher, cloning = (float(x) for x in m.groups()) if m else (0.0, 0.0)
+    m = EPISODES.search(out)
+    return {
+        "wall": wall,
+        "teacher": teacher,
+        "cloning": cloning,
+        "env": env,
+        "actor": actor,
+        "update": update,
+        "episodes": int(m.group(1)) if m else 0,
+    }
 
 
 def _train_argv(args, out: Path, threads: int, debug: bool) -> list[str]:
@@ -155,6 +178,45 @@ def bench_drives(args) -> None:
             )
 
 
+def bench_split(args) -> None:
+    """The default run's split, its teacher played as before, cold, warm; comp4 beside it."""
+    rows = [  # (label, config, teacher cache: off / a fresh folder / the cold row's, workers)
+        ("comp4 (no teacher)", "configs/comp4.toml", "off", 0),
+        ("proposed, teacher in 1 process, no cache (before)", "configs/proposed.toml", "off", 1),
+        ("proposed, teacher in worker processes, cache cold", "configs/proposed.toml", "cold", 0),
+        ("proposed, teacher cache warm", "configs/proposed.toml", "warm", 0),
+    ]
+    print(
+        f"qmarl train --config CONFIG --updates {args.updates} (warm physics cache, debug images "
+        f"on), median of {args.repeats} fresh processes; seconds of the whole run"
+    )
+    print(
+        "| run | wall [s] | teacher [s] | cloning [s] | env [s] | actor [s] | update [s] | "
+        "start-up and rest [s] | per episode [s] | per episode / comp4 |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    per_comp4 = None
+    with tempfile.TemporaryDirectory() as d:
+        for label, config, cache, workers in rows:
+            runs = []
+            for r in range(args.repeats):
+                folder = "off" if cache == "off" else str(Path(d) / f"demos{r}")  # warm: cold's
+                argv = ["train", "--config", config, "--updates", str(args.updates), "--seed", "0"]
+                argv += ["--out", str(Path(d) / f"{cache}-{r}"), "--force", "--quiet"]
+                argv += ["--teacher-cache", folder, "--teacher-workers", str(workers)]
+                runs.append(_finish(*_start(argv)))
+            m = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
+            rest = m["wall"] - sum(m[k] for k in ("teacher", "cloning", "env", "actor", "update"))
+            per = m["wall"] / m["episodes"]
+            per_comp4 = per_comp4 or per
+            print(
+                f"| {label} | {m['wall']:.1f} | {m['teacher']:.1f} | {m['cloning']:.1f} | "
+                f"{m['env']:.1f} | {m['actor']:.1f} | {m['update']:.1f} | {rest:.1f} | "
+                f"{per:.3f} | {per / per_comp4:.1f} |",
+                flush=True,
+            )
+
+
 def _envs(config: str) -> int:
     from qmarl.config import load_config
 
@@ -188,12 +250,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--first-contact", action="store_true", help="start-up times instead")
     ap.add_argument("--drives", action="store_true", help="abstract vs planar, cold and warm")
+    ap.add_argument("--split", action="store_true", help="a default run's split, comp4 beside")
     ap.add_argument("--cold-updates", type=int, default=5, help="--drives: updates of cold rows")
     args = ap.parse_args()
     if args.first_contact:
         bench_first_contact(args)
     elif args.drives:
         bench_drives(args)
+    elif args.split:
+        bench_split(args)
     else:
         bench_training(args)
 
