@@ -200,9 +200,10 @@ def test_a_server_on_loopback_with_a_token_warns_of_nothing(guarded):
 
 @pytest.fixture(scope="module")
 def per_client(run_dir, tmp_path_factory):
-    """A server that takes at most 4 connections from one address."""
+    """A server that takes at most 4 connections from one address (and waits long for them)."""
     tmp = tmp_path_factory.mktemp("per_client")
-    with serving(run_dir, tmp, "--max-client-connections", "4") as s:
+    flags = ("--max-client-connections", "4", "--header-timeout", str(WAIT))
+    with serving(run_dir, tmp, *flags) as s:
         yield s
 
 
