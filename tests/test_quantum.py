@@ -283,6 +283,8 @@ def test_auto_uses_the_light_cone_then_the_adjoint_path_up_to_its_qubit_limit():
     deep = VQC(8, 8, n_rotations=120)
     assert not deep.lightcone.available and deep.resolve(1) == "adjoint"
     assert VQC(13, 13, n_rotations=3).resolve(1) == "lightcone"
+    few = VQC(4, 8, "dense2", n_rotations=36)  # 444 terms against 16 amplitudes: slower
+    assert few.lightcone.available and few.resolve(4096) == "adjoint"
     assert VQC(13, 13, n_rotations=13 * 12).resolve(1) == "layered"
     assert VQC(8, 8, method="fused").resolve(1) == "fused"
 

@@ -19,8 +19,9 @@ only spreads over its light cone:
   their terms are dropped.
 
 Hence ``<O_o>(x) = sum_t T_ot(theta) m_t(x)`` with ``m_t = prod_q r_q[P_t(q)]``: for the paper's
-actor 368 terms over all 8 outputs on at most 5 qubits each, for the critic 381, against
-2^8 = 256 amplitudes per sample and a 2^8 x 2^8 unitary in the Schrödinger picture. The
+actor 74 terms per output (10 for qubits 6 and 7), each on at most 5 qubits, 464 in all; for
+the critic 381; against 2^8 = 256 complex amplitudes per sample pushed through every gate in
+the Schrödinger picture. The
 coefficients ``T`` depend on the parameters only and the monomials ``m`` on the inputs only, so
 a forward is one matrix product of the two over the whole batch, and the parameters' gradient
 is ``dL/dT = m g`` (one more) followed by a batch-independent sweep: no per-sample backward
@@ -31,7 +32,8 @@ circuit (qubits, rotation count, encoder, readout), found once by propagating st
 symbolically (:class:`Structure`); the coefficients are products of rotation entries along
 the paths, one gather and one product per layer (:class:`Plan`). Consecutive block layers are
 composed into one when that adds no entries, so for the paper's circuits the whole ansatz is
-one layer of ~3,100 paths. A circuit whose light cone holds more than :data:`MAX_TERMS` terms
+one layer (3,096 paths for the actor, 3,330 for the critic, at most 9 rotation entries each).
+A circuit whose light cone holds more than :data:`MAX_TERMS` terms
 or :data:`MAX_ENTRIES` path entries per layer (deep circuits, a probability readout) has no
 structure here and is left to the Schrödinger-picture paths.
 
@@ -41,12 +43,13 @@ letters ``(1, r_q[...])`` of four-qubit chunks (3^4 = 81 entries per chunk for R
 the last (contiguous) axis, so every gather copies whole rows and the outputs are one GEMM
 ``T^T (S * n_out, N) @ m (N, B)``.
 
-**Backward.** ``T(theta)`` is one autograd node (:class:`Coefficients`) with a hand-written
-backward: through the paths' products (each factor's gradient is the product of the others)
-to the rotation entries, and to the angles by ``dR = [n]_x R dtheta`` with ``n`` the rotation's
-axis carried to the front of its block (``Rz Ry x``, ``Rz y`` and ``z``, as in
-:mod:`qmarl.quantum.adjoint`): ``dL/dtheta = n . axial(G R^T)`` for ``G = dL/dR``. The rest is
-plain autograd. All of it is real arithmetic; nothing is complex.
+**Backward.** The contraction is one autograd node (:class:`LightconeExpectation`) with a
+hand-written backward: ``dL/dT = g m^T`` (one GEMM), then through the paths' products (each
+factor's gradient is the product of the path's other factors) to the rotation entries, and to
+the angles by the entries' own derivatives, which the forward's single GEMM of trig products
+already tabled (``dR/da = Rz Ry dRx/da`` and so on, linear in the same 27 products). Only when
+the input needs a gradient does ``dL/dm = T^T g`` continue, by autograd, through the monomials
+to the encoder. All of it is real arithmetic; nothing is complex.
 
 Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
 are unchanged (compared by value, as the adjoint path's plan).
@@ -324,7 +327,7 @@ class Plan:
         grad_table, grad = None, grad_dense
         for layer, (width, g, v) in zip(reversed(c["layers"]), reversed(self.saved), strict=True):
             gv = grad if layer["dst"] is None else grad.index_select(1, layer["dst"])
-            contrib = (gv[..., None] * _others(g, v)).view(s, -1)
+            contrib = _weighted_others(g, v, gv).view(s, -1)
             full = contrib.new_zeros(s, width).index_add_(1, layer["flat_index"], contrib)
             head = full[:, : self.width]
             grad_table = head if grad_table is None else grad_table + head
@@ -379,6 +382,13 @@ class LightconeEngine:
     @property
     def available(self) -> bool:
         return self.structure.available
+
+    def cost_per_sample(self) -> int:
+        """Multiply-adds per sample of a forward+backward, roughly: each term's chunk products,
+        and its column of the two GEMMs over the outputs (zeros included)."""
+        st = self.structure
+        chunks = math.ceil(self.n / CHUNK)
+        return st.n_terms * (chunks + 1 + 2 * st.n_outputs)
 
     def constants(self, device, dtype: torch.dtype) -> dict:
         """Index and weight tensors on ``device`` for real dtype ``dtype``, made once."""
@@ -500,17 +510,17 @@ class LightconeEngine:
         return (plan.dense @ mono).view(theta.shape[0], -1, x.shape[0]).transpose(1, 2)
 
 
-def _others(g: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
-    """For every path ``e`` and factor ``j`` of ``g`` (S, E, k), the product of the path's other
-    factors, given their product ``total`` (S, E): one division where no path's product is 0 (a
-    few ulp of rounding); prefix times suffix products where one is (a factor exactly 0: theta
-    at 0 or a multiple of pi/2, say; or an underflow)."""
+def _weighted_others(g: torch.Tensor, total: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``weight_e * prod_{j' != j} g[e, j']`` (S, E, k) for every path ``e`` and factor ``j`` of
+    ``g`` (S, E, k), given the paths' products ``total`` (S, E): one division where no path's
+    product is 0 (a few ulp of rounding); prefix times suffix products where one is (a factor
+    exactly 0: theta at 0 or a multiple of pi/2, say; or an underflow)."""
     if not bool((total == 0).any()):
-        return total[..., None] / g
+        return (total * weight)[..., None] / g
     one = g.new_ones(*g.shape[:-1], 1)
     before = torch.cat([one, g[..., :-1].cumprod(-1)], -1)
     after = torch.cat([g[..., 1:].flip(-1).cumprod(-1).flip(-1), one], -1)
-    return before * after
+    return weight[..., None] * before * after
 
 
 def _kron(picked: torch.Tensor, lo: int, hi: int) -> torch.Tensor:

@@ -1,19 +1,27 @@
-"""A variational quantum circuit module: encoder -> ansatz -> readout, four ways to simulate.
+"""A variational quantum circuit module: encoder -> ansatz -> readout, five ways to simulate.
 
-``method``: ``"auto"`` (default) picks ``adjoint`` up to 12 qubits at every batch size and
-``layered`` above (where the adjoint plan's per-row right factors, 2**(3n/2) entries per
-block, grow large). Measured for the paper's 8 qubits (``scripts/bench_quantum.py``,
-docs/benchmarks.md): ``adjoint`` is the fastest of the three fast paths in forward+backward
-at every batch from 1 to 4096, so the measured crossover is "none": no batch size where
-``layered`` or ``fused`` wins.
+``method``: ``"auto"`` (default) picks ``lightcone`` where the circuit's light cone is small
+enough for it (:data:`~qmarl.quantum.lightcone.MAX_TERMS`) and its terms cost at most half the
+adjoint sweep's arithmetic per sample (the paper's circuits, shallow ansätze on 6 or more
+qubits; a few qubits with dense encoding have more terms than amplitudes), else ``adjoint`` up
+to 12 qubits and ``layered`` above (where the adjoint plan's per-row right factors, 2**(3n/2)
+entries per block, grow large). Measured for the paper's 8 qubits
+(``scripts/bench_quantum.py``, docs/benchmarks.md): ``lightcone`` is the fastest path in
+forward+backward at every batch from 1 to 4096.
 
+* ``"lightcone"`` (:mod:`qmarl.quantum.lightcone`): the Heisenberg picture. The measured
+  observables moved back through the whole ansatz once per parameter value, as a few hundred
+  Pauli terms on the qubits each output's light cone reaches; each sample's expectation is
+  their overlap with its encoded product state (products of Bloch-vector components), so the
+  batch costs one real GEMM forward and one backward, and the parameters' gradient needs no
+  per-sample work at all. Exact; a hand-written backward; the plan cached while the
+  parameters are unchanged. Outputs the readout only: probabilities (and shots) come from
+  ``adjoint``.
 * ``"adjoint"`` (:mod:`qmarl.quantum.adjoint`): the layered forward below as one autograd node
   with a hand-written adjoint backward; a block costs two GEMMs forward and at most four
   backward whatever its gate count, the first block none (it rotates the product state's
   qubits), and everything that depends only on the parameters (Kronecker factors, gradient
-  maps) is cached between calls while the parameters' values are unchanged. About 55 torch
-  operators per forward and 210 per forward+backward with a parameter update, against 180
-  and 450 for ``layered``.
+  maps) is cached between calls while the parameters' values are unchanged.
 * ``"layered"``: the encoded state is a product state, built from
   two half-register Kronecker products without any gate simulation, and kept as a matrix
   ``S`` of shape (B, 2**h, 2**(n-h)). A block's rotation layer is ``K1 (x) K2`` (Kronecker of
@@ -242,7 +250,7 @@ class VQC(nn.Module):
         """The simulation method used for a batch of ``batch`` inputs."""
         method = method or self.method
         if method == "auto":
-            if self.lightcone.available:
+            if self.lightcone.available and 2 * self.lightcone.cost_per_sample() <= self._cost():
                 return "lightcone"
             return "adjoint" if self.n_qubits <= ADJOINT_MAX_QUBITS else "layered"
         if method == "lightcone" and not self.lightcone.available:
@@ -250,6 +258,12 @@ class VQC(nn.Module):
                 f"method 'lightcone' does not take this circuit: {self.lightcone.structure.reason}"
             )
         return method
+
+    def _cost(self) -> int:
+        """Real multiply-adds per sample of the adjoint path's forward+backward, roughly: two
+        complex GEMMs of 2^n x 2^ceil(n/2) per block after the first, about thrice over."""
+        n = self.n_qubits
+        return 24 * max(1, self.ansatz.n_blocks - 1) * 2**n * 2 ** math.ceil(n / 2)
 
     @property
     def noise_method(self) -> str | None:
