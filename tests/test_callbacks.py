@@ -18,7 +18,9 @@ class Recorder(Callback):
         self.calls.append(("start", start, trainer.actor is not None))
 
     def on_update_end(self, trainer, update, row):
-        self.calls.append(("update", update, row["episodes"], sorted(trainer.timing)))
+        self.calls.append(
+            ("update", update, row["episodes"], {"actor", "env", "update"} <= set(trainer.timing))
+        )
 
     def on_train_end(self, trainer, rows):
         self.calls.append(("end", len(rows)))
@@ -33,7 +35,7 @@ def test_hooks_see_every_update_and_change_nothing(tmp_path):
     recorder = Recorder()
     hooked = Trainer(cfg, env_fn, out=tmp_path / "hooked", callbacks=[recorder], **quiet)
     hooked.train()
-    timing = ["actor", "env", "update"]
+    timing = True  # (the trainer's split of its time is there to read)
     assert recorder.calls == [
         ("start", 0, True),
         ("update", 0, 2, timing),

@@ -191,7 +191,7 @@ def test_bad_backend_flags_are_one_line_errors(tmp_path, capfd, flags, message):
 def test_a_ray_address_nothing_answers_is_refused_in_one_line(tmp_path):
     import subprocess
 
-    from qmarl.client import free_port
+    from qmarl.serve.client import free_port
 
     out = tmp_path / "r"
     args = tiny_train("proposed", out, "--drive", "abstract", "--workers", "1", "--backend", "ray")

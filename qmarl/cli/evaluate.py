@@ -135,7 +135,7 @@ def remote_actions(url: str, token: str | None, env_fn):
     A dead server, a refused token or a policy of another observation size is a one-line
     :class:`QmarlError` before the first episode, not a silent in-process evaluation.
     """
-    from qmarl.client import PolicyClient
+    from qmarl.serve.client import PolicyClient
 
     client = PolicyClient(url, token)
     meta = client.policy()  # raises QmarlError: cannot reach / HTTP 401

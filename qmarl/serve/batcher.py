@@ -44,7 +44,7 @@ class MicroBatcher:
         self._timer: asyncio.TimerHandle | None = None
         self._stats = stats if stats is not None else [0, 0, 0]
         self._slot = 3 * slot
-        # greedy answers (the random walk samples, seeded; see qmarl.rollout.Policy)
+        # greedy answers (the random walk samples, seeded; see qmarl.run.rollout.Policy)
         self.policy = Policy(actor, device, torch.Generator().manual_seed(0))
 
     def _total(self, k: int) -> int:

@@ -36,7 +36,7 @@ RAY = Path(sys.executable).with_name("ray")
 
 def start_two_nodes(temp: str) -> str:
     """A head and a worker node on this machine (one CPU each); returns the head's address."""
-    from qmarl.client import free_port
+    from qmarl.serve.client import free_port
 
     port = free_port()
     common = ["--num-cpus", "1", "--disable-usage-stats"]
