@@ -538,3 +538,23 @@ def test_the_client_does_not_follow_a_redirect_with_its_token():
         # the target itself answers: the recorder works
         PolicyClient(target, TOKEN, timeout=WAIT).health()
     assert _Recorder.seen and _Recorder.seen[0]["Authorization"] == f"Bearer {TOKEN}"
+
+
+def test_remote_evaluation_over_tls_trusts_the_given_certificate(run_dir, tmp_path):
+    # qmarl evaluate --policy-url https://... --tls-ca CERT: every action from the server,
+    # over TLS, verified against the server's own (self-signed) certificate
+    cert, key = _self_signed(tmp_path)
+    flags = ("--tls-cert", str(cert), "--tls-key", str(key))
+    with serving(run_dir, tmp_path, *flags, token=TOKEN, scheme="https", cafile=str(cert)) as s:
+        client = PolicyClient(s.url, TOKEN, timeout=WAIT, cafile=str(cert))
+        before = client.health()["requests"]
+        cmd = [sys.executable, "-m", "qmarl", "evaluate", str(run_dir), "--episodes", "1"]
+        cmd += ["--policy-url", s.url, "--token-file", str(run_dir.parent / "token"), "--json"]
+        untrusted = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert untrusted.returncode == 2 and "CERTIFICATE_VERIFY_FAILED" in untrusted.stderr
+        r = subprocess.run(
+            [*cmd, "--tls-ca", str(cert)], capture_output=True, text=True, timeout=300
+        )
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["policy"] == s.url
+        assert client.health()["requests"] - before == 2  # one per round (2 rounds, tiny_train)

@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--token-file", default=None, help="bearer token for --policy-url")
     p.add_argument(
+        "--tls-ca",
+        default=None,
+        help="CA certificates (PEM) that sign an https --policy-url's certificate (a self-signed "
+        "one: the certificate itself); default: the system's",
+    )
+    p.add_argument(
         "--noise",
         default=None,
         help="run the quantum actor on a noisy device: a preset (none, low, nisq) or rates "
@@ -56,6 +62,7 @@ def evaluate_run(
     modes: tuple[str, ...] = ("greedy", "sampled"),
     noise: str | None = None,
     shots: int | None = None,
+    tls_ca: str | None = None,
     **env_kwargs,
 ) -> dict:
     """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all.
@@ -74,7 +81,7 @@ def evaluate_run(
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     device_info = _on_device(actor, cfg.scheme, noise, shots)
     env_fn = env_factory(cfg, **env_kwargs)
-    act_fn = remote_actions(policy_url, token, env_fn) if policy_url else None
+    act_fn = remote_actions(policy_url, token, env_fn, tls_ca) if policy_url else None
     if act_fn is not None:
         modes = ("greedy",)  # the policy server answers greedy actions
     by_mode = {
@@ -129,7 +136,7 @@ def _on_device(actor, scheme: str, noise: str | None, shots: int | None) -> dict
     return {"noise": None if model is None else vars(model), "shots": vqc.shots}
 
 
-def remote_actions(url: str, token: str | None, env_fn):
+def remote_actions(url: str, token: str | None, env_fn, tls_ca: str | None = None):
     """The act function of a policy server, checked to answer and to fit the environment.
 
     A dead server, a refused token or a policy of another observation size is a one-line
@@ -137,7 +144,7 @@ def remote_actions(url: str, token: str | None, env_fn):
     """
     from qmarl.serve.client import PolicyClient
 
-    client = PolicyClient(url, token)
+    client = PolicyClient(url, token, cafile=tls_ca)
     meta = client.policy()  # raises QmarlError: cannot reach / HTTP 401
     env = env_fn()
     try:
@@ -181,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.token_file and not args.policy_url:
         raise QmarlError("--token-file needs --policy-url")
+    if args.tls_ca and not args.policy_url:
+        raise QmarlError("--tls-ca needs --policy-url")
     if args.episodes < 1:
         raise QmarlError(f"--episodes must be >= 1, got {args.episodes}")
     result = evaluate_run(
@@ -194,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
         modes=("greedy", "sampled") if args.mode == "both" else (args.mode,),
         noise=args.noise,
         shots=args.shots,
+        tls_ca=args.tls_ca,
         **physics_cache_kwargs(args),
     )
     if args.json:
