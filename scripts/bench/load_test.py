@@ -10,7 +10,7 @@ share of all cores. Several ``--processes`` values are measured one after the ot
 The robots all come from one address, so the server is started with a per-client connection
 limit above their number and a header timeout longer than their connecting takes.
 
-    python scripts/load_test.py RUN_DIR [--robots 6,60,600] [--processes 1,2] [--rounds 20]
+    python scripts/bench/load_test.py RUN_DIR [--robots 6,60,600] [--processes 1,2] [--rounds 20]
         [--baseline OLD_CHECKOUT]
 """
 
