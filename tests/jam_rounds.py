@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factory3d import RoundResult
+
 
 @dataclass(frozen=True)
 class Push:
@@ -202,13 +204,8 @@ def jam_round_digests() -> dict[str, dict]:
     return out
 
 
-_NUMERIC_FIELDS = (
-    "travel_time",
-    "distance",
-    "wait_time",
-    "robot_contacts",
-    "obstacle_contacts",
-    "timed_out",
-    "sim_time",
-    "steps",
+_NUMERIC_FIELDS = tuple(  # every field of RoundResult but its texts and orders
+    name
+    for name, f in RoundResult.__dataclass_fields__.items()
+    if f.type not in ("str", "dict[str, list[int]]")
 )
