@@ -292,6 +292,20 @@ def _rotation_map(device, dtype) -> torch.Tensor:
     return torch.cat([rot, *(k.T @ rot for k in derivs), signs], 1).to(device, dtype)
 
 
+def _trig_index(blocks: int, n: int) -> torch.Tensor:
+    """Where the 27 trig products of each block and qubit read their three factors, in the
+    table ``[1, cos(angles), sin(angles)]`` of the angles (L, 3 axes, n) flattened."""
+    count = blocks * 3 * n
+    out = []
+    for block in range(blocks):
+        for q in range(n):
+            at = [1 + (block * 3 + axis) * n + q for axis in range(3)]  # cos of rx, ry, rz
+            for i_c, i_b, i_a in itertools.product(range(3), repeat=3):
+                for axis, i in ((2, i_c), (1, i_b), (0, i_a)):
+                    out.append(0 if i == 0 else at[axis] + (i - 1) * count)
+    return torch.tensor(out)
+
+
 class Plan:
     """The ``theta``-dependent part, for ``theta`` (S, P): the rotation table and ``dense``
     (S * n_out, N), each term's coefficient in its output's row, so that the outputs of
@@ -300,12 +314,11 @@ class Plan:
     def __init__(self, engine: LightconeEngine, theta: torch.Tensor):
         self.theta = theta.detach().clone()
         c = engine.constants(theta.device, theta.dtype)
-        s = theta.shape[0]
-        ang = engine.ansatz.block_angles(self.theta)  # (S, L, 3, n)
-        trig = torch.stack([torch.ones_like(ang), torch.cos(ang), torch.sin(ang)], -1)
-        a, b, cc = trig.unbind(2)  # (S, L, n, 3) each
-        products = cc[..., :, None, None] * (b[..., :, None] * a[..., None, :])[..., None, :, :]
-        self.entries = products.flatten(-3) @ c["rotation_map"]  # (S, L, n, 38)
+        s, self.n = theta.shape[0], engine.n
+        ang = engine.ansatz.block_angles(self.theta).view(s, -1)  # (S, L * 3 * n)
+        trig = torch.cat([torch.ones_like(ang[:, :1]), torch.cos(ang), torch.sin(ang)], 1)
+        products = trig.index_select(1, c["trig_index"]).view(s, -1, 27, 3).prod(-1)
+        self.entries = (products @ c["rotation_map"]).view(s, -1, self.n, _ENTRIES)
         table = self.entries.view(s, -1)
         coeff = None
         self.saved = []  # per layer: the gathered factors (S, E, k) and their products (S, E)
@@ -449,6 +462,7 @@ class LightconeEngine:
         return {
             "layers": layers,
             "rotation_map": _rotation_map(device, dtype),
+            "trig_index": _trig_index(self.ansatz.n_blocks, n).to(device),
             "chunks": chunks,
             "width": width,
             "d": d,
