@@ -100,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
     )
     with mp.get_context("fork").Pool(1) as pool:
         pending = pool.map_async(_train_and_evaluate, refs)
-        Trainer(cfg, env_factory(cfg), out=out / "proposed").train(force=True)
+        trainer = Trainer(cfg, env_factory(cfg), out=out / "proposed")
+        trainer.train(force=True)
+        print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in trainer.timing.items()))
         print(f"\n== evaluate proposed on {args.eval_episodes} held-out episodes")
         results = {
             "proposed": _train_and_evaluate(
