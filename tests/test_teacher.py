@@ -168,7 +168,7 @@ def test_a_damaged_or_foreign_cache_file_is_ignored_in_one_line_and_replaced(tmp
         lines.clear()
         demos = demonstrations(cfg, env_fn, None, log=lines.append, cache=tmp_path)
         assert demos.actions.tobytes() == made.actions.tobytes()
-        assert path.read_bytes() != b"" and teacher._read_cached(path, path.stem, made.meta, quiet)
+        assert teacher._read_cached(path, path.stem, made.meta, quiet, [6, 8, 16, 8]) is not None
         return [line for line in lines if "ignored" in line]
 
     path.write_bytes(good[: len(good) // 2])  # truncated
@@ -179,6 +179,9 @@ def test_a_damaged_or_foreign_cache_file_is_ignored_in_one_line_and_replaced(tmp
     arrays["actions"] = (arrays["actions"] + 1) % 8
     np.savez(path, **arrays)
     assert "its checksum does not match its contents" in again()[0]
+    crafted = teacher.Demonstrations(made.obs, made.actions + 8, made.returns, made.meta)
+    teacher._write(path, crafted, path.stem)  # a consistent file, its actions out of range
+    assert "its actions are not in [0, 8)" in again()[0]
     # a well-formed file of other inputs under this name
     demonstrations(config(teacher_episodes=1, seed=5), env_fn, None, log=quiet, cache=tmp_path)
     newest = max(tmp_path.glob("*.npz"), key=lambda p: p.stat().st_mtime_ns)

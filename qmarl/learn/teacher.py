@@ -137,9 +137,9 @@ def demonstrations(
     folder = resolve_cache_dir(cache)
     key = cached = None
     if folder is not None:
-        key = cache_key(meta, env_fn)
+        key, sizes = _key_and_sizes(meta, env_fn)
         cached = folder / f"{key}.npz"
-        demos = _read_cached(cached, key, meta, log)
+        demos = _read_cached(cached, key, meta, log, sizes)
         if demos is not None:
             log(f"teacher: the {cfg.teacher}'s {len(meta['seeds'])} episodes from {cached}")
             if path is not None:
@@ -180,18 +180,28 @@ def cache_key(meta: dict, env_fn: Callable) -> str:
     """SHA-256 of everything the demonstrations of ``meta`` depend on: ``meta`` itself (env,
     planner options, seeds), the source of the environment's package and its floor plan's
     files, qmarl's modules that play them, the libraries' versions (:data:`FORMAT` too)."""
+    return _key_and_sizes(meta, env_fn)[0]
+
+
+def _key_and_sizes(meta: dict, env_fn: Callable) -> tuple[str, list[int]]:
+    """:func:`cache_key` and the environment's sizes (agents, observation, state, actions)."""
+    from qmarl.run.envpool import env_sizes
+
     env = env_fn()
     try:
-        package = type(env).__module__.partition(".")[0]
-        plan = getattr(getattr(env, "scenario", None), "path", None)
+        inner = getattr(env, "unwrapped", env)  # (a wrapper's code is not what makes them)
+        package = type(inner).__module__.partition(".")[0]
+        plan = getattr(getattr(inner, "scenario", None), "path", None)
+        sizes = env_sizes(env)
     finally:
         env.close()
     facts = {
         "format": FORMAT,
         "meta": meta,
+        "sizes": sizes,
         "code": _code_digest(package, str(plan) if plan else ""),
     }
-    return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(facts, sort_keys=True).encode()).hexdigest(), sizes
 
 
 @lru_cache(maxsize=8)
@@ -410,16 +420,17 @@ def _read(path: Path) -> Demonstrations:
         raise ConfigError(f"{path}: not a teacher demonstrations file ({exc})") from None
 
 
-def _read_cached(path: Path, key: str, meta: dict, log) -> Demonstrations | None:
+def _read_cached(path: Path, key: str, meta: dict, log, sizes) -> Demonstrations | None:
     """The demonstrations of the cache file ``path`` when it is the one of ``key`` and
-    ``meta``, intact and well-formed; else None (a file that is there but fails: one line)."""
+    ``meta``, intact and well-formed for an environment of ``sizes``; else None (a file that
+    is there but fails: one line)."""
     if not path.exists():
         return None
     try:
         with np.load(path, allow_pickle=False) as f:
             demos = Demonstrations(f["obs"], f["actions"], f["returns"], json.loads(str(f["meta"])))
             stored_key, stored_sum = str(f["key"]), str(f["sha256"])
-        why = _invalid(demos, meta)
+        why = _invalid(demos, meta, sizes)
         if stored_key != key:
             why = "made for another key"
         elif why is None and stored_sum != _checksum(demos, key):
@@ -432,15 +443,20 @@ def _read_cached(path: Path, key: str, meta: dict, log) -> Demonstrations | None
     return None
 
 
-def _invalid(demos: Demonstrations, meta: dict) -> str | None:
-    """Why ``demos`` are not well-formed demonstrations of ``meta`` (None: they are)."""
+def _invalid(demos: Demonstrations, meta: dict, sizes) -> str | None:
+    """Why ``demos`` are not well-formed demonstrations of ``meta`` in an environment of
+    ``sizes`` (agents, observation, state, actions); None: they are."""
     obs, actions, returns = demos.obs, demos.actions, demos.returns
+    agents, obs_dim, _, n_actions = sizes
     if demos.meta != meta:
         return "made of other inputs"
-    if obs.dtype != np.float32 or obs.ndim != 2 or not np.isfinite(obs).all():
-        return "its observations are not a finite float32 matrix"
-    if actions.dtype != np.int64 or actions.shape != (len(obs),) or (actions < 0).any():
+    if obs.dtype != np.float32 or obs.shape[1:] != (obs_dim,) or not np.isfinite(obs).all():
+        return f"its observations are not a finite float32 matrix of {obs_dim} columns"
+    if actions.dtype != np.int64 or actions.shape != (len(obs),):
         return "its actions do not match its observations"
-    if returns.shape != (len(meta["seeds"]),) or len(obs) % max(len(returns), 1):
+    if len(actions) and not (0 <= actions.min() and actions.max() < n_actions):
+        return f"its actions are not in [0, {n_actions})"
+    episodes = len(meta["seeds"])
+    if returns.shape != (episodes,) or len(obs) % (episodes * agents):
         return "its episodes do not match its seeds"
     return None
