@@ -97,27 +97,35 @@ class Encoding:
         """``Tr(rho_q P)`` for the Pauli letters ``letters`` (0 I, 1 X, 2 Y, 3 Z) of every encoded
         qubit, (n_qubits, len(letters), B) with the batch last (:meth:`bloch`'s closed forms)."""
         b, k = x.shape
-        if self.kind == "dense4" or k < self.capacity:
+        n = self.n_qubits
+        if (
+            self.kind == "dense4"
+            or k < self.capacity
+            or (self.kind == "angle" and self.axis == "rz")
+        ):
             bloch = self.bloch(x).permute(1, 2, 0)  # (n, 3, B)
-            rows = [
-                bloch.new_ones(self.n_qubits, b) if u == 0 else bloch[:, u - 1] for u in letters
-            ]
-            return torch.stack(rows, 1)
-        a = self.scale * x.T.reshape(self.n_qubits, self.slots, b)
-        if self.kind == "dense2":
+            return torch.stack(
+                [bloch.new_ones(n, b) if u == 0 else bloch[:, u - 1] for u in letters], 1
+            )
+        one = x.new_ones(n, b)
+        if self.kind == "dense2":  # RY(b) RX(a)|0>: (cos a sin b, -sin a, cos a cos b)
+            a = self.scale * x.T.reshape(n, 2, b)
             c, s = torch.cos(a), torch.sin(a)
-            ca, sa, cb, sb = c[:, 0], s[:, 0], c[:, 1], s[:, 1]
-            values = {1: lambda: ca * sb, 2: lambda: -sa, 3: lambda: ca * cb}
-        else:
-            a = a[:, 0]
-            s = torch.sin(a) if self.axis != "rz" else None
-            values = {
-                "ry": {1: lambda: s, 2: lambda: 0 * a, 3: lambda: torch.cos(a)},
-                "rx": {1: lambda: 0 * a, 2: lambda: -s, 3: lambda: torch.cos(a)},
-                "rz": {1: lambda: 0 * a, 2: lambda: 0 * a, 3: lambda: 0 * a + 1},
-            }[self.axis]
-        one = a.new_ones(self.n_qubits, b)
-        return torch.stack([one if u == 0 else values[u]() for u in letters], 1)
+            rows = {0: one, 1: c[:, 0] * s[:, 1], 2: -s[:, 0], 3: c[:, 0] * c[:, 1]}
+            return torch.stack([rows[u] for u in letters], 1)
+        a = self.scale * x.T  # (n, B); RY(a)|0> = (sin a, 0, cos a), RX(a)|0> = (0, -sin a, cos a)
+        moved = 1 if self.axis == "ry" else 2  # the letter the rotation turns Z into
+        rows = []
+        for u in letters:
+            if u == 0:
+                rows.append(one)
+            elif u == 3:
+                rows.append(torch.cos(a))
+            elif u == moved:
+                rows.append(torch.sin(a) if u == 1 else -torch.sin(a))
+            else:
+                rows.append(0 * a)
+        return torch.stack(rows, 1)
 
     def qubit_states(self, x: torch.Tensor) -> torch.Tensor:
         """Per-qubit states (B, n_qubits, 2) of the encoded product state, no gate simulation."""

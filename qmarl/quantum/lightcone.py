@@ -345,10 +345,10 @@ class Plan:
             head = full[:, : self.width]
             grad_table = head if grad_table is None else grad_table + head
             grad = full[:, self.width :]
-        grad_rot = grad_table.reshape(self.entries.shape)[..., None, :9]  # (S, L, n, 1, 9)
-        jac = self.entries[..., 9:36].unflatten(-1, (3, 9))  # (S, L, n, 3 angles, 9)
-        grad_angles = (jac * grad_rot).sum(-1)  # (S, L, n, 3)
-        return grad_angles.transpose(-1, -2).reshape(s, -1)[:, : self.theta.shape[1]]
+        grad_rot = grad_table.view(s, -1, _ENTRIES)[:, :, None, :9]  # (S, L * n, 1, 9)
+        jac = self.entries.view(s, -1, _ENTRIES)[..., 9:36].unflatten(-1, (3, 9))
+        grad_angles = (jac * grad_rot).sum(-1).view(s, -1)  # (S, L * n * 3 angles)
+        return grad_angles.index_select(1, c["angle_order"])
 
 
 class LightconeExpectation(torch.autograd.Function):
@@ -463,6 +463,14 @@ class LightconeEngine:
             "layers": layers,
             "rotation_map": _rotation_map(device, dtype),
             "trig_index": _trig_index(self.ansatz.n_blocks, n).to(device),
+            # theta[i] (block i // 3n, axis (i // n) % 3, qubit i % n) in (block, qubit, axis)
+            "angle_order": torch.tensor(
+                [
+                    (i // (3 * n) * n + i % n) * 3 + (i // n) % 3
+                    for i in range(self.ansatz.n_rotations)
+                ],
+                device=device,
+            ),
             "chunks": chunks,
             "width": width,
             "d": d,
@@ -529,7 +537,7 @@ def _weighted_others(g: torch.Tensor, total: torch.Tensor, weight: torch.Tensor)
     ``g`` (S, E, k), given the paths' products ``total`` (S, E): one division where no path's
     product is 0 (a few ulp of rounding); prefix times suffix products where one is (a factor
     exactly 0: theta at 0 or a multiple of pi/2, say; or an underflow)."""
-    if not bool((total == 0).any()):
+    if bool(total.all()):
         return (total * weight)[..., None] / g
     one = g.new_ones(*g.shape[:-1], 1)
     before = torch.cat([one, g[..., :-1].cumprod(-1)], -1)
