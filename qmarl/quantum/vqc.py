@@ -1,9 +1,10 @@
 """A variational quantum circuit module: encoder -> ansatz -> readout, five ways to simulate.
 
 ``method``: ``"auto"`` (default) picks ``lightcone`` where the circuit's light cone is small
-enough for it (:data:`~qmarl.quantum.lightcone.MAX_TERMS`) and its terms cost at most half the
-adjoint sweep's arithmetic per sample (the paper's circuits, shallow ansätze on 6 or more
-qubits; a few qubits with dense encoding have more terms than amplitudes), else ``adjoint`` up
+enough for it (:data:`~qmarl.quantum.lightcone.MAX_TERMS`) and its terms cost no more
+arithmetic per sample than the adjoint sweep (the paper's circuits and shallow ansätze; not a
+few qubits under a deep dense encoding, which have many more terms than amplitudes; measured:
+the crossover sits near equal estimates), else ``adjoint`` up
 to 12 qubits and ``layered`` above (where the adjoint plan's per-row right factors, 2**(3n/2)
 entries per block, grow large). Measured for the paper's 8 qubits
 (``scripts/bench_quantum.py``, docs/benchmarks.md): ``lightcone`` is the fastest path in
@@ -250,7 +251,7 @@ class VQC(nn.Module):
         """The simulation method used for a batch of ``batch`` inputs."""
         method = method or self.method
         if method == "auto":
-            if self.lightcone.available and 2 * self.lightcone.cost_per_sample() <= self._cost():
+            if self.lightcone.available and self.lightcone.cost_per_sample() <= self._cost():
                 return "lightcone"
             return "adjoint" if self.n_qubits <= ADJOINT_MAX_QUBITS else "layered"
         if method == "lightcone" and not self.lightcone.available:
