@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import torch
 
-from qmarl.quantum.ansatz import Ansatz
+from qmarl.quantum.ansatz import Ansatz, PlanCache
 from qmarl.quantum.gates import complex_dtype_for
 from qmarl.quantum.statevector import basis_bits, product_state
 
@@ -129,8 +129,10 @@ class Plan:
         )
 
 
-class LayeredAdjoint:
+class LayeredAdjoint(PlanCache):
     """Forward and adjoint backward of an :class:`Ansatz` on a product state, with a plan cache."""
+
+    plan_class = Plan
 
     def __init__(self, ansatz: Ansatz):
         self.ansatz = ansatz
@@ -172,22 +174,6 @@ class LayeredAdjoint:
             "bits1": basis_bits(k1, device).T.contiguous() if k1 else None,
             "bits2": basis_bits(k2, device).T.contiguous(),
         }
-
-    def plan(self, theta: torch.Tensor) -> Plan:
-        """The cached plan for ``theta`` (S, P), rebuilt only when its values changed."""
-        p = self._plan
-        if (
-            p is None
-            or p.theta.shape != theta.shape
-            or p.theta.dtype != theta.dtype
-            or p.theta.device != theta.device
-            or not torch.equal(p.theta, theta)
-        ):
-            with torch.inference_mode(False), torch.no_grad():  # usable later with autograd
-                p = Plan(self, theta)
-            self._plan = p
-            self.plans_built += 1
-        return p
 
     def product(self, qubits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         """Product state of per-qubit states (..., B, n, 2) in the layout (..., d1, B * d2)."""

@@ -104,3 +104,28 @@ def _gate_map_on(device, dtype) -> torch.Tensor:
         with torch.inference_mode(False):
             _GATE_MAPS[key] = _GATE_MAP.to(device, dtype)
     return _GATE_MAPS[key]
+
+
+class PlanCache:
+    """What a fast path precomputes from the parameters ``theta`` alone (its ``plan_class``,
+    built as ``plan_class(self, theta)``), kept while their values are unchanged: a training
+    step rebuilds it once, a policy server between updates never. Subclasses set ``_plan =
+    None`` and ``plans_built = 0`` (cache misses, for tests and benchmarks)."""
+
+    plan_class: type
+
+    def plan(self, theta: torch.Tensor):
+        """The cached plan for ``theta`` (S, P), rebuilt only when its values changed."""
+        p = self._plan
+        if (
+            p is None
+            or p.theta.shape != theta.shape
+            or p.theta.dtype != theta.dtype
+            or p.theta.device != theta.device
+            or not torch.equal(p.theta, theta)
+        ):
+            with torch.inference_mode(False), torch.no_grad():  # usable later with autograd
+                p = self.plan_class(self, theta)
+            self._plan = p
+            self.plans_built += 1
+        return p

@@ -62,7 +62,7 @@ import math
 
 import torch
 
-from qmarl.quantum.ansatz import Ansatz
+from qmarl.quantum.ansatz import Ansatz, PlanCache
 from qmarl.quantum.encoding import Encoding
 from qmarl.quantum.measure import Readout
 from qmarl.quantum.pauli import ptm_of_unitary
@@ -374,8 +374,10 @@ class LightconeExpectation(torch.autograd.Function):
         return grad_mono, grad_theta, None, None
 
 
-class LightconeEngine:
+class LightconeEngine(PlanCache):
     """Exact expectations of an encoder + :class:`Ansatz` + diagonal readout, light cone only."""
+
+    plan_class = Plan
 
     def __init__(self, ansatz: Ansatz, encoder: Encoding, n_inputs: int, readout: Readout):
         self.ansatz, self.encoder, self.n_inputs, self.readout = ansatz, encoder, n_inputs, readout
@@ -478,22 +480,6 @@ class LightconeEngine:
             "letters": letters.reshape(-1).to(device),
             "gather": gather.reshape(-1).to(device),
         }
-
-    def plan(self, theta: torch.Tensor) -> Plan:
-        """The cached plan for ``theta`` (S, P), rebuilt only when its values changed."""
-        p = self._plan
-        if (
-            p is None
-            or p.theta.shape != theta.shape
-            or p.theta.dtype != theta.dtype
-            or p.theta.device != theta.device
-            or not torch.equal(p.theta, theta)
-        ):
-            with torch.inference_mode(False), torch.no_grad():  # usable later with autograd
-                p = Plan(self, theta)
-            self._plan = p
-            self.plans_built += 1
-        return p
 
     def letter_rows(self, x: torch.Tensor) -> torch.Tensor:
         """``(1, <X>, <Y>, <Z>)`` of every encoded qubit restricted to the letters its state can
