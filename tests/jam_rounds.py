@@ -94,6 +94,7 @@ def counting_mechanisms():
     commanded, a re-route (and a way out of a lane) loaded, a dock grant handed over, a robot
     held in its bay by the queue cap, a back-off."""
     import factory3d.fleet.controller as controller
+    import factory3d.fleet.jams as jams
     from factory3d.fleet.docks import DockQueues
     from factory3d.fleet.traffic import Traffic
 
@@ -118,10 +119,10 @@ def counting_mechanisms():
 
         return wrap
 
-    patch(controller.FleetRound, "_detour", counted("detour", lambda a, out: out))
-    patch(controller, "escape_command", counted("escape", lambda a, out: out is not None))
-    patch(controller.FleetRound, "_reroute", counted("reroute", lambda a, out: out))
-    patch(controller, "way_out", counted("way_out", lambda a, out: out is not None))
+    patch(jams.JamResolver, "detour", counted("detour", lambda a, out: out))
+    patch(jams, "escape_command", counted("escape", lambda a, out: out is not None))
+    patch(jams.JamResolver, "reroute", counted("reroute", lambda a, out: out))
+    patch(jams, "way_out", counted("way_out", lambda a, out: out is not None))
     patch(DockQueues, "hand_over", counted("hand_over", lambda a, out: out))
     patch(
         controller.FleetRound,

@@ -7,6 +7,7 @@ from jam_rounds import HEAD_ON, JAM_ROUNDS, errands_from_text, run_round
 from plan_helpers import mutated_plan
 
 import factory3d.fleet.controller as controller
+import factory3d.fleet.jams as jams
 from factory3d import PhysicsRunner, ScenarioError, load_scenario
 from factory3d.fleet import escape
 from factory3d.fleet.detours import CLEAR, detour, way_out
@@ -66,7 +67,7 @@ def _run(monkeypatch, use_detours: bool, timeout: float = 200.0):
         planned.append(pts is not None)
         return pts
 
-    monkeypatch.setattr(controller, "detour", counted)
+    monkeypatch.setattr(jams, "detour", counted)
     return runner.run_round(errands_from_text(sc, runner, HEAD_ON)), planned
 
 
@@ -151,14 +152,14 @@ def test_an_escape_ends_a_jam_sooner_than_waiting_it_out(monkeypatch, use_escape
     # robot (the angled jam of joint errand 1050 that timed out before the escapes no longer
     # arises on this controller)
     escapes = []
-    command = controller.escape_command
+    command = jams.escape_command
 
     def counted(grid, k, z, yaw):
         out = command(grid, k, z, yaw) if use_escapes else None
         escapes.append((k, out))
         return out
 
-    monkeypatch.setattr(controller, "escape_command", counted)
+    monkeypatch.setattr(jams, "escape_command", counted)
     res = _joint_round(2618)
     assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
@@ -188,14 +189,14 @@ def test_a_robot_pushed_off_its_path_gets_a_new_route_and_gets_home(monkeypatch,
     # (656) or behind the row of bays (688), 3-4 m from its path; following the old path led
     # across a parked robot, and both timed out after 600 s
     rerouted = []
-    reroute = controller.FleetRound._reroute
+    reroute = jams.JamResolver.reroute
 
     def counted(self, k):
         ok = reroute(self, k)
         rerouted.append((k, ok))
         return ok
 
-    monkeypatch.setattr(controller.FleetRound, "_reroute", counted)
+    monkeypatch.setattr(jams.JamResolver, "reroute", counted)
     res = _joint_round(index, drive="wheels")
     assert not res.timed_out.any(), res.timeout_cause
     assert res.robot_contacts.sum() == 0 and res.obstacle_contacts.sum() == 0
@@ -230,14 +231,14 @@ def _pushed_round(monkeypatch, name: str, wanted):
     rule for making way out of a lane (``wanted=None``) or a fixed answer; the result, the
     mechanism counts and the rule's answers for the pushed robot."""
     asked = []
-    in_lane = controller.FleetRound._in_lane_wanted
+    in_lane = jams.JamResolver.in_lane_wanted
 
     def answer(self, k):
         out = in_lane(self, k) if wanted is None else wanted
         asked.append((k, out))
         return out
 
-    monkeypatch.setattr(controller.FleetRound, "_in_lane_wanted", answer)
+    monkeypatch.setattr(jams.JamResolver, "in_lane_wanted", answer)
     result, counts, _ = run_round(JAM_ROUNDS[name])
     return result, counts, asked
 
@@ -399,8 +400,8 @@ def test_robots_wait_in_their_bays_while_they_would_find_queue_cap_robots_at_the
     def counted(self, k, now):
         depart(self, k, now)
         if not self.in_bay[k]:
-            drive = self.runner.leg(self.here[k], self._station(k))[1][-1] / CRUISE
-            ahead = int(self.docks.bound_for(self._station(k))) - 1  # (without itself)
+            drive = self.runner.leg(self.here[k], self.station(k))[1][-1] / CRUISE
+            ahead = int(self.docks.bound_for(self.station(k))) - 1  # (without itself)
             starts.append((k, now, ahead - int(drive / controller.SERVICE_TIME)))
 
     monkeypatch.setattr(controller.FleetRound, "_depart", counted)
