@@ -166,8 +166,8 @@ def test_pure_pursuit_is_bit_identical_to_numpy():
 
 
 def test_stopping_speed_and_alignment_are_bit_identical_to_numpy():
-    from factory3d.fleet.tick import align as _align
     from factory3d.fleet.kinematics import ACCEL, stopping_speed
+    from factory3d.fleet.tick import align as _align
 
     rng = np.random.default_rng(6)
     for _ in range(2000):

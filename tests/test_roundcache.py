@@ -408,7 +408,7 @@ def test_the_digest_hashes_the_code_this_process_imported_not_the_files_on_disk_
     # the code it imported) under the edited code's digest
     from pathlib import Path
 
-    import factory3d.rounds.cache as cache
+    import factory3d.rounds.keys as cache
 
     runner = PhysicsRunner(load_scenario("lcd_factory"), drive="planar")
     before = cache.model_digest(runner.model, "planar")

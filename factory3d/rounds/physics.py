@@ -28,8 +28,9 @@ from factory3d.fleet.errand import Errand, RoundResult, Stop, has_events
 from factory3d.fleet.kinematics import CRUISE, free_flow_time, reference_time, speed_profile
 from factory3d.floorplan.scenario import Scenario, Station
 from factory3d.numerics import kernel
-from factory3d.rounds.cache import RoundCache, errand_key, model_digest
+from factory3d.rounds.cache import RoundCache
 from factory3d.rounds.compose import FactoryModel, compose
+from factory3d.rounds.keys import errand_key, model_digest
 
 __all__ = [
     "CRUISE",
@@ -239,7 +240,7 @@ class PhysicsRunner:
 
     @property
     def digest(self) -> str:
-        """Digest of the model, drive and controller code (:func:`roundcache.model_digest`)."""
+        """Digest of the model, drive and controller code (:func:`~factory3d.rounds.keys.model_digest`)."""
         if self._digest is None:
             self._digest = model_digest(self.model, self.drive)
         return self._digest
