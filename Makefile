@@ -53,7 +53,7 @@ format: install
 	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
 
 bench: install
-	$(BIN)/python scripts/bench_quantum.py
+	$(BIN)/python scripts/bench/bench_quantum.py
 	$(BIN)/python scripts/bench/bench_env.py
 
 clean:

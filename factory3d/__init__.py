@@ -52,6 +52,8 @@ _LAZY = {
     "RoundCache": "rounds.cache",
     "default_cache_path": "rounds.keys",
     "resolve_cache_path": "rounds.keys",
+    "compare_recording": "rounds.recording",
+    "record_rounds": "rounds.recording",
     "BUILTIN": "floorplan.scenario",
     "Scenario": "floorplan.scenario",
     "builtin_path": "floorplan.scenario",

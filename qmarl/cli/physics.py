@@ -1,5 +1,6 @@
-"""``qmarl physics warm|info|merge``: fill the physics-round cache ahead of training, inspect
-it, or merge other nodes' caches into it (a cluster's nodes share their rounds)."""
+"""``qmarl physics warm|info|merge|record|compare``: fill the physics-round cache ahead of
+training, inspect it, merge other nodes' caches into it (a cluster's nodes share their rounds),
+or record rounds bit for bit and check a changed controller (or another CPU) against them."""
 
 from __future__ import annotations
 
@@ -28,6 +29,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         "rows this cache has are kept. The other files are only read.",
     )
     m.add_argument("others", nargs="+", metavar="OTHER.sqlite", help="cache files to merge in")
+    r = ss.add_parser(
+        "record",
+        help="simulate seeded rounds and record every result field and control tick exactly",
+        description="Simulate, never from the cache, one hand-made jam and N seeded random "
+        "joint errands per configuration, and write every result field (exactly) and the "
+        "SHA-256 of every control tick to FILE (JSON). `qmarl physics compare FILE` checks a "
+        "changed controller, or another machine, against it.",
+    )
+    r.add_argument("file", metavar="FILE.json", help="the recording to write")
+    r.add_argument(
+        "--configs",
+        help="comma-separated plan:drive:amrs:rounds (default: both plans, both drives, "
+        "4 to 24 AMRs, 48 rounds)",
+    )
+    r.add_argument("--seed", type=int, default=13, help="seed of the random rounds")
+    c = ss.add_parser(
+        "compare",
+        help="simulate a recording's rounds again; exit 1 on the first bit that differs",
+    )
+    c.add_argument("file", metavar="FILE.json", help="a recording of qmarl physics record")
+    r.set_defaults(run=record)
+    c.set_defaults(run=compare)
     for q in (w, i, m):
         q.add_argument("--scenario", default="lcd_factory", help="floor plan name or MJCF path")
         q.add_argument("--drive", default="planar", choices=["planar", "wheels"])
@@ -256,3 +279,38 @@ def merge(args: argparse.Namespace) -> int:
     finally:
         env.close()
     return 0
+
+
+def record(args: argparse.Namespace) -> int:
+    import factory3d
+
+    configs = args.configs.split(",") if args.configs else None
+    t0 = time.perf_counter()
+
+    def progress(spec: str, rounds: list[dict]) -> None:
+        ticks = sum(len(r["ticks"]) for r in rounds)
+        outs = sum(r["timed_out"] for r in rounds)
+        print(f"{spec}: {len(rounds)} rounds, {ticks:,} ticks, {outs} time-outs", flush=True)
+
+    kw = {"configs": configs} if configs else {}
+    try:
+        data = factory3d.record_rounds(args.file, seed=args.seed, progress=progress, **kw)
+    except OSError as exc:
+        raise QmarlError(f"{args.file}: cannot write the recording ({exc.strerror})") from None
+    n = sum(len(v) for v in data["configs"].values())
+    print(f"{n} rounds recorded to {args.file} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def compare(args: argparse.Namespace) -> int:
+    import factory3d
+
+    def progress(spec: str, found: list[str]) -> None:
+        print(f"{spec}: {'identical' if not found else 'DIFFERENT'}", flush=True)
+
+    total, problems = factory3d.compare_recording(args.file, progress=progress)
+    for line in problems[:20]:
+        print(line)
+    verdict = "all bit-identical" if not problems else f"{len(problems)} differences"
+    print(f"{total} rounds compared: {verdict}")
+    return 1 if problems else 0

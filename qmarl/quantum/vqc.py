@@ -7,7 +7,7 @@ few qubits under a deep dense encoding, which have many more terms than amplitud
 the crossover sits near equal estimates), else ``adjoint`` up
 to 12 qubits and ``layered`` above (where the adjoint plan's per-row right factors, 2**(3n/2)
 entries per block, grow large). Measured for the paper's 8 qubits
-(``scripts/bench_quantum.py``, docs/benchmarks.md): ``lightcone`` is the fastest path in
+(``scripts/bench/bench_quantum.py``, docs/benchmarks.md): ``lightcone`` is the fastest path in
 forward+backward at every batch from 1 to 4096.
 
 * ``"lightcone"`` (:mod:`qmarl.quantum.lightcone`): the Heisenberg picture. The measured

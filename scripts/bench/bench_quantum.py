@@ -16,9 +16,9 @@ for each batch, so a noisy machine slows every path alike; the table quotes medi
 The learner's step is timed too: a forward+backward of actor and critic together on one
 update's batch (``--learner-batch``, 360 = T x N x K decisions), for ``adjoint`` and ``auto``.
 
-    python scripts/bench_quantum.py [--threads 2] [--batches 1,8,32,256,1024,4096] [--repeats 7]
-    python scripts/bench_quantum.py --peers-python /path/to/venv/bin/python   # peers live there
-    python scripts/bench_quantum.py --profile   # torch operator counts and per-operator cost
+    python scripts/bench/bench_quantum.py [--threads 2] [--batches 1,8,32,256,1024,4096] [--repeats 7]
+    python scripts/bench/bench_quantum.py --peers-python /path/to/venv/bin/python   # peers live there
+    python scripts/bench/bench_quantum.py --profile   # torch operator counts and per-operator cost
 """
 
 from __future__ import annotations
@@ -209,7 +209,7 @@ def reexec_with_peers(python: str) -> None:
             skip = a == "--peers-python"
             continue
         argv.append(a)
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parents[2])  # the repository
     path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
     env = dict(os.environ, PYTHONPATH=path, QMARL_BENCH_REEXEC="1")
     os.execve(python, [python, __file__, *argv], env)
