@@ -10,7 +10,7 @@ import factory3d
 
 ROOT = Path(factory3d.__file__).resolve().parent
 # bottom to top; a module may import from its own layer and the layers before it
-LAYERS = ("core", "floorplan", "fleet", "rounds", "render", "env")
+LAYERS = ("core", "floorplan", "fleet", "rounds", "render", "env", "vda5050")
 CORE = {"factory3d.errors", "factory3d.numerics", "factory3d.palette"}
 
 

@@ -11,7 +11,18 @@ from layering import find_cycle, floors, graph
 import qmarl
 
 ROOT = Path(qmarl.__file__).resolve().parent
-LAYERS = ("core", "quantum", "models", "config", "run", "learn", "serve", "reproduce", "cli")
+LAYERS = (
+    "core",
+    "quantum",
+    "models",
+    "config",
+    "run",
+    "learn",
+    "serve",
+    "vda5050",
+    "reproduce",
+    "cli",
+)
 CORE = {"qmarl.errors", "qmarl.io", "qmarl.metrics", "qmarl.runtime"}
 TOP = {"qmarl.__main__"}  # `python -m qmarl`: the CLI
 MAX_FLOORS = 9

@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--shots", type=int, default=None, help="estimate the actor's readout from N shots"
     )
     add_physics_cache_flag(p)
+    from qmarl.cli.vda5050 import add_vda5050_flags
+
+    add_vda5050_flags(p)
     p.set_defaults(run=run)
 
 
@@ -192,6 +195,10 @@ def run(args: argparse.Namespace) -> int:
         raise QmarlError("--tls-ca needs --policy-url")
     if args.episodes < 1:
         raise QmarlError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.vda5050 or args.link:
+        from qmarl.cli.vda5050 import run_vda5050
+
+        return run_vda5050(args, print_table)
     result = evaluate_run(
         args.run_dir,
         args.episodes,

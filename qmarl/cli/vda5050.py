@@ -1,0 +1,282 @@
+"""``qmarl evaluate RUN --vda5050 [mqtt://HOST:PORT]``: the evaluation episodes played over
+VDA 5050 (the wiring of the factory's vehicles and the learner's master control).
+
+The factory's AMRs are the vehicles of a ``factory3d.FleetTwin`` (one MQTT client each); the
+run's policy is a ``qmarl.vda5050.MasterControl`` that sees only their messages. Both talk
+through a broker: one started in-process (``amqtt``) when no URL is given, else the broker at
+the URL (``mqtt://[user:password@]host:port``, ``mqtts://`` with ``--tls-ca``). ``--link``
+impairs the messages in the twin's time (``factory3d.Link``); with a perfect link the numbers
+equal the in-process evaluation's for the same run and seed. ``bus="memory"`` plays the same
+messages through an in-memory queue instead of a broker (the network study's fast path).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+
+from qmarl.errors import QmarlError
+
+__all__ = ["add_vda5050_flags", "evaluate_vda5050", "play_memory", "play_mqtt", "run_vda5050"]
+
+log = logging.getLogger("qmarl.vda5050")
+EMBEDDED = "embedded"
+
+
+def _episode_record(twin) -> dict:
+    """What ``qmarl.run.evaluate.evaluate_policy`` records of an episode, from the twin."""
+    from qmarl.metrics import TABLE4_KEYS
+
+    ep = twin.episode_info
+    return (
+        {"total_reward": sum(twin.rewards)}
+        | {k: float(ep[k]) for k in TABLE4_KEYS}
+        | {"timeouts": ep["timeouts"]}
+    )
+
+
+def play_memory(twins: list, master, seeds: list[int]) -> list[list[dict]]:
+    """Play one episode per seed on every twin, their messages (JSON bytes) going through an
+    in-memory queue to ``master`` and back, in the order they were sent."""
+    by_maker = {t.manufacturer: t for t in twins}
+    encode = master.codec.encode
+    records: list[list[dict]] = [[] for _ in twins]
+    queue = deque(o for t in twins for k in range(t.n) for o in t.connect_messages(k))
+    for seed in seeds:
+        for twin in twins:
+            queue.extend(twin.reset(seed))
+        while queue:
+            out = queue.popleft()
+            for topic, order in master.handle(out.topic, encode(out.message)):
+                twin = by_maker[topic.split("/")[2]]
+                queue.extend(twin.handle(topic, encode(order)))
+        for j, twin in enumerate(twins):
+            if not twin.done:
+                raise QmarlError(f"vda5050: {twin.manufacturer}'s episode stalled (no orders)")
+            records[j].append(_episode_record(twin))
+    return records
+
+
+async def play_mqtt(
+    twins: list, master, seeds: list[int], url: str | None, qos: int = 0, cafile=None
+) -> tuple[list[list[dict]], dict]:
+    """As :func:`play_memory`, through an MQTT broker (``url``; None: an embedded one).
+    Returns the records and message counts."""
+    import factory3d
+    from qmarl.vda5050 import EmbeddedBroker, MqttMaster
+
+    async def play(broker_url: str):
+        mqtt_master = MqttMaster(master, broker_url, qos, cafile)
+        vehicles = [factory3d.MqttVehicles(t, broker_url, qos, cafile) for t in twins]
+        try:
+            await mqtt_master.connect()
+            for v in vehicles:
+                await v.connect()
+            records: list[list[dict]] = [[] for _ in twins]
+            for seed in seeds:
+                await asyncio.gather(*(v.episode(seed) for v in vehicles))
+                for j, twin in enumerate(twins):
+                    records[j].append(_episode_record(twin))
+            counts = {
+                "vehicle_messages": sum(v.sent for v in vehicles),
+                "master_messages": mqtt_master.sent,
+            }
+            return records, counts
+        finally:
+            for v in vehicles:
+                await v.close()
+            await mqtt_master.close()
+
+    if url is None:
+        async with EmbeddedBroker() as embedded:
+            return await play(embedded)
+    return await play(url)
+
+
+def _check_url(url: str) -> str:
+    if not url.startswith(("mqtt://", "mqtts://")):
+        raise QmarlError(f"--vda5050 {url!r}: give mqtt://HOST:PORT (or mqtts:// for TLS)")
+    return url
+
+
+def evaluate_vda5050(
+    run_dir: str,
+    episodes: int,
+    seed: int,
+    broker: str | None = EMBEDDED,
+    link: str | None = None,
+    device: str = "cpu",
+    modes: tuple[str, ...] = ("greedy", "sampled"),
+    tls_ca: str | None = None,
+    qos: int = 0,
+    bus: str = "mqtt",
+    **env_kwargs,
+) -> dict:
+    """``qmarl evaluate``'s result for ``run_dir`` with every episode played over VDA 5050.
+
+    ``broker``: ``"embedded"`` (an in-process amqtt broker) or an ``mqtt://`` URL; ``link``
+    a ``factory3d.Link`` text (``"latency=50ms,jitter=20ms,loss=0.05"``); ``bus="memory"``
+    skips the broker. The result has the keys of the in-process evaluation (same numbers for
+    a perfect link) plus ``vda5050``: the broker, the link and what the vehicles counted.
+    """
+    import torch
+
+    import factory3d
+    from qmarl.cli.common import env_factory
+    from qmarl.run.envpool import env_sizes
+    from qmarl.run.evaluate import EVAL_SEED_OFFSET, load_policy, summarize
+    from qmarl.run.rollout import Policy
+    from qmarl.vda5050 import MasterControl
+
+    try:
+        link_model = factory3d.Link.parse(link)
+    except factory3d.LinkError as exc:
+        raise QmarlError(str(exc)) from None
+    url = None if broker in (None, EMBEDDED) else _check_url(broker)
+
+    def sizes_of(cfg):
+        env = env_factory(cfg, **env_kwargs)()
+        try:
+            return env_sizes(env)
+        finally:
+            env.close()
+
+    cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
+    if getattr(actor, "plans", False):
+        raise QmarlError(
+            f"--vda5050: {cfg.scheme} plans by looking ahead in the simulator, which a master "
+            "control cannot do"
+        )
+    env = env_factory(cfg, **env_kwargs)()
+    onboard_policy = Policy(actor, device, torch.Generator().manual_seed(seed + 2))
+    seeds = [EVAL_SEED_OFFSET + seed * 1009 + e for e in range(episodes)]
+    by_mode, stats = {}, {}
+    try:
+        for mode in modes:
+            greedy = mode == "greedy"
+            twin = factory3d.FleetTwin(
+                env, link_model, onboard=lambda obs: onboard_policy.act(obs, greedy=True)
+            )
+            policy = Policy(actor, device, torch.Generator().manual_seed(seed + 1))
+            master = MasterControl(
+                {twin.manufacturer: twin.serials},
+                lambda obs, policy=policy, greedy=greedy: policy.act(obs, greedy=greedy),
+                factory3d.MasterCodec.of_env(env),
+                paper=cfg.env.get("observation") == "paper",
+            )
+            if bus == "memory":
+                records, counts = play_memory([twin], master, seeds), {}
+            else:
+                try:
+                    records, counts = asyncio.run(
+                        play_mqtt([twin], master, seeds, url, qos, tls_ca)
+                    )
+                except (OSError, ConnectionError) as exc:
+                    raise QmarlError(f"--vda5050: cannot reach the broker: {exc}") from None
+                except Exception as exc:
+                    if type(exc).__name__ in ("ConnectError", "ClientError"):
+                        raise QmarlError(f"--vda5050 {broker}: {exc}") from None
+                    raise
+            by_mode[mode] = summarize(records[0])
+            s = twin.stats
+            stats[mode] = {
+                "orders": s.orders,
+                "late_or_lost": s.late,
+                "rejected": s.rejected,
+                "fallbacks": s.fallbacks,
+                "rounds": s.rounds,
+                "master_rejected": master.rejected,
+            } | counts
+    finally:
+        env.close()
+    return {
+        "run": str(run_dir),
+        "policy": "in-process",
+        "scheme": cfg.scheme,
+        "scenario": cfg.scenario,
+        "episodes": episodes,
+        "modes": list(modes),
+        "device": {"noise": None, "shots": None},
+        "metrics": by_mode[modes[0]],
+        "by_mode": by_mode,
+        "vda5050": {
+            "broker": "memory" if bus == "memory" else (url or EMBEDDED),
+            "link": link_model.describe(),
+            "counts": stats,
+        },
+    }
+
+
+def link_summary(result: dict) -> str:
+    """One line: what went over the link."""
+    v = result["vda5050"]
+    counts = next(iter(v["counts"].values()))
+    lk = v["link"]
+    return (
+        f"VDA 5050 via {v['broker']}: link latency {lk['latency_ms']:g} ms, jitter "
+        f"{lk['jitter_ms']:g} ms, loss {lk['loss']:g}, deadline {lk['deadline_ms']:g} ms, "
+        f"fallback {lk['fallback']}; {counts['orders']} orders on time, "
+        f"{counts['late_or_lost']} late or lost, {counts['rejected']} rejected"
+    )
+
+
+def add_vda5050_flags(p) -> None:
+    """``--vda5050 [URL]``, ``--link``, ``--mqtt-ca`` and ``--qos`` on ``qmarl evaluate``."""
+    p.add_argument(
+        "--vda5050",
+        nargs="?",
+        const=EMBEDDED,
+        default=None,
+        metavar="mqtt://HOST:PORT",
+        help="play the episodes over VDA 5050: the AMRs as vehicles, the policy as master "
+        "control, through the broker at the URL (mqtt://[user:password@]host:port, mqtts:// "
+        "for TLS) or, without one, a broker started in-process",
+    )
+    p.add_argument(
+        "--link",
+        default=None,
+        help="impair the messages between vehicles and master control, seeded, in the twin's "
+        "time: latency=50ms,jitter=20ms,loss=0.05[,deadline=200ms][,fallback=repeat|rule|onboard]"
+        "[,seed=0] (implies --vda5050; docs/network.md)",
+    )
+    p.add_argument(
+        "--mqtt-ca", default=None, help="CA certificates (PEM) of an mqtts:// broker's certificate"
+    )
+    p.add_argument(
+        "--qos",
+        type=int,
+        choices=[0, 1],
+        default=0,
+        help="MQTT QoS of orders and states (default 0)",
+    )
+
+
+def run_vda5050(args, print_table) -> int:
+    """``qmarl evaluate --vda5050``: print the table (``print_table(result)``) or the JSON of
+    :func:`evaluate_vda5050`."""
+    import json
+
+    from qmarl.cli.common import physics_cache_kwargs
+
+    for flag in ("policy_url", "noise", "shots"):
+        if getattr(args, flag, None) is not None:
+            raise QmarlError(f"--vda5050 does not combine with --{flag.replace('_', '-')}")
+    result = evaluate_vda5050(
+        args.run_dir,
+        args.episodes,
+        args.seed,
+        broker=args.vda5050 or EMBEDDED,
+        link=args.link,
+        device=args.device,
+        modes=("greedy", "sampled") if args.mode == "both" else (args.mode,),
+        tls_ca=args.mqtt_ca,
+        qos=args.qos,
+        **physics_cache_kwargs(args),
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+        print(link_summary(result))
+    return 0
