@@ -19,6 +19,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a trained run, greedy and sampled (Table IV)")
     p.add_argument("run_dir", help="a run directory written by qmarl train")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes (default 100)")
+    p.add_argument(
+        "--scenario",
+        default=None,
+        help="evaluate on another floor plan (a name or an MJCF path) with the same numbers of "
+        "AMRs and warehouses as the run's (default: the run's own)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -66,10 +72,12 @@ def evaluate_run(
     noise: str | None = None,
     shots: int | None = None,
     tls_ca: str | None = None,
+    scenario: str | None = None,
     **env_kwargs,
 ) -> dict:
     """Evaluate ``run_dir``; ``metrics`` holds the first mode's summary, ``by_mode`` all.
-    ``noise`` and ``shots`` put a quantum actor on a noisy device for this evaluation only."""
+    ``noise`` and ``shots`` put a quantum actor on a noisy device for this evaluation only;
+    ``scenario`` plays the policy on another floor plan of the same fleet and warehouses."""
     from qmarl.cli.common import env_factory
     from qmarl.run.envpool import env_sizes
     from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
@@ -83,6 +91,8 @@ def evaluate_run(
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     device_info = _on_device(actor, cfg.scheme, noise, shots)
+    if scenario is not None:
+        cfg = on_scenario(cfg, scenario, sizes_of)
     env_fn = env_factory(cfg, **env_kwargs)
     act_fn = remote_actions(policy_url, token, env_fn, tls_ca) if policy_url else None
     if act_fn is not None:
@@ -113,6 +123,26 @@ def evaluate_run(
         "metrics": by_mode[modes[0]],
         "by_mode": by_mode,
     }
+
+
+def on_scenario(cfg, scenario: str, sizes_of):
+    """``cfg`` with its floor plan replaced by ``scenario``: the plan's own constants (its
+    capacities, stations, geometry) and the run's settings otherwise. A plan with another
+    number of AMRs or warehouses (another observation or action size) is refused in one line."""
+    import copy
+
+    own = sizes_of(cfg)
+    other = copy.deepcopy(cfg)
+    other.env = dict(cfg.env) | {"scenario": scenario}
+    theirs = sizes_of(other)  # (a plan that fails to load: its own one-line error)
+    if theirs != own:
+        raise QmarlError(
+            f"--scenario {scenario}: its AMRs and warehouses give {theirs[0]} agents, "
+            f"{theirs[1]} observations and {theirs[3]} actions; the run's plan ({cfg.scenario}) "
+            f"gives {own[0]}, {own[1]} and {own[3]}: a policy plays only a plan with as many AMRs "
+            "and warehouses as its own"
+        )
+    return other
 
 
 def _on_device(actor, scheme: str, noise: str | None, shots: int | None) -> dict:
@@ -211,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
         noise=args.noise,
         shots=args.shots,
         tls_ca=args.tls_ca,
+        scenario=args.scenario,
         **physics_cache_kwargs(args),
     )
     if args.json:
