@@ -53,11 +53,11 @@ def _env(n=4, rounds=3, **kw):
 
 def _pair(env, act=None, link=None):
     """A twin of ``env`` and a master control with the policy ``act`` (default: action 5)."""
-    twin = factory3d.FleetTwin(env, factory3d.Link.parse(link))
+    twin = factory3d.FleetTwin(env, factory3d.Link.parse(link), validate_outgoing=True)
     master = MasterControl(
         {twin.manufacturer: twin.serials},
         act or (lambda obs: np.full(len(obs), 5)),
-        factory3d.MasterCodec.of_env(env),
+        factory3d.MasterCodec.of_env(env, validate_outgoing=True),
     )
     return twin, master
 

@@ -35,11 +35,15 @@ class VehicleReport:
 
 
 class MasterCodec:
-    """Messages of a fleet of ``n`` AMRs on a plan with warehouses ``warehouses`` and quantity
-    ``levels`` (kg). ``graph`` gives node positions; without one the orders carry none."""
+    """Messages of a fleet of AMRs on a plan with warehouses and quantity
+    ``levels`` (kg), from its route ``graph``; ``validate_outgoing`` checks the orders against
+    the schema before they are sent (the vehicles validate them on receipt in any case)."""
 
-    def __init__(self, graph: RouteGraph, validate_outgoing: bool = True):
+    def __init__(
+        self, graph: RouteGraph, validate_outgoing: bool = False, validate_incoming: bool = True
+    ):
         self.graph = graph
+        self.validate_incoming = validate_incoming
         self.levels = list(graph.levels)
         self.n_warehouses = len(graph.warehouses)
         self.validate_outgoing = validate_outgoing
@@ -50,15 +54,14 @@ class MasterCodec:
         return cls(RouteGraph.of_env(env), **kw)
 
     # -- reading ---------------------------------------------------------------------------------
-    @staticmethod
-    def parse(topic: str, payload: bytes | str) -> tuple[str, str, str, dict]:
-        """``(kind, manufacturer, serial, message)`` of a vehicle's message, validated;
-        :class:`~factory3d.vda5050.messages.MessageError` if it is not one."""
+    def parse(self, topic: str, payload: bytes | str) -> tuple[str, str, str, dict]:
+        """``(kind, manufacturer, serial, message)`` of a vehicle's message, validated
+        (unless ``validate_incoming`` is off); :class:`MessageError` if it is not one."""
         parts = M.parse_topic(topic)
         if parts is None or parts.kind not in ("state", "connection", "factsheet", "visualization"):
             raise M.MessageError(f"not a vehicle's VDA 5050 topic: {topic[:120]!r}")
-        message = M.decode(parts.kind, payload)
-        if message["serialNumber"] != parts.serial or message["manufacturer"] != parts[2]:
+        message = M.decode(parts.kind, payload, self.validate_incoming)
+        if message.get("serialNumber") != parts.serial or message.get("manufacturer") != parts[2]:
             raise M.MessageError(f"{topic}: serialNumber/manufacturer do not match the topic")
         return parts.kind, parts[2], parts.serial, message
 

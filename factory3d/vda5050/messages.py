@@ -82,12 +82,17 @@ def encode(message: dict) -> bytes:
     return json.dumps(message, separators=(",", ":")).encode()
 
 
-def decode(kind: str, payload: bytes | str) -> dict:
-    """The validated message of an MQTT payload (:class:`MessageError` if it is not)."""
+def decode(kind: str, payload: bytes | str, check: bool = True) -> dict:
+    """The validated message of an MQTT payload (:class:`MessageError` if it is not);
+    ``check=False`` trusts the sender (only a JSON object is required)."""
     try:
         message = json.loads(payload)
     except (ValueError, UnicodeDecodeError) as exc:
         raise MessageError(f"{kind}: not JSON ({str(exc)[:80]})") from None
+    if not check:
+        if not isinstance(message, dict):
+            raise MessageError(f"{kind}: a message is a JSON object")
+        return message
     return validate(kind, message)
 
 

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import time
 
 from factory3d.vda5050 import messages as M
 from factory3d.vda5050.twin import FleetTwin, Outgoing
@@ -45,6 +46,9 @@ class MqttVehicles:
         self._progress = asyncio.Event()
         self.received = 0
         self.sent = 0
+        self.latencies: list[float] = []
+        """wall seconds from a vehicle's ``state`` opening a round to its ``order`` arriving"""
+        self._state_sent: dict[str, float] = {}
 
     async def connect(self) -> None:
         from amqtt.client import MQTTClient
@@ -83,6 +87,8 @@ class MqttVehicles:
             qos = 1 if out.topic.endswith("/connection") else self.qos
             await self.clients[k].publish(out.topic, M.encode(out.message), qos, out.retain)
             self.sent += 1
+            if out.topic.endswith("/state"):
+                self._state_sent.setdefault(self.twin.serials[k], time.perf_counter())
 
     async def _listen(self, k: int) -> None:
         client = self.clients[k]
@@ -98,6 +104,9 @@ class MqttVehicles:
             if msg is None:
                 continue
             self.received += 1
+            started = self._state_sent.pop(self.twin.serials[k], None)
+            if started is not None and msg.topic.endswith("/order"):
+                self.latencies.append(time.perf_counter() - started)
             await self.publish(self.twin.handle(msg.topic, bytes(msg.data)))
             self._progress.set()
 

@@ -70,7 +70,11 @@ class FleetTwin:
 
     ``link`` models the network (default: perfect); ``onboard(obs (L, O)) -> actions (L,)``
     is the on-board actor for ``link.fallback == "onboard"``; ``manufacturer`` names the
-    fleet in the topics (one per factory when several share a broker).
+    fleet in the topics (one per factory when several share a broker);
+    ``validate_outgoing`` checks what the twin sends against the schemas as well (every
+    receiver validates what it gets, so this is for tests: jsonschema takes 1-3 ms a message);
+    ``validate_incoming=False`` trusts the master control (a measurement of what validation
+    costs, never a default).
     """
 
     def __init__(
@@ -79,13 +83,14 @@ class FleetTwin:
         link: Link | None = None,
         onboard: Callable[[np.ndarray], np.ndarray] | None = None,
         manufacturer: str = M.MANUFACTURER,
-        validate_outgoing: bool = True,
+        validate_outgoing: bool = False,
+        validate_incoming: bool = True,
     ):
         self.env, self.link = env, link or Link()
         if self.link.fallback == "onboard" and onboard is None:
             raise ValueError("link fallback 'onboard' needs the on-board actor (onboard=...)")
         self.onboard, self.manufacturer = onboard, manufacturer
-        self.validate_outgoing = validate_outgoing
+        self.validate_outgoing, self.validate_incoming = validate_outgoing, validate_incoming
         self.graph = RouteGraph.of_env(env)
         self.n = env.n
         self.serials = [f"amr{k}" for k in range(self.n)]
@@ -158,8 +163,8 @@ class FleetTwin:
             log.warning("vda5050: %s for unknown vehicle %s/%s", parts.kind, parts[2], parts.serial)
             return []
         try:
-            msg = M.decode(parts.kind, payload)
-            if msg["serialNumber"] != parts.serial or msg["manufacturer"] != parts[2]:
+            msg = M.decode(parts.kind, payload, self.validate_incoming)
+            if msg.get("serialNumber") != parts.serial or msg["manufacturer"] != parts[2]:
                 raise M.MessageError(
                     f"{parts.kind}: serialNumber/manufacturer do not match the topic"
                 )
@@ -177,6 +182,8 @@ class FleetTwin:
             return self._instant_actions(k, msg)
         except M.MessageError as exc:
             return self._reject(k, exc)
+        except (KeyError, TypeError, ValueError) as exc:  # unvalidated (validate_incoming off)
+            return self._reject(k, M.MessageError(f"{parts.kind}: malformed ({exc!r:.80})"))
 
     def expire(self) -> list[Outgoing]:
         """The round's wait is over (the caller's time-out): every AMR without an errand

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections import deque
 
 from qmarl.errors import QmarlError
@@ -59,10 +60,19 @@ def play_memory(twins: list, master, seeds: list[int]) -> list[list[dict]]:
 
 
 async def play_mqtt(
-    twins: list, master, seeds: list[int], url: str | None, qos: int = 0, cafile=None
+    twins: list,
+    master,
+    seeds: list[int],
+    url: str | None,
+    qos: int = 0,
+    cafile=None,
+    timings: dict | None = None,
 ) -> tuple[list[list[dict]], dict]:
     """As :func:`play_memory`, through an MQTT broker (``url``; None: an embedded one).
-    Returns the records and message counts."""
+    Returns the records and message counts. ``timings`` (how, not what: never part of a
+    result) gets ``connect_s`` and ``play_s`` (wall seconds connecting every client, playing
+    the episodes) and ``state_to_order_s``: every vehicle's wall seconds from its ``state``
+    to its ``order``."""
     import factory3d
     from qmarl.vda5050 import EmbeddedBroker, MqttMaster
 
@@ -70,9 +80,11 @@ async def play_mqtt(
         mqtt_master = MqttMaster(master, broker_url, qos, cafile)
         vehicles = [factory3d.MqttVehicles(t, broker_url, qos, cafile) for t in twins]
         try:
+            t0 = time.perf_counter()
             await mqtt_master.connect()
             for v in vehicles:
                 await v.connect()
+            t1 = time.perf_counter()
             records: list[list[dict]] = [[] for _ in twins]
             for seed in seeds:
                 await asyncio.gather(*(v.episode(seed) for v in vehicles))
@@ -82,6 +94,9 @@ async def play_mqtt(
                 "vehicle_messages": sum(v.sent for v in vehicles),
                 "master_messages": mqtt_master.sent,
             }
+            if timings is not None:
+                timings["connect_s"], timings["play_s"] = t1 - t0, time.perf_counter() - t1
+                timings["state_to_order_s"] = [x for v in vehicles for x in v.latencies]
             return records, counts
         finally:
             for v in vehicles:

@@ -87,28 +87,33 @@ class MasterControl:
         fleet = self.fleets.get(manufacturer)
         if fleet is None or serial not in fleet.serials:
             return self._reject(f"{kind} from unknown vehicle {manufacturer}/{serial}")
+        try:
+            news = self._received(fleet, kind, manufacturer, serial, msg)
+        except (KeyError, TypeError, ValueError) as exc:  # MessageError, or unvalidated input
+            return self._reject(f"{kind} of {manufacturer}/{serial}: {exc!s:.120}")
+        return self._maybe_decide(fleet) if news else []
+
+    def _received(self, fleet: Fleet, kind: str, manufacturer: str, serial: str, msg: dict):
+        """Record one vehicle's message; whether it may complete a round."""
         if kind == "connection":
             state = msg["connectionState"]
             fleet.online[serial] = state == "ONLINE"
             if state != "ONLINE":  # OFFLINE: it left in order; CONNECTIONBROKEN: its last will
                 level = logging.INFO if state == "OFFLINE" else logging.WARNING
                 log.log(level, "vda5050: %s/%s is %s", manufacturer, serial, state)
-            return self._maybe_decide(fleet)
+            return True
         if kind == "factsheet":
             fleet.max_load[serial] = self.codec.max_load(msg)
-            return self._maybe_decide(fleet)
+            return True
         if kind != "state":
-            return []
-        try:
-            report = self.codec.report(msg)
-        except ValueError as exc:
-            return self._reject(str(exc))
+            return False
+        report = self.codec.report(msg)
         for err in report.errors:
             log.info("vda5050: %s/%s reports %s", manufacturer, serial, err.get("errorType"))
         fleet.reports[serial] = report
         fleet.online.setdefault(serial, True)
         fleet.arrived.setdefault((report.episode, report.round), time.perf_counter())
-        return self._maybe_decide(fleet)
+        return True
 
     def _reject(self, text: str) -> list:
         self.rejected += 1
