@@ -390,3 +390,41 @@ def test_a_lost_order_is_replaced_by_the_fallback(run_dir):
     assert perfect["vda5050"]["counts"]["greedy"]["late_or_lost"] == 0
     again = evaluate_vda5050(run_dir, 2, 3, link="latency=150ms,jitter=40ms", bus="memory")
     assert again["by_mode"] == late["by_mode"]  # seeded
+
+
+def test_the_master_control_can_ask_the_policy_server(run_dir, capsys, tmp_path):
+    import sys
+
+    from qmarl.vda5050.broker import free_port
+
+    port = free_port()
+    (tmp_path / "token").write_text("a-token-for-the-master-control\n")
+    cmd = [sys.executable, "-m", "qmarl", "serve", run_dir, "--port", str(port)]
+    proc = subprocess.Popen(
+        cmd + ["--token-file", str(tmp_path / "token")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for _ in range(1200):  # the server imports torch and builds the factory first
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.1)
+        ref = _in_process(run_dir, capsys, "--mode", "greedy")
+        got = _in_process(
+            run_dir,
+            capsys,
+            "--vda5050",
+            "--policy-url",
+            f"http://127.0.0.1:{port}",
+            "--token-file",
+            str(tmp_path / "token"),
+        )
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert got["policy"] == f"http://127.0.0.1:{port}" and got["modes"] == ["greedy"]
+    assert got["by_mode"]["greedy"] == ref["by_mode"]["greedy"]

@@ -126,6 +126,9 @@ def evaluate_vda5050(
     tls_ca: str | None = None,
     qos: int = 0,
     bus: str = "mqtt",
+    policy_url: str | None = None,
+    token: str | None = None,
+    policy_ca: str | None = None,
     **env_kwargs,
 ) -> dict:
     """``qmarl evaluate``'s result for ``run_dir`` with every episode played over VDA 5050.
@@ -134,6 +137,8 @@ def evaluate_vda5050(
     a ``factory3d.Link`` text (``"latency=50ms,jitter=20ms,loss=0.05"``); ``bus="memory"``
     skips the broker. The result has the keys of the in-process evaluation (same numbers for
     a perfect link) plus ``vda5050``: the broker, the link and what the vehicles counted.
+    ``policy_url`` (a ``qmarl serve`` server, bearer ``token``, CA ``policy_ca``) makes the
+    master control ask that server for its decisions (greedy, as the server answers).
     """
     import torch
 
@@ -164,6 +169,18 @@ def evaluate_vda5050(
             "control cannot do"
         )
     env = env_factory(cfg, **env_kwargs)()
+    remote = None
+    if policy_url:
+        from qmarl.serve.client import PolicyClient
+
+        client = PolicyClient(policy_url, token, cafile=policy_ca)
+        meta = client.policy()  # QmarlError when it cannot be reached or refuses the token
+        agent = env.possible_agents[0]
+        need = (env.observation_space(agent).shape[0], env.action_space(agent).n)
+        if (meta.get("observation_dim"), meta.get("actions")) != need:
+            env.close()
+            raise QmarlError(f"{policy_url}: the served policy does not fit this factory {need}")
+        remote, modes = client.actions, ("greedy",)
     onboard_policy = Policy(actor, device, torch.Generator().manual_seed(seed + 2))
     seeds = [EVAL_SEED_OFFSET + seed * 1009 + e for e in range(episodes)]
     by_mode, stats = {}, {}
@@ -176,7 +193,8 @@ def evaluate_vda5050(
             policy = Policy(actor, device, torch.Generator().manual_seed(seed + 1))
             master = MasterControl(
                 {twin.manufacturer: twin.serials},
-                lambda obs, policy=policy, greedy=greedy: policy.act(obs, greedy=greedy),
+                remote
+                or (lambda obs, policy=policy, greedy=greedy: policy.act(obs, greedy=greedy)),
                 factory3d.MasterCodec.of_env(env),
                 paper=cfg.env.get("observation") == "paper",
             )
@@ -207,7 +225,7 @@ def evaluate_vda5050(
         env.close()
     return {
         "run": str(run_dir),
-        "policy": "in-process",
+        "policy": policy_url or "in-process",
         "scheme": cfg.scheme,
         "scenario": cfg.scenario,
         "episodes": episodes,
@@ -273,10 +291,11 @@ def run_vda5050(args, print_table) -> int:
     import json
 
     from qmarl.cli.common import physics_cache_kwargs
+    from qmarl.cli.serve import read_token
 
-    for flag in ("policy_url", "noise", "shots"):
+    for flag in ("noise", "shots"):
         if getattr(args, flag, None) is not None:
-            raise QmarlError(f"--vda5050 does not combine with --{flag.replace('_', '-')}")
+            raise QmarlError(f"--vda5050 does not combine with --{flag}")
     result = evaluate_vda5050(
         args.run_dir,
         args.episodes,
@@ -287,6 +306,9 @@ def run_vda5050(args, print_table) -> int:
         modes=("greedy", "sampled") if args.mode == "both" else (args.mode,),
         tls_ca=args.mqtt_ca,
         qos=args.qos,
+        policy_url=args.policy_url,
+        token=read_token(args.token_file),
+        policy_ca=args.tls_ca,
         **physics_cache_kwargs(args),
     )
     if args.json:
