@@ -353,8 +353,9 @@ class _Unread:
 def test_a_client_that_reads_no_answers_is_given_up_after_the_header_timeout():
     import asyncio
 
+    from qmarl.serve.connection import Connection
     from qmarl.serve.limits import Limits
-    from qmarl.serve.server import _Connection, _Server, _Slot
+    from qmarl.serve.server import _Server, _Slot
 
     async def app(scope, receive, send):  # an answer in two parts
         await send({"type": "http.response.start", "status": 200, "headers": []})
@@ -364,7 +365,7 @@ def test_a_client_that_reads_no_answers_is_given_up_after_the_header_timeout():
     async def go():
         server = _Server(app, Limits(header_timeout=0.05), None)
         assert server.admit("10.0.0.1") is None
-        conn = _Connection(server, _Slot(server, "10.0.0.1"))
+        conn = Connection(server, _Slot(server, "10.0.0.1"))
         transport = _Unread(conn)
         conn.connection_made(transport)
         conn.data_received(b"GET /big HTTP/1.1\r\nHost: x\r\n\r\n")

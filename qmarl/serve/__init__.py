@@ -10,8 +10,9 @@ traceback.
 * :mod:`~qmarl.serve.fastpath`: the plain ASGI app in front of it, which reads every body
   itself (bounded) and answers well-formed ``/act`` and ``/act_batch`` without FastAPI's stack;
 * :mod:`~qmarl.serve.server`: the HTTP/1.1 server that runs it, where the network's limits
-  (:mod:`~qmarl.serve.limits`) hold: header timeout, connections per client, body bytes as
-  they arrive, TLS, a bounded shutdown;
+  (:mod:`~qmarl.serve.limits`) hold: connections per client, TLS, a bounded shutdown; and
+  :mod:`~qmarl.serve.connection`, each connection's: header timeout, body bytes as they
+  arrive, one request at a time;
 * :mod:`~qmarl.serve.schemas`: the request bodies (the OpenAPI schema, docs/openapi.json);
 * :mod:`~qmarl.serve.client`: :class:`PolicyClient`, the robots' side (standard library only).
 
