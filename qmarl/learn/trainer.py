@@ -47,6 +47,8 @@ from qmarl.run.rundir import (
 
 __all__ = ["Policy", "Trainer", "build_models", "gae", "td_errors"]  # (re-exported)
 
+PHASES = ("teacher", "cloning", "env", "actor", "update")  # the phases ``Trainer.timing`` times
+
 
 class Trainer:
     """Trains one scheme on environments from ``env_fn`` and keeps a run directory."""
@@ -65,9 +67,23 @@ class Trainer:
         self.run = RunDir(out) if out is not None else None
         self._stop_signal: str | None = None
         self.stopped_by: str | None = None  # the signal that ended training early, if any
+        # what a run trains and draws with, made by _start() once the environments' sizes are known
+        self.pool: EnvPool | None = None  # the environments of the latest train()
+        self.actor = self.critic = self.target = None  # critic and target: None without a critic
+        self.opt_actor = self.opt_critic = None  # Adam; None for a model without parameters
+        self.gen: torch.Generator | None = None  # actions, the teacher's minibatches; checkpointed
+        self.policy: Policy | None = None  # the actor's sampler, drawing from ``gen``
+        self.layout: FactoryLayout | None = None  # the action codec, with ``credit = "factors"``
+        self.demos: tuple[torch.Tensor, torch.Tensor] | None = None  # the teacher's obs, actions
+        self.critic_loss: CriticLoss | None = None
+        self.actor_loss: ActorLoss | None = None
+        # seconds by phase (how, never what: printed and logged, never in metrics.csv)
+        self.timing = dict.fromkeys(PHASES, 0.0)
 
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
+        """Train to ``cfg.updates`` updates (from the run directory's checkpoint with ``resume``;
+        over an existing run with ``force``); every update's metrics row, the resumed ones too."""
         cfg = self.cfg
         with EnvPool(
             self.env_fn,
@@ -77,28 +93,7 @@ class Trainer:
             cfg.ray_address,
             worker_timeout=cfg.worker_timeout,
         ) as pool:
-            self.pool = pool
-            actor, critic, target = build_models(cfg, pool.sizes)
-            self.actor, self.critic, self.target = actor, critic, target
-            n, o, st, a = pool.sizes
-            self.layout = FactoryLayout.from_sizes(n, o, a, st) if cfg.credit == "factors" else None
-            opt_a, opt_c = _optimizers(cfg, actor, critic)
-            gen = torch.Generator().manual_seed(cfg.seed)
-            self.gen = gen  # (checkpointed: actions, and the teacher's minibatches)
-            policy = Policy(actor, cfg.device, gen)
-            start, rows = 0, []
-            if self.run is not None:
-                if self.run.prepare(resume, force, self.log):  # a checkpoint to resume
-                    start = self._restore(actor, critic, target, opt_a, opt_c, gen)
-                    rows = self.run.read_metrics()[:start]
-                atomic_write_text(self.run.config, dump_toml(cfg))
-                self.run.start_metrics(start)
-            self._describe(pool)
-            # seconds by phase (how, never what: printed and logged, never in metrics.csv)
-            self.timing = {"teacher": 0.0, "cloning": 0.0, "env": 0.0, "actor": 0.0, "update": 0.0}
-            self.demos = self._teacher(actor, gen, pretrain=start == 0)
-            self.critic_loss = CriticLoss(cfg, critic, target)
-            self.actor_loss = ActorLoss(cfg, actor, self.layout, self.demos, gen)
+            start, rows = self._start(pool, resume, force)
             board = _tensorboard(self.run)
             handlers = self._install_signal_handlers()
             for cb in self.callbacks:
@@ -106,15 +101,15 @@ class Trainer:
             bar = _progress(range(start, cfg.updates), cfg.updates, start, self.progress)
             try:
                 for update in bar:
-                    batch, infos = self._collect(pool, policy, update)
+                    batch, infos = self._collect(update)
                     t0 = time.perf_counter()
-                    losses = self._update(batch, opt_a, opt_c, update)
+                    losses = self._update(batch, update)
                     self.timing["update"] += time.perf_counter() - t0
-                    if target is not None and (update + 1) % cfg.target_update == 0:
-                        target.load_state_dict(critic.state_dict())
+                    if self.target is not None and (update + 1) % cfg.target_update == 0:
+                        self.target.load_state_dict(self.critic.state_dict())
                     row = _row(update, cfg.envs, batch, infos, losses)
                     rows.append(row)
-                    self._record(row, board, update, (actor, critic, target, opt_a, opt_c, gen))
+                    self._record(row, board, update)
                     for cb in self.callbacks:
                         cb.on_update_end(self, update, row)
                     if hasattr(bar, "set_postfix"):
@@ -132,7 +127,33 @@ class Trainer:
                 cb.on_train_end(self, rows)
             return rows
 
-    def _teacher(self, actor, gen: torch.Generator, pretrain: bool):
+    def _start(self, pool: EnvPool, resume: bool, force: bool) -> tuple[int, list[dict]]:
+        """Set the run up on ``pool``: models, optimisers and generator (restored from the
+        checkpoint when resuming), config.toml and metrics.csv, the teacher's demonstrations,
+        the losses. Returns the updates already done and their metrics rows."""
+        cfg = self.cfg
+        self.pool = pool
+        self.actor, self.critic, self.target = build_models(cfg, pool.sizes)
+        n, o, st, a = pool.sizes
+        self.layout = FactoryLayout.from_sizes(n, o, a, st) if cfg.credit == "factors" else None
+        self.opt_actor, self.opt_critic = _optimizers(cfg, self.actor, self.critic)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.policy = Policy(self.actor, cfg.device, self.gen)
+        start, rows = 0, []
+        if self.run is not None:
+            if self.run.prepare(resume, force, self.log):  # a checkpoint to resume
+                start = self._restore()
+                rows = self.run.read_metrics()[:start]
+            atomic_write_text(self.run.config, dump_toml(cfg))
+            self.run.start_metrics(start)
+        self._describe()
+        self.timing = dict.fromkeys(PHASES, 0.0)
+        self.demos = self._teacher(pretrain=start == 0)
+        self.critic_loss = CriticLoss(cfg, self.critic, self.target)
+        self.actor_loss = ActorLoss(cfg, self.actor, self.layout, self.demos, self.gen)
+        return start, rows
+
+    def _teacher(self, pretrain: bool):
         """The teacher's demonstrations as tensors (None without a teacher), the actor cloned on
         them first when the run starts (``qmarl.learn.teacher``; a resumed run was cloned already)."""
         cfg = self.cfg
@@ -148,12 +169,13 @@ class Trainer:
         )
         if pretrain:
             t0 = time.perf_counter()
-            pretrain_on_teacher(actor, demos, cfg, gen, log=self.log)
+            pretrain_on_teacher(self.actor, demos, cfg, self.gen, log=self.log)
             self.timing["cloning"] += time.perf_counter() - t0
         dev = torch.device(cfg.device)
         return torch.as_tensor(demos.obs, device=dev), torch.as_tensor(demos.actions, device=dev)
 
-    def _describe(self, pool: EnvPool) -> None:
+    def _describe(self) -> None:
+        pool = self.pool
         a, c = count_parameters(self.actor), count_parameters(self.critic)
         self.log(
             f"scheme {self.cfg.scheme}: {a} actor + {c} critic = {a + c} trainable parameters; "
@@ -161,9 +183,9 @@ class Trainer:
             f"{pool.n_actions} actions"
         )
 
-    def _record(self, row: dict, board, update: int, state: tuple) -> None:
-        """One update's row to TensorBoard and metrics.csv; a checkpoint of ``state`` (models,
-        optimisers, generator) every ``checkpoint_every`` updates, at the end or on a signal."""
+    def _record(self, row: dict, board, update: int) -> None:
+        """One update's row to TensorBoard and metrics.csv; a checkpoint (models, optimisers,
+        generator) every ``checkpoint_every`` updates, at the end or on a signal."""
         if board is not None:
             for key, value in row.items():
                 if key not in ("update", "episodes"):
@@ -172,7 +194,7 @@ class Trainer:
             self.run.append_metrics(row)
             last = update + 1 == self.cfg.updates
             if (update + 1) % self.cfg.checkpoint_every == 0 or last or self._stop_signal:
-                self._save(update + 1, *state)
+                self._save(update + 1)
 
     def _stopped(self, update: int) -> None:
         self.stopped_by = self._stop_signal
@@ -182,7 +204,7 @@ class Trainer:
             f"Resume with: qmarl train --out {where} --resume"
         )
 
-    def _collect(self, pool: EnvPool, policy: Policy, update: int):
+    def _collect(self, update: int):
         """One episode from every environment, actions sampled from the shared actor."""
         cfg = self.cfg
         seeds = [cfg.seed * 100_003 + update * cfg.envs + k for k in range(cfg.envs)]
@@ -193,7 +215,9 @@ class Trainer:
                     f"scheme {cfg.scheme}, update {update + 1}: non-finite observation from the environment"
                 )
 
-        ep = rollout(pool, policy, seeds, greedy=False, on_round=check, timing=self.timing)
+        ep = rollout(
+            self.pool, self.policy, seeds, greedy=False, on_round=check, timing=self.timing
+        )
         keys = ("obs", "states", "actions", "rewards", "shares", "next_obs", "next_states", "dones")
         if cfg.credit == "factors":
             keys += ("terms",)
@@ -205,7 +229,7 @@ class Trainer:
         batch["dones"] = batch["dones"].float()
         return batch, ep.final_infos
 
-    def _update(self, b: dict, opt_a, opt_c, update: int) -> dict:
+    def _update(self, b: dict, update: int) -> dict:
         """``cfg.epochs`` gradient steps of actor and critic on one collected batch.
 
         With the defaults this is Algorithm 1 literally: the TD error ``y_t`` on the target
@@ -219,7 +243,7 @@ class Trainer:
             return {"actor_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0}
         if cfg.lr_decay:
             frac = 1.0 - update / cfg.updates
-            for opt, lr in ((opt_a, cfg.actor_lr), (opt_c, cfg.critic_lr)):
+            for opt, lr in ((self.opt_actor, cfg.actor_lr), (self.opt_critic, cfg.critic_lr)):
                 for group in opt.param_groups if opt is not None else ():
                     group["lr"] = lr * frac
         rewards = {"shares": b.get("shares"), "factors": b.get("terms")}.get(
@@ -232,15 +256,16 @@ class Trainer:
         for _ in range(cfg.epochs):
             critic_loss, weight = self.critic_loss(b, rewards, adv, returns)
             actor_loss, entropy, old_logp = self.actor_loss(b, weight, old_logp)
-            self._step(critic_loss, actor_loss, opt_a, opt_c, update)
+            self._step(critic_loss, actor_loss, update)
         return {
             "actor_loss": actor_loss.item(),
             "critic_loss": critic_loss.item(),
             "entropy": entropy.item(),
         }
 
-    def _step(self, critic_loss, actor_loss, opt_a, opt_c, update: int) -> None:
+    def _step(self, critic_loss, actor_loss, update: int) -> None:
         """Backward both losses (finite, or a one-line error), clip the gradients, Adam steps."""
+        opt_a, opt_c = self.opt_actor, self.opt_critic
         for name, value in (("critic loss", critic_loss), ("actor loss", actor_loss)):
             self._check_finite(name, value, update)
         opt_c.zero_grad()
@@ -267,7 +292,9 @@ class Trainer:
         raise QmarlError(f"scheme {self.cfg.scheme}, update {update + 1}: non-finite {name}{note}")
 
     # -- checkpoints ---------------------------------------------------------------------------
-    def _save(self, updates_done, actor, critic, target, opt_a, opt_c, gen) -> None:
+    def _save(self, updates_done: int) -> None:
+        actor, critic, target, gen = self.actor, self.critic, self.target, self.gen
+        opt_a, opt_c = self.opt_actor, self.opt_critic
         self.run.save_checkpoint(
             {
                 "scheme": self.cfg.scheme,
@@ -283,7 +310,11 @@ class Trainer:
             }
         )
 
-    def _restore(self, actor, critic, target, opt_a, opt_c, gen) -> int:
+    def _restore(self) -> int:
+        """Models, optimisers and generator from the run's checkpoint (and the config values it
+        fixes); the updates it holds."""
+        actor, critic, target, gen = self.actor, self.critic, self.target, self.gen
+        opt_a, opt_c = self.opt_actor, self.opt_critic
         path = self.run.checkpoint
         state = self.run.load_checkpoint()
         check_checkpoint(state, path, self.cfg.scheme, self.pool.sizes)
