@@ -167,12 +167,12 @@ class TrainConfig:
 
     def model_options(self) -> dict:
         """The chosen scheme's constructor options, defaults filled in."""
-        from qmarl.models.schemes import get_scheme
+        from qmarl.models.schemes import get_scheme  # torch: a config loads without it (--help)
 
         return get_scheme(self.scheme).resolve(self.model.get(self.scheme, {}))
 
     def validate(self, where: str = "config") -> TrainConfig:
-        from qmarl.models.schemes import SCHEMES
+        from qmarl.models.schemes import SCHEMES  # (torch, as in model_options)
 
         def bad(key, msg):
             raise ConfigError(f"{where}: key '{key}': {msg}")

@@ -23,6 +23,8 @@ from qmarl.cli import (
     serve,
     train,
 )
+from qmarl.errors import QmarlError
+from qmarl.runtime import configure_torch
 
 COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario, physics]
 
@@ -49,7 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that are the user's to fix: printed as one line, no traceback."""
     import factory3d
-    from qmarl.errors import QmarlError
 
     return (QmarlError, factory3d.FactoryError)
 
@@ -63,7 +64,6 @@ def main(argv: list[str] | None = None) -> int:
     # chooses the headless GL backend before a subcommand imports mujoco; the package itself is
     # light (its exports load on first use)
     import factory3d  # noqa: F401
-    from qmarl.runtime import configure_torch
 
     try:
         configure_torch(args.threads)  # before the subcommand runs torch (qmarl.runtime)

@@ -34,7 +34,7 @@ def parse_inputs(text: str | None, n: int) -> list[float]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from qmarl.quantum import paper_circuit
+    from qmarl.quantum import paper_circuit  # torch: when it runs, not for qmarl --help
 
     vqc = paper_circuit(args.kind, seed=args.seed, dtype=torch.float64)
     x = parse_inputs(args.input, vqc.n_inputs)

@@ -11,6 +11,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import qmarl
+from qmarl.cli import render
+from qmarl.cli.common import env_factory, resolve_env
+from qmarl.cli.evaluate import LABELS, evaluate_run
+from qmarl.config import default_config_path, load_config
+from qmarl.errors import QmarlError
+
 DEMO_UPDATES = 150  # x 2 environments = 300 training episodes: the budget at which the tuned
 # proposed beats the random walk over 5 seeds (docs/learning.md); its curve is still at the
 # random walk's level after 50-100 episodes, so a shorter demo would show a policy that loses
@@ -38,9 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _train_and_evaluate(task) -> dict:
     """A reference scheme's short run (``proposed`` is trained already), then the evaluation
     of the run greedy and sampled (quietly: several of these run at once)."""
-    from qmarl.cli.common import env_factory
-    from qmarl.cli.evaluate import evaluate_run
-    from qmarl.learn.trainer import Trainer
+    from qmarl.learn.trainer import Trainer  # torch: when the command runs, not for --help
 
     scheme, run_dir, cfg, episodes = task
     if scheme != "proposed":
@@ -58,12 +63,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import factory3d
-    import qmarl
-    from qmarl.cli.common import env_factory, resolve_env
-    from qmarl.cli.evaluate import LABELS
-    from qmarl.config import default_config_path, load_config
-    from qmarl.errors import QmarlError
-    from qmarl.learn.trainer import Trainer
+    from qmarl.learn.trainer import Trainer  # (torch, as above: when it runs, not for --help)
 
     if args.updates < 1 or args.eval_episodes < 1:
         raise QmarlError("--updates and --eval-episodes must be >= 1")
@@ -121,8 +121,6 @@ def run(args: argparse.Namespace) -> int:
         )
         print(f"  {label:42s}{cells}")
     if not args.no_video:
-        from qmarl.cli import render
-
         video = out / "proposed.mp4"
         print(f"\n== render a round of the trained policy -> {video}")
         ns = render.register_defaults(

@@ -12,7 +12,10 @@ import os
 import time
 from pathlib import Path
 
+from qmarl.cli.common import env_factory
+from qmarl.config import TrainConfig
 from qmarl.errors import QmarlError
+from qmarl.io import fsync_dir, write_errors
 
 DEFAULT_SPEED = 30.0  # an episode (~2,300 simulated s) becomes ~77 s of video
 
@@ -111,8 +114,7 @@ def _speed(args: argparse.Namespace) -> float:
 def _env_and_policy(args: argparse.Namespace, speed: float):
     """The rendering environment (the run's, with the command line's overrides) and the policy
     (the run's trained actor, or an untrained ``--scheme``)."""
-    from qmarl.cli.common import env_factory
-    from qmarl.config import TrainConfig
+    # torch and NumPy load when the command runs, not for qmarl --help (and after configure_torch)
     from qmarl.learn.trainer import build_models
     from qmarl.run.envpool import env_sizes
     from qmarl.run.evaluate import load_policy
@@ -142,6 +144,7 @@ def _play(env, renderer, policy, episodes: int, seed: int, sink) -> float:
     renderer's frames during each round; returns the simulated seconds."""
     from tqdm import tqdm
 
+    # torch and NumPy load when the command runs, not for qmarl --help (and after configure_torch)
     from qmarl.run.envpool import EnvPool
     from qmarl.run.rollout import Round, rollout
 
@@ -194,8 +197,6 @@ class _Video:
         self.count += 1
 
     def finish(self) -> None:
-        from qmarl.io import fsync_dir, write_errors
-
         with write_errors(self.out):
             self.writer.close()
             os.replace(self.tmp, self.out)

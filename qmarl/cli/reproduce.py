@@ -6,6 +6,8 @@ import argparse
 import shlex
 import sys
 
+from qmarl.cli.common import env_factory
+from qmarl.config import CONFIG_DIR, default_config_path, load_config
 from qmarl.errors import QmarlError
 
 
@@ -42,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import factory3d
-    from qmarl.cli.common import env_factory
+
+    # the reproduction (torch, NumPy): loaded when it runs, not for qmarl --help
     from qmarl.reproduce import FIG5_PHASE_ROUNDS, SCHEME_ORDER, Profile, reproduce
 
     for key in ("seeds", "episodes", "eval_episodes", "rounds", "fig5_runs", "workers"):
@@ -86,8 +89,7 @@ def run(args: argparse.Namespace) -> int:
 def _bases(args: argparse.Namespace) -> dict:
     """Each scheme's training config: ``--config`` (paper, tuned or a file) with the command
     line's scenario and drive."""
-    from qmarl.config import CONFIG_DIR, default_config_path, load_config
-    from qmarl.reproduce import SCHEME_ORDER
+    from qmarl.reproduce import SCHEME_ORDER  # (torch, as in run: not for --help)
 
     out = {}
     for scheme in SCHEME_ORDER:

@@ -6,7 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from qmarl import __version__
+from qmarl.cli.common import env_factory
 from qmarl.errors import QmarlError
+from qmarl.serve.limits import Limits  # a dataclass (qmarl.serve loads its modules on first use)
 
 MAX_PROCESSES = 64
 MAX_RESTARTS = 10  # per server process, before qmarl serve gives up
@@ -38,8 +41,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"server processes behind the one port (SO_REUSEPORT), each batching the requests "
         f"of its connections; 1..{MAX_PROCESSES} (default 1)",
     )
-    from qmarl.serve.limits import Limits  # a dataclass: qmarl --help stays quick
-
     d = Limits()
     p.add_argument(
         "--header-timeout",
@@ -147,8 +148,6 @@ def exposure_warnings(host: str, token: str | None, tls) -> list[str]:
 
 def server_limits(args: argparse.Namespace):
     """The server's :class:`~qmarl.serve.limits.Limits` of the command line, each checked."""
-    from qmarl.serve.limits import Limits
-
     for flag, value, low in [
         ("--header-timeout", args.header_timeout, 0.0),
         ("--max-body-bytes", args.max_body_bytes, 0),
@@ -170,8 +169,7 @@ def server_limits(args: argparse.Namespace):
 
 def load_served(run_dir: str, device: str = "cpu"):
     """``(actor, meta, decode, agents)`` of a run directory: what :func:`create_app` serves."""
-    from qmarl import __version__
-    from qmarl.cli.common import env_factory
+    # torch: loaded when a run is served, not for qmarl --help
     from qmarl.models.nets import count_parameters
     from qmarl.run.evaluate import load_policy
     from qmarl.run.rundir import checkpoint_updates, load_checkpoint
@@ -229,7 +227,7 @@ def listen(host: str, port: int, reuse_port: bool):
 def _serve(app, sock, limits, tls) -> None:
     import gc
 
-    from qmarl.serve.server import serve
+    from qmarl.serve.server import serve  # asyncio, ssl, httptools (serve extra): not for --help
 
     # the objects built so far (torch, the factory, the app) live as long as the server: keep
     # them out of the cyclic collector, whose full passes over them were the latency tail
@@ -239,7 +237,7 @@ def _serve(app, sock, limits, tls) -> None:
 
 
 def _app(served, args, token, stats=None, slot: int = 0):
-    from qmarl.serve.app import create_app
+    from qmarl.serve.app import create_app  # FastAPI (serve extra), torch: not for --help
 
     actor, meta, decode, agents = served
     return create_app(
@@ -272,7 +270,7 @@ def _supervise(served, args, token, limits, tls, socks) -> None:
     import signal
     from multiprocessing.connection import wait
 
-    from qmarl.serve.batcher import shared_stats
+    from qmarl.serve.batcher import shared_stats  # torch: not for --help
 
     ctx = mp.get_context("fork")
     stats = shared_stats(len(socks))

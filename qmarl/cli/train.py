@@ -6,7 +6,13 @@ import argparse
 import os
 from pathlib import Path
 
-from qmarl.cli.common import add_physics_cache_flag
+from qmarl.cli.common import (
+    add_physics_cache_flag,
+    env_factory,
+    log_physics,
+    physics_cache_kwargs,
+    resolve_env,
+)
 from qmarl.config import TrainConfig, default_config_path, load_config
 from qmarl.errors import ConfigError
 
@@ -146,12 +152,11 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     from factory3d import FactoryError
-    from qmarl.cli.common import env_factory, log_physics, physics_cache_kwargs, resolve_env
-    from qmarl.learn.trainer import Trainer
+    from qmarl.learn.trainer import Trainer  # torch: when training, not for qmarl --help
 
     cache = physics_cache_kwargs(args)
     if args.teacher_cache is not None:  # (the variable: so that every process of it sees it)
-        from qmarl.learn.teacher import CACHE_ENV
+        from qmarl.learn.teacher import CACHE_ENV  # (torch, as Trainer)
 
         os.environ[CACHE_ENV] = args.teacher_cache
     cfg = resolve_config(args)

@@ -55,7 +55,9 @@ import torch
 from qmarl.config import TrainConfig
 from qmarl.errors import ConfigError, QmarlError
 from qmarl.io import atomic_write_bytes
-from qmarl.run.envpool import EnvPool
+from qmarl.models.schemes import get_scheme
+from qmarl.run.build import build_models
+from qmarl.run.envpool import EnvPool, env_sizes
 from qmarl.run.rollout import Policy, rollout
 
 __all__ = [
@@ -95,8 +97,6 @@ class Demonstrations:
 
 def teacher_meta(cfg: TrainConfig) -> dict:
     """The inputs the demonstrations of ``cfg`` are a function of."""
-    from qmarl.models.schemes import get_scheme
-
     seeds = [TEACHER_SEED_OFFSET + cfg.seed * 1009 + e for e in range(cfg.demonstration_episodes)]
     planner = get_scheme("planner").resolve(cfg.model.get("planner", {}))
     env = {k: v for k, v in cfg.env.items() if k != "physics_cache"}
@@ -185,8 +185,6 @@ def cache_key(meta: dict, env_fn: Callable) -> str:
 
 def _key_and_sizes(meta: dict, env_fn: Callable) -> tuple[str, list[int]]:
     """:func:`cache_key` and the environment's sizes (agents, observation, state, actions)."""
-    from qmarl.run.envpool import env_sizes
-
     env = env_fn()
     try:
         inner = getattr(env, "unwrapped", env)  # (a wrapper's code is not what makes them)
@@ -280,8 +278,6 @@ def teacher_workers(cfg: TrainConfig) -> int:
 
 def _planner_policy(cfg: TrainConfig, sizes) -> Policy:
     """The planner scheme of ``cfg`` (fresh from its seed) as a greedy policy."""
-    from qmarl.run.build import build_models
-
     planner, _, _ = build_models(replace(cfg, scheme="planner"), sizes)
     return Policy(planner, cfg.device)
 

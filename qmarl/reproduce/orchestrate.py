@@ -14,6 +14,7 @@ from qmarl.config import TrainConfig
 from qmarl.io import atomic_write_text
 from qmarl.reproduce import report as R
 from qmarl.reproduce.backends import make_backend
+from qmarl.reproduce.encoding import summary
 from qmarl.reproduce.profile import FIG5_PHASE_ROUNDS, Profile
 from qmarl.reproduce.tasks import encoding_run, robustness_run, train_and_evaluate
 
@@ -139,8 +140,6 @@ def _fig6(out: Path, profile: Profile, runner, log) -> dict:
         by_enc: dict[str, list] = {}
         for (e, _, _), c in zip(calls, curves, strict=True):
             by_enc.setdefault(e, []).append(c)
-        from qmarl.reproduce.encoding import summary
-
         fig6 = {"curves": by_enc, "final": summary(by_enc)}
         _store(out / "fig6.json", key, fig6)
     return fig6

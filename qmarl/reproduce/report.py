@@ -10,6 +10,7 @@ import numpy as np
 
 from qmarl.metrics import TABLE4_LABELS
 from qmarl.reproduce.profile import SCHEME_ORDER
+from qmarl.run.rundir import RunDir
 
 # The paper's Table IV (their environment, not ours), by scheme and metric
 PAPER_TABLE4 = {
@@ -133,8 +134,6 @@ FINAL_SHARE = 0.1  # the final value of a training curve: the mean of its last 1
 def fig4_final(out: Path, seeds: int) -> dict:
     """Per scheme: the final training total reward (mean of each run's last ``FINAL_SHARE`` of
     updates), mean and 95 % CI across seeds, beside the paper's final value."""
-    from qmarl.run.rundir import RunDir
-
     table = {}
     for scheme in SCHEME_ORDER:
         finals = []
@@ -178,8 +177,6 @@ def _save(fig, out: Path, name: str) -> None:
 
 def _fig4(out: Path, seeds: int) -> None:
     import matplotlib.pyplot as plt
-
-    from qmarl.run.rundir import RunDir
 
     for key in ROWS:
         fig, ax = plt.subplots(figsize=(6, 3.6))

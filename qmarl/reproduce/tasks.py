@@ -7,15 +7,17 @@ from collections.abc import Callable
 
 from qmarl.config import TrainConfig
 from qmarl.io import atomic_write_text
+from qmarl.learn.trainer import Trainer
+from qmarl.reproduce.encoding import run_encoding_experiment
+from qmarl.run.envpool import EnvPool
+from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
+from qmarl.run.rollout import Policy, rollout
+from qmarl.run.rundir import RunDir, checkpoint_updates
 from qmarl.runtime import configure_torch
 
 
 def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn: Callable) -> dict:
     """Train (or resume, or skip) one run and evaluate it greedily; returns its evaluation."""
-    from qmarl.learn.trainer import Trainer
-    from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
-    from qmarl.run.rundir import RunDir, checkpoint_updates
-
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg = TrainConfig.from_dict(cfg_dict, run_dir)
     run = RunDir(run_dir)
@@ -47,10 +49,6 @@ def train_and_evaluate(cfg_dict: dict, run_dir: str, eval_episodes: int, env_fn:
 def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, options: dict) -> dict:
     """Fig. 5: the trained proposed policy over ``rounds`` rounds in phases of input precision
     (``options`` carries the factory's precision schedule)."""
-    from qmarl.run.envpool import EnvPool
-    from qmarl.run.evaluate import load_policy
-    from qmarl.run.rollout import Policy, rollout
-
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     cfg, actor = load_policy(run_dir)
     cfg.env = cfg.env | {"episode_rounds": rounds}
@@ -67,7 +65,5 @@ def robustness_run(run_dir: str, runs: int, rounds: int, env_fn: Callable, optio
 
 def encoding_run(encoding: str, seed: int, steps: int) -> list[float]:
     """Fig. 6: one MSE curve of the state-encoding mini-experiment."""
-    from qmarl.reproduce.encoding import run_encoding_experiment
-
     configure_torch()  # one thread, portable kernels (qmarl.runtime)
     return run_encoding_experiment(encoding, seed, steps)

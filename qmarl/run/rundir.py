@@ -17,6 +17,7 @@ from qmarl.config import TrainConfig
 from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_bytes, write_errors
 from qmarl.metrics import FIG4_KEYS, TABLE4_KEYS
+from qmarl.models.schemes import get_scheme
 
 __all__ = [
     "METRICS",
@@ -302,8 +303,6 @@ def _differences(new: TrainConfig, old: TrainConfig):
 
 
 def _options(cfg: TrainConfig, scheme: str) -> dict:
-    from qmarl.models.schemes import get_scheme
-
     return get_scheme(scheme).resolve(cfg.model.get(scheme, {}))
 
 
