@@ -62,8 +62,15 @@ def _pair(env, act=None, link=None):
     return twin, master
 
 
-def _messages(outgoing):
-    return {o.topic: o.message for o in outgoing}
+def _orders(master, outgoing):
+    """The orders ``master`` answers to the vehicles' messages ``outgoing`` (without its
+    ``stateRequest``s to vehicles it sees come online)."""
+    return [
+        x
+        for o in outgoing
+        for x in master.handle(o.topic, M.encode(o.message))
+        if x[0].endswith("/order")
+    ]
 
 
 # -- schemas ---------------------------------------------------------------------------------------
@@ -135,7 +142,7 @@ def test_one_round_of_orders_drives_the_factory_as_its_step_would():
     twin, master = _pair(env, act=lambda obs: np.arange(len(obs)) % env.n_actions)
     out = [o for k in range(env.n) for o in twin.connect_messages(k)] + twin.reset(seed=9)
     ref.reset(seed=9)
-    orders = [x for o in out for x in master.handle(o.topic, M.encode(o.message))]
+    orders = _orders(master, out)
     assert len(orders) == env.n
     replies = [r for topic, order in orders for r in twin.handle(topic, M.encode(order))]
     _, rewards, *_ = ref.step({a: k % ref.n_actions for k, a in enumerate(ref.possible_agents)})
@@ -151,7 +158,7 @@ def _round_open(n=2):
     env = _env(n=n)
     twin, master = _pair(env)
     out = [o for k in range(n) for o in twin.connect_messages(k)] + twin.reset(seed=2)
-    orders = [x for o in out for x in master.handle(o.topic, M.encode(o.message))]
+    orders = _orders(master, out)
     return env, twin, master, orders
 
 
@@ -254,7 +261,7 @@ def test_evaluation_through_the_embedded_broker_equals_in_process(run_dir, capsy
     assert {k: v for k, v in got.items() if k != "vda5050"} == ref
     counts = got["vda5050"]["counts"]["sampled"]
     assert counts["orders"] == 2 * 3 * 6 and counts["rejected"] == 0
-    assert counts["master_messages"] == counts["orders"]
+    assert counts["master_messages"] == counts["orders"] + 6  # + one stateRequest a vehicle
 
 
 def _mosquitto() -> str | None:
@@ -330,9 +337,7 @@ def test_a_vehicle_that_drops_is_announced_by_its_last_will():
     assert master.fleets[twin.manufacturer].online["amr1"] is False
     # the master no longer waits for it: amr0's state alone opens the round
     out = twin.connect_messages(0) + twin.reset(seed=1)
-    orders = [
-        x for o in out if "amr0" in o.topic for x in master.handle(o.topic, M.encode(o.message))
-    ]
+    orders = [x for o in out if "amr0" in o.topic for x in _orders(master, [o])]
     assert [t.split("/")[3] for t, _ in orders] == ["amr0"]
     # and the twin drives a disconnected vehicle on its fallback
     twin.disconnected(1)
@@ -428,3 +433,27 @@ def test_the_master_control_can_ask_the_policy_server(run_dir, capsys, tmp_path)
         proc.wait(10)
     assert got["policy"] == f"http://127.0.0.1:{port}" and got["modes"] == ["greedy"]
     assert got["by_mode"]["greedy"] == ref["by_mode"]["greedy"]
+
+
+def test_each_side_runs_alone_for_a_real_fleet_manager_or_real_vehicles(run_dir):
+    """The vehicles (``python -m qmarl.cli.vda5050 vehicles``) and the master control
+    (``... master``) as separate programs on one broker play the in-process greedy episode."""
+    from qmarl.cli.vda5050 import run_master, run_vehicles
+    from qmarl.run.evaluate import EVAL_SEED_OFFSET, evaluate_policy, load_policy
+
+    async def both():
+        async with EmbeddedBroker() as url:
+            stop = asyncio.Event()
+            master = asyncio.create_task(run_master(run_dir, url, stop=stop))
+            try:
+                return await run_vehicles(
+                    "lcd_factory", url, 1, EVAL_SEED_OFFSET + 3 * 1009, n_amrs=6
+                )
+            finally:
+                stop.set()
+                await master
+
+    got = asyncio.run(both())
+    _, actor = load_policy(run_dir)
+    ref = evaluate_policy(actor, lambda: _env(n=6, rounds=30), 1, 3, greedy=True)
+    assert got[0] == ref[0]

@@ -8,6 +8,9 @@ the URL (``mqtt://[user:password@]host:port``, ``mqtts://`` with ``--tls-ca``). 
 impairs the messages in the twin's time (``factory3d.Link``); with a perfect link the numbers
 equal the in-process evaluation's for the same run and seed. ``bus="memory"`` plays the same
 messages through an in-memory queue instead of a broker (the network study's fast path).
+
+Each side also runs on its own (``python -m qmarl.cli.vda5050 vehicles|master``), for a real
+fleet manager driving the simulated vehicles, or a trained policy driving real vehicles.
 """
 
 from __future__ import annotations
@@ -293,7 +296,7 @@ def run_vda5050(args, print_table) -> int:
     from qmarl.cli.common import physics_cache_kwargs
     from qmarl.cli.serve import read_token
 
-    for flag in ("noise", "shots"):
+    for flag in ("noise", "shots", "scenario"):
         if getattr(args, flag, None) is not None:
             raise QmarlError(f"--vda5050 does not combine with --{flag}")
     result = evaluate_vda5050(
@@ -317,3 +320,137 @@ def run_vda5050(args, print_table) -> int:
         print_table(result)
         print(link_summary(result))
     return 0
+
+
+# -- the two sides on their own: a real fleet manager, or real vehicles -------------------------------
+async def run_vehicles(
+    scenario: str,
+    broker: str,
+    episodes: int,
+    seed: int,
+    drive: str = "abstract",
+    n_amrs: int | None = None,
+    manufacturer: str = "qmarl-factory",
+    link: str | None = None,
+    round_timeout: float = 3600.0,
+    cafile: str | None = None,
+) -> list[dict]:
+    """The factory's AMRs as VDA 5050 vehicles on ``broker`` for an outside master control:
+    ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), each round driven when the
+    orders come. Returns each episode's totals."""
+    import factory3d
+
+    kw = {"n_amrs": n_amrs} if n_amrs else {}
+    env = factory3d.make_env(scenario, drive=drive, **kw)
+    twin = factory3d.FleetTwin(env, factory3d.Link.parse(link), manufacturer=manufacturer)
+    vehicles = factory3d.MqttVehicles(twin, broker, cafile=cafile, round_timeout=round_timeout)
+    out = []
+    try:
+        await vehicles.connect()
+        for e in range(episodes):
+            await vehicles.episode(seed + e)
+            out.append(_episode_record(twin))
+            print(f"episode {e} (seed {seed + e}): total reward {out[-1]['total_reward']:.3f}")
+    finally:
+        await vehicles.close()
+        env.close()
+    return out
+
+
+async def run_master(
+    run_dir: str,
+    broker: str,
+    manufacturer: str = "qmarl-factory",
+    serials: list[str] | None = None,
+    cafile: str | None = None,
+    stop: asyncio.Event | None = None,
+) -> None:
+    """``run_dir``'s policy as the master control of the vehicles ``serials`` (default
+    ``amr0``...) of ``manufacturer`` on ``broker``, until ``stop`` is set (or for ever)."""
+    import torch
+
+    import factory3d
+    from qmarl.cli.common import env_factory
+    from qmarl.run.evaluate import load_policy
+    from qmarl.run.rollout import Policy
+    from qmarl.vda5050 import MasterControl, MqttMaster
+
+    cfg, actor = load_policy(run_dir)
+    env = env_factory(cfg)()
+    serials = serials or [f"amr{k}" for k in range(env.n)]
+    policy = Policy(actor, "cpu", torch.Generator().manual_seed(1))
+    master = MasterControl(
+        {manufacturer: serials},
+        lambda obs: policy.act(obs, greedy=True),
+        factory3d.MasterCodec.of_env(env),
+        paper=cfg.env.get("observation") == "paper",
+    )
+    env.close()
+    client = MqttMaster(master, broker, cafile=cafile)
+    await client.connect()
+    try:
+        await (stop or asyncio.Event()).wait()
+    finally:
+        await client.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m qmarl.cli.vda5050 vehicles|master ...``: one side only, for a real fleet
+    manager (``vehicles``) or real vehicles (``master``) on the same broker."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m qmarl.cli.vda5050", description=main.__doc__)
+    sub = p.add_subparsers(dest="side", required=True)
+    v = sub.add_parser("vehicles", help="the factory's AMRs as VDA 5050 vehicles")
+    v.add_argument("--broker", required=True, metavar="mqtt://HOST:PORT")
+    v.add_argument("--scenario", default="lcd_factory")
+    v.add_argument("--drive", default="abstract", help="abstract, planar or wheels")
+    v.add_argument("--n-amrs", type=int, default=None)
+    v.add_argument("--episodes", type=int, default=1)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--link", default=None)
+    v.add_argument(
+        "--round-timeout", type=float, default=3600.0, help="wall seconds (default 3600)"
+    )
+    m = sub.add_parser("master", help="a trained run's policy as master control")
+    m.add_argument("run_dir")
+    m.add_argument("--broker", required=True, metavar="mqtt://HOST:PORT")
+    m.add_argument("--serials", default=None, help="the vehicles, comma-separated (default amr0..)")
+    for q in (v, m):
+        q.add_argument("--manufacturer", default="qmarl-factory")
+        q.add_argument("--mqtt-ca", default=None, help="CA certificates of an mqtts:// broker")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    try:
+        if args.side == "vehicles":
+            asyncio.run(
+                run_vehicles(
+                    args.scenario,
+                    _check_url(args.broker),
+                    args.episodes,
+                    args.seed,
+                    args.drive,
+                    args.n_amrs,
+                    args.manufacturer,
+                    args.link,
+                    args.round_timeout,
+                    args.mqtt_ca,
+                )
+            )
+        else:
+            serials = args.serials.split(",") if args.serials else None
+            asyncio.run(
+                run_master(
+                    args.run_dir, _check_url(args.broker), args.manufacturer, serials, args.mqtt_ca
+                )
+            )
+    except KeyboardInterrupt:
+        return 130
+    except QmarlError as exc:
+        print(f"{p.prog}: error: {exc}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -14,10 +14,12 @@ The observation layout is the factory's documented one (``qmarl.models.codec``):
 two left out for ``observation = "paper"``. Values are divided in float64 and rounded to
 float32 once, as the factory does, so a perfect link gives the in-process numbers bit for bit.
 
-Bad or unexpected messages (schema violations, unknown vehicles, a state before the factsheet)
-are one log line each and counted in :attr:`MasterControl.rejected`; a vehicle whose
+Bad or unexpected messages (schema violations, unknown vehicles, a state without the entries
+above) are one log line each and counted in :attr:`MasterControl.rejected`; a vehicle whose
 ``connection`` goes OFFLINE or CONNECTIONBROKEN is no longer waited for (its last will), and is
-again once it reports ONLINE.
+again once it reports ONLINE. A vehicle seen ONLINE (the retained message, when the master
+control starts after the fleet) without a state yet is asked for one (``stateRequest``), so
+either side may start first.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ class Fleet:
     online: dict = field(default_factory=dict)
     reports: dict = field(default_factory=dict)
     """serial -> its latest VehicleReport"""
+    requested: set = field(default_factory=set)
+    """serials asked for their state (``stateRequest``) on coming online"""
     decided: set = field(default_factory=set)
     """(episode, round) already ordered"""
     arrived: dict = field(default_factory=dict)
@@ -91,13 +95,28 @@ class MasterControl:
             news = self._received(fleet, kind, manufacturer, serial, msg)
         except (KeyError, TypeError, ValueError) as exc:  # MessageError, or unvalidated input
             return self._reject(f"{kind} of {manufacturer}/{serial}: {exc!s:.120}")
-        return self._maybe_decide(fleet) if news else []
+        out = []
+        if (
+            fleet.online.get(serial)
+            and serial not in fleet.reports
+            and serial not in fleet.requested
+        ):
+            # a vehicle that came online before this master control listened: ask its state
+            fleet.requested.add(serial)
+            out.append(
+                self.codec.instant_actions(
+                    manufacturer, serial, [(f"stateRequest-{serial}", "stateRequest", {})]
+                )
+            )
+        return out + (self._maybe_decide(fleet) if news else [])
 
     def _received(self, fleet: Fleet, kind: str, manufacturer: str, serial: str, msg: dict):
         """Record one vehicle's message; whether it may complete a round."""
         if kind == "connection":
             state = msg["connectionState"]
             fleet.online[serial] = state == "ONLINE"
+            if state != "ONLINE":
+                fleet.requested.discard(serial)
             if state != "ONLINE":  # OFFLINE: it left in order; CONNECTIONBROKEN: its last will
                 level = logging.INFO if state == "OFFLINE" else logging.WARNING
                 log.log(level, "vda5050: %s/%s is %s", manufacturer, serial, state)
@@ -131,6 +150,8 @@ class MasterControl:
             return []
         key = (reports[0].episode, reports[0].round)
         if any((r.episode, r.round) != key for r in reports) or key in fleet.decided:
+            return []
+        if key[0] < 0:  # vehicles that have not started an episode yet
             return []
         if key[1] >= reports[0].rounds:  # the episode's last round has been driven
             return []
