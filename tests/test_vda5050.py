@@ -457,3 +457,29 @@ def test_each_side_runs_alone_for_a_real_fleet_manager_or_real_vehicles(run_dir)
     _, actor = load_policy(run_dir)
     ref = evaluate_policy(actor, lambda: _env(n=6, rounds=30), 1, 3, greedy=True)
     assert got[0] == ref[0]
+
+
+def test_a_batching_master_control_decides_many_factories_in_one_call():
+    from qmarl.cli.vda5050 import play_memory
+
+    def play(batch: bool):
+        calls = []
+        twins = [factory3d.FleetTwin(_env(n=3), manufacturer=f"factory{j}") for j in range(3)]
+
+        def act(obs):  # a deterministic policy of the observation
+            calls.append(len(obs))
+            return (obs[:, -3] * 1000).astype(int) % twins[0].env.n_actions
+
+        master = MasterControl(
+            {t.manufacturer: t.serials for t in twins},
+            act,
+            factory3d.MasterCodec.of_env(twins[0].env),
+            batch=batch,
+        )
+        return play_memory(twins, master, [5, 6]), calls
+
+    one_by_one, calls = play(False)
+    batched, batched_calls = play(True)
+    assert batched == one_by_one
+    assert calls == [3] * 3 * 3 * 2  # 3 factories, 3 rounds, 2 episodes
+    assert batched_calls == [9] * 3 * 2

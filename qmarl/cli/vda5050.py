@@ -52,7 +52,10 @@ def play_memory(twins: list, master, seeds: list[int]) -> list[list[dict]]:
             queue.extend(twin.reset(seed))
         while queue:
             out = queue.popleft()
-            for topic, order in master.handle(out.topic, encode(out.message)):
+            answers = master.handle(out.topic, encode(out.message))
+            if not queue:  # a batching master control decides once the bus is quiet
+                answers += master.flush()
+            for topic, order in answers:
                 twin = by_maker[topic.split("/")[2]]
                 queue.extend(twin.handle(topic, encode(order)))
         for j, twin in enumerate(twins):
@@ -132,6 +135,7 @@ def evaluate_vda5050(
     policy_url: str | None = None,
     token: str | None = None,
     policy_ca: str | None = None,
+    validate: bool = True,
     **env_kwargs,
 ) -> dict:
     """``qmarl evaluate``'s result for ``run_dir`` with every episode played over VDA 5050.
@@ -142,6 +146,8 @@ def evaluate_vda5050(
     a perfect link) plus ``vda5050``: the broker, the link and what the vehicles counted.
     ``policy_url`` (a ``qmarl serve`` server, bearer ``token``, CA ``policy_ca``) makes the
     master control ask that server for its decisions (greedy, as the server answers).
+    ``validate=False`` trusts the messages instead of checking them against the schemas (the
+    same numbers, faster: for sweeps over messages this toolkit built itself).
     """
     import torch
 
@@ -191,14 +197,17 @@ def evaluate_vda5050(
         for mode in modes:
             greedy = mode == "greedy"
             twin = factory3d.FleetTwin(
-                env, link_model, onboard=lambda obs: onboard_policy.act(obs, greedy=True)
+                env,
+                link_model,
+                onboard=lambda obs: onboard_policy.act(obs, greedy=True),
+                validate_incoming=validate,
             )
             policy = Policy(actor, device, torch.Generator().manual_seed(seed + 1))
             master = MasterControl(
                 {twin.manufacturer: twin.serials},
                 remote
                 or (lambda obs, policy=policy, greedy=greedy: policy.act(obs, greedy=greedy)),
-                factory3d.MasterCodec.of_env(env),
+                factory3d.MasterCodec.of_env(env, validate_incoming=validate),
                 paper=cfg.env.get("observation") == "paper",
             )
             if bus == "memory":

@@ -62,7 +62,9 @@ class MasterControl:
     ``act(obs (N, O)) -> actions (N,)`` is the policy; ``codec`` reads and writes the messages
     (``factory3d.MasterCodec``); ``paper`` drops precision and progress from the observation.
     ``on_decision(manufacturer, episode, round, seconds)`` sees each decision's latency from
-    the round's first ``state`` to its orders being built.
+    the round's first ``state`` to its orders being built. With ``batch``, fleets whose
+    rounds are complete wait for :meth:`flush`, which decides them all in one call of the
+    policy (many factories on one broker: one forward instead of one per factory).
     """
 
     def __init__(
@@ -72,10 +74,12 @@ class MasterControl:
         codec,
         paper: bool = False,
         on_decision: Callable | None = None,
+        batch: bool = False,
     ):
         self.fleets = {m: Fleet(m, list(s)) for m, s in fleets.items()}
         self.act, self.codec, self.paper = act, codec, paper
-        self.on_decision = on_decision
+        self.on_decision, self.batch = on_decision, batch
+        self._ready: list[tuple] = []
         self.rejected = 0
         self.orders = 0
 
@@ -156,19 +160,36 @@ class MasterControl:
         if key[1] >= reports[0].rounds:  # the episode's last round has been driven
             return []
         fleet.decided.add(key)
-        obs = self.observations(fleet, live)
-        actions = np.asarray(self.act(obs)).reshape(-1)
-        order_id = f"e{key[0]}r{key[1]}"
-        out = [
-            self.codec.order(
-                fleet.manufacturer, s, fleet.serials.index(s), order_id, self.codec.decision(a)
-            )
-            for s, a in zip(live, actions, strict=True)
-        ]
+        self._ready.append((fleet, key, live))
+        return [] if self.batch else self.flush()
+
+    @property
+    def pending(self) -> bool:
+        """Whether complete rounds wait for :meth:`flush`."""
+        return bool(self._ready)
+
+    def flush(self) -> list[tuple[str, dict]]:
+        """Decide every fleet whose round is complete, in one call of the policy (with
+        ``batch``; otherwise each fleet is decided as soon as its round is complete)."""
+        ready, self._ready = self._ready, []
+        if not ready:
+            return []
+        obs = [self.observations(fleet, live) for fleet, _, live in ready]
+        actions = np.asarray(self.act(np.concatenate(obs))).reshape(-1)
+        out, at = [], 0
+        for (fleet, key, live), o in zip(ready, obs, strict=True):
+            order_id = f"e{key[0]}r{key[1]}"
+            out += [
+                self.codec.order(
+                    fleet.manufacturer, s, fleet.serials.index(s), order_id, self.codec.decision(a)
+                )
+                for s, a in zip(live, actions[at : at + len(o)], strict=True)
+            ]
+            at += len(o)
+            if self.on_decision is not None:
+                started = fleet.arrived.pop(key, None)
+                self.on_decision(fleet.manufacturer, *key, time.perf_counter() - (started or 0.0))
         self.orders += len(out)
-        if self.on_decision is not None:
-            started = fleet.arrived.pop(key, None)
-            self.on_decision(fleet.manufacturer, *key, time.perf_counter() - (started or 0.0))
         return out
 
     def observations(self, fleet: Fleet, serials: list[str]) -> np.ndarray:

@@ -34,8 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-LATENCIES_MS = (0, 25, 50, 70, 80, 90, 100, 110, 125, 150)
-LOSSES = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5)
+LATENCIES_MS = (0, 50, 80, 90, 100, 110, 150)
+LOSSES = (0.0, 0.01, 0.05, 0.1, 0.2, 0.5)
+# the study's evaluations trust the messages (validate=False): the same numbers (the tests
+# check validation on both ends), five times faster
 
 
 def _score(result: dict) -> tuple[float, float]:
@@ -57,7 +59,13 @@ def study(args) -> None:
             for lat in LATENCIES_MS:
                 link = f"latency={lat}ms,jitter={20 if lat else 0}ms,fallback={fb}"
                 res = evaluate_vda5050(
-                    run, args.episodes, args.seed, link=link, bus="memory", modes=("greedy",)
+                    run,
+                    args.episodes,
+                    args.seed,
+                    link=link,
+                    bus="memory",
+                    modes=("greedy",),
+                    validate=False,
                 )
                 c = res["vda5050"]["counts"]["greedy"]
                 late = c["late_or_lost"] / max(1, c["late_or_lost"] + c["orders"])
@@ -66,7 +74,13 @@ def study(args) -> None:
             for loss in LOSSES:
                 link = f"latency=50ms,jitter=20ms,loss={loss},fallback={fb}"
                 res = evaluate_vda5050(
-                    run, args.episodes, args.seed, link=link, bus="memory", modes=("greedy",)
+                    run,
+                    args.episodes,
+                    args.seed,
+                    link=link,
+                    bus="memory",
+                    modes=("greedy",),
+                    validate=False,
                 )
                 c = res["vda5050"]["counts"]["greedy"]
                 late = c["late_or_lost"] / max(1, c["late_or_lost"] + c["orders"])
@@ -142,6 +156,7 @@ def scale(args) -> None:
         lambda obs: policy.act(obs, greedy=True),
         factory3d.MasterCodec.of_env(twins[0].env, validate_incoming=not args.trust),
         on_decision=lambda m, e, r, s: decide.append(s),
+        batch=args.batch,
     )
     timings: dict = {}
     cpu0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
@@ -160,6 +175,7 @@ def scale(args) -> None:
         f"{args.factories} factories x {twins[0].n} AMRs = {n} vehicles, {args.rounds} rounds, "
         f"broker {args.broker or 'embedded amqtt'}, received messages "
         + ("trusted" if args.trust else "validated")
+        + (", fleets batched" if args.batch else ", one policy call per fleet")
     )
     print(f"  {'connect (all clients)':36s} {connect_s:9.2f} s")
     print(f"  {'episode wall time':36s} {play_s:9.2f} s")
@@ -168,7 +184,7 @@ def scale(args) -> None:
     print(f"  {'state -> order p50':36s} {1e3 * np.percentile(lat, 50):9.1f} ms")
     print(f"  {'state -> order p99':36s} {1e3 * np.percentile(lat, 99):9.1f} ms")
     print(
-        f"  {'master decision (policy + orders) p99':36s} {1e3 * np.percentile(decide, 99):9.1f} ms"
+        f"  {'fleet's first state -> its orders p99':36s} {1e3 * np.percentile(decide, 99):9.1f} ms"
     )
     print(f"  {'CPU of this process / wall':36s} {cpu / wall:9.2f} cores ({cpu:.1f} s)")
     if args.broker_pid:
@@ -204,6 +220,9 @@ def main() -> None:
     c.add_argument("--broker-pid", type=int, default=None)
     c.add_argument(
         "--trust", action="store_true", help="skip the schema validation of received messages"
+    )
+    c.add_argument(
+        "--batch", action="store_true", help="decide every complete fleet in one policy call"
     )
     args = p.parse_args()
     os.environ.setdefault("QMARL_PHYSICS_CACHE", "off")
