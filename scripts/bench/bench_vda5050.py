@@ -184,7 +184,7 @@ def scale(args) -> None:
     print(f"  {'state -> order p50':36s} {1e3 * np.percentile(lat, 50):9.1f} ms")
     print(f"  {'state -> order p99':36s} {1e3 * np.percentile(lat, 99):9.1f} ms")
     print(
-        f"  {'fleet's first state -> its orders p99':36s} {1e3 * np.percentile(decide, 99):9.1f} ms"
+        f"  {'first state of a fleet -> its orders p99':36s} {1e3 * np.percentile(decide, 99):9.1f} ms"
     )
     print(f"  {'CPU of this process / wall':36s} {cpu / wall:9.2f} cores ({cpu:.1f} s)")
     if args.broker_pid:
