@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -292,6 +293,43 @@ def test_evaluation_through_mosquitto_equals_in_process(run_dir, capsys, tmp_pat
         proc.wait()
     assert got["by_mode"] == ref["by_mode"]
     assert got["vda5050"]["broker"] == f"mqtt://127.0.0.1:{port}"
+
+
+@pytest.mark.skipif(
+    _mosquitto() is None, reason="mosquitto is not installed (apt install mosquitto)"
+)
+def test_a_broker_with_passwords_takes_the_right_one_and_refuses_others(run_dir, capsys, tmp_path):
+    from qmarl.vda5050.broker import free_port
+
+    passwd = shutil.which("mosquitto_passwd")
+    if passwd is None:
+        pytest.skip("mosquitto_passwd is not installed")
+    subprocess.run([passwd, "-c", "-b", str(tmp_path / "pw"), "fleet", "s3cret"], check=True)
+    port = free_port()
+    conf = tmp_path / "mosquitto.conf"
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous false\npassword_file {tmp_path / 'pw'}\n"
+        # started as root, mosquitto drops to its own user, which cannot read pytest's tmp dir
+        + ("user root\n" if hasattr(os, "geteuid") and os.geteuid() == 0 else "")
+    )
+    proc = subprocess.Popen([_mosquitto(), "-c", str(conf)], stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(100):
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        base = ["evaluate", run_dir, "--episodes", "1", "--mode", "greedy", "--json", "--vda5050"]
+        assert main(base + [f"mqtt://fleet:s3cret@127.0.0.1:{port}"]) == 0
+        got = json.loads(capsys.readouterr().out)
+        assert main(base + [f"mqtt://fleet:wrong@127.0.0.1:{port}"]) == 2
+        err = capsys.readouterr().err
+    finally:
+        proc.terminate()
+        proc.wait()
+    assert got["vda5050"]["broker"] == f"mqtt://fleet:***@127.0.0.1:{port}"  # never the password
+    assert got["vda5050"]["counts"]["greedy"]["orders"] == 3 * 6
+    assert "rejected" in err and "wrong" not in err and len(err.strip().splitlines()) == 1
 
 
 def _connect_packet(client_id: str, will_topic: str, will: bytes) -> bytes:

@@ -117,8 +117,17 @@ async def play_mqtt(
 
 def _check_url(url: str) -> str:
     if not url.startswith(("mqtt://", "mqtts://")):
-        raise QmarlError(f"--vda5050 {url!r}: give mqtt://HOST:PORT (or mqtts:// for TLS)")
+        raise QmarlError(f"--vda5050 {redact(url)!r}: give mqtt://HOST:PORT (mqtts:// for TLS)")
     return url
+
+
+def redact(url: str) -> str:
+    """``url`` with its password (``mqtt://user:password@host``) replaced by ``***``."""
+    scheme, sep, rest = url.partition("://")
+    creds, at, host = rest.rpartition("@")
+    if not sep or not at or ":" not in creds:
+        return url
+    return f"{scheme}://{creds.split(':', 1)[0]}:***@{host}"
 
 
 def evaluate_vda5050(
@@ -221,7 +230,7 @@ def evaluate_vda5050(
                     raise QmarlError(f"--vda5050: cannot reach the broker: {exc}") from None
                 except Exception as exc:
                     if type(exc).__name__ in ("ConnectError", "ClientError"):
-                        raise QmarlError(f"--vda5050 {broker}: {exc}") from None
+                        raise QmarlError(f"--vda5050 {redact(broker)}: {exc}") from None
                     raise
             by_mode[mode] = summarize(records[0])
             s = twin.stats
@@ -246,7 +255,7 @@ def evaluate_vda5050(
         "metrics": by_mode[modes[0]],
         "by_mode": by_mode,
         "vda5050": {
-            "broker": "memory" if bus == "memory" else (url or EMBEDDED),
+            "broker": "memory" if bus == "memory" else redact(url or EMBEDDED),
             "link": link_model.describe(),
             "counts": stats,
         },
@@ -304,6 +313,8 @@ def run_vda5050(args, print_table) -> int:
 
     from qmarl.cli.common import physics_cache_kwargs
     from qmarl.cli.serve import read_token
+
+    logging.getLogger("amqtt").setLevel(logging.ERROR)  # its per-client chatter; errors are ours
 
     for flag in ("noise", "shots", "scenario"):
         if getattr(args, flag, None) is not None:
