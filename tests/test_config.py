@@ -25,6 +25,9 @@ def test_paper_toml_states_table_ii_and_switches_every_option_off():
         "shots": 0,  # exact expectations
         "prior": "none",  # the actor alone
         "prior_weight": 0.0,
+        "input_weights": False,  # the named options of the quantum actor, off
+        "output_weights": False,
+        "reupload": 1,
     }
     # the paper's values are also the code's defaults
     default = TrainConfig()

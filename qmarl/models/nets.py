@@ -79,6 +79,24 @@ class QuantumActor(nn.Module):
     on qubit k, the paper) or ``"lightcone"`` (a fixed permutation of the entries onto the
     qubits, :meth:`FactoryLayout.lightcone_order`, so that each factor's readout qubits can see
     the entries that factor needs; factored readout only). Neither adds a parameter.
+
+    Named options, all off by default (then the module, its parameters and its outputs are the
+    paper's, bit for bit):
+
+    * ``input_weights``: a trainable weight per encoded angle, ``RY(pi w_k z_k)``, initialised
+      to 1 (one row per encoding layer); trainable input scaling after Jerbi et al. 2021
+      ("Parametrized quantum policies for reinforcement learning") and Skolik et al. 2022
+      ("Quantum agents in the Gym"). The weighted input is still encoded as a product state,
+      so the light-cone path of ``method = "auto"`` still applies. ``n_obs x reupload``
+      parameters.
+    * ``output_weights``: a trainable weight per readout, ``logit = w_r <O_r>`` summed as the
+      readout sums, initialised to ``beta`` (so the first forward equals the paper's ``beta
+      <O>``); trainable output scaling of the same papers. One parameter per readout output
+      (the factored readout: ``M + |P| + 2``).
+    * ``reupload = L``: data re-uploading (Pérez-Salinas et al. 2020): the encoding repeated
+      before ``L`` of the ansatz's blocks, the same trainable rotations
+      (:class:`qmarl.quantum.reupload.ReuploadingVQC`); the general state vector, not the
+      light cone; exact, noiseless and by autograd only.
     """
 
     def __init__(
@@ -91,6 +109,9 @@ class QuantumActor(nn.Module):
         readout: str = "paper",
         layout: FactoryLayout | None = None,
         wiring: str = "natural",
+        input_weights: bool = False,
+        output_weights: bool = False,
+        reupload: int = 1,
         **vqc,
     ):
         super().__init__()
@@ -123,22 +144,73 @@ class QuantumActor(nn.Module):
             radius = n_rotations // (3 * n_obs)  # one CZ ring per complete ansatz block
             order = torch.tensor(layout.lightcone_order(n_obs, radius, groups))
         self.register_buffer("order", order)
-        self.vqc = VQC(
-            n_obs,
-            n_obs,
-            "angle",
-            n_rotations=n_rotations,
-            readout=circuit_readout,
-            seed=seed,
-            **vqc,
+        if reupload == 1:
+            self.vqc = VQC(
+                n_obs,
+                n_obs,
+                "angle",
+                n_rotations=n_rotations,
+                readout=circuit_readout,
+                seed=seed,
+                **vqc,
+            )
+        else:
+            self.vqc = _reuploading(n_obs, reupload, n_rotations, circuit_readout, seed, vqc)
+        self.reupload = reupload
+        dtype = self.vqc.theta.dtype
+        self.input_weights = (
+            nn.Parameter(torch.ones(reupload, n_obs, dtype=dtype)) if input_weights else None
+        )
+        n_out = self.vqc.n_outputs if factors is not None else n_actions
+        self.output_weights = (
+            nn.Parameter(torch.full((n_out,), float(beta), dtype=dtype)) if output_weights else None
         )
         self.n_actions = n_actions
 
+    def encoded(self, obs: torch.Tensor) -> torch.Tensor:
+        """What the circuit encodes: the observation in wiring order, times ``input_weights``
+        (one row per encoding layer when ``reupload > 1``)."""
+        x = obs if self.order is None else obs[:, self.order]
+        if self.reupload > 1:
+            x = x[:, None, :].expand(-1, self.reupload, -1)
+            return x if self.input_weights is None else x * self.input_weights
+        return x if self.input_weights is None else x * self.input_weights[0]
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        z = self.vqc(obs if self.order is None else obs[:, self.order])
+        z = self.vqc(self.encoded(obs))
+        if self.output_weights is not None:
+            z = z[:, : len(self.output_weights)] * self.output_weights
+            return z if self.factors is None else z @ self.factors.to(z.dtype)
         if self.factors is not None:
             return self.beta * (z @ self.factors.to(z.dtype))
         return self.beta * z[:, : self.n_actions]
+
+
+def _reuploading(n_obs, layers, n_rotations, readout, seed, vqc: dict):
+    """The re-uploading circuit for :class:`QuantumActor` (``reupload > 1``); it simulates
+    exactly, without noise or shots, and is differentiated by autograd."""
+    from qmarl.quantum.reupload import ReuploadingVQC
+
+    if vqc.get("grad", "backprop") != "backprop":
+        raise ConfigError("reupload > 1 is differentiated by autograd only: grad 'backprop'")
+    noise = vqc.get("noise")
+    if (noise is not None and not noise.is_noiseless) or vqc.get("shots"):
+        raise ConfigError("reupload > 1 simulates exactly: no noise, no shots")
+    method = vqc.get("method", "statevector")
+    extra = {"dtype": vqc["dtype"]} if "dtype" in vqc else {}
+    try:
+        return ReuploadingVQC(
+            n_obs,
+            n_obs,
+            layers,
+            n_rotations=n_rotations,
+            readout=readout,
+            seed=seed,
+            method="reference" if method == "reference" else "statevector",
+            **extra,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 class _TermCritic(nn.Module):

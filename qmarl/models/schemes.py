@@ -13,6 +13,10 @@
 Those are the paper's networks (``configs/paper.toml``). The tuned configs (``credit =
 "factors"``, factored heads, comp1 ``critic_hidden = 2``) give proposed 54 + 54 = 108 (the
 critic reads four qubits), comp1 54 + 46 = 100, comp2 66 + 43 = 109, comp3 20,678 + 20,404.
+The quantum actors' named options (off by default, :class:`qmarl.models.nets.QuantumActor`):
+``input_weights = true`` adds 8 (one per encoded angle and encoding layer), ``output_weights =
+true`` one per readout (6 with the factored readout), ``reupload = L`` none (the encoding
+repeated before L of the same blocks; with ``input_weights`` 8 L).
 
 Each scheme is one builder function; its keyword-only arguments are the scheme's model
 options (the ``[model.<scheme>]`` table of a config), with the paper's values as defaults.
@@ -126,10 +130,23 @@ def _with_prior(actor: nn.Module, sizes: Sizes, prior: str, weight: float) -> nn
 
 
 def _quantum_actor(
-    sizes: Sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise="none", shots=0
+    sizes: Sizes,
+    seed,
+    grad,
+    beta_actor,
+    n_rotations,
+    readout,
+    wiring,
+    noise="none",
+    shots=0,
+    input_weights=False,
+    output_weights=False,
+    reupload=1,
 ) -> QuantumActor:
     """The paper's shared quantum actor (RY angle encoding, the fixed ansatz, ``readout``,
-    ``wiring`` of the observation onto the qubits), on a device with ``noise`` and ``shots``."""
+    ``wiring`` of the observation onto the qubits), on a device with ``noise`` and ``shots``;
+    ``input_weights``, ``output_weights`` and ``reupload`` are its named options (off: the
+    paper's actor), :class:`qmarl.models.nets.QuantumActor`."""
     n, o, st, a = sizes
     layout = FactoryLayout.from_sizes(n, o, a, st) if readout == "factored" else None
     return QuantumActor(
@@ -141,6 +158,9 @@ def _quantum_actor(
         readout,
         layout,
         wiring,
+        input_weights,
+        output_weights,
+        reupload,
         grad=grad,
         **_device(noise, shots),
     )
@@ -161,9 +181,23 @@ def _proposed(
     shots: int = 0,
     prior: str = "none",
     prior_weight: float = 2.0,
+    input_weights: bool = False,
+    output_weights: bool = False,
+    reupload: int = 1,
 ):
     actor = _quantum_actor(
-        sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
+        sizes,
+        seed,
+        grad,
+        beta_actor,
+        n_rotations,
+        readout,
+        wiring,
+        noise,
+        shots,
+        input_weights,
+        output_weights,
+        reupload,
     )
     actor = _with_prior(actor, sizes, prior, prior_weight)
     critic = QuantumCritic(
@@ -193,9 +227,23 @@ def _comp1(
     shots: int = 0,
     prior: str = "none",
     prior_weight: float = 2.0,
+    input_weights: bool = False,
+    output_weights: bool = False,
+    reupload: int = 1,
 ):
     actor = _quantum_actor(
-        sizes, seed, grad, beta_actor, n_rotations, readout, wiring, noise, shots
+        sizes,
+        seed,
+        grad,
+        beta_actor,
+        n_rotations,
+        readout,
+        wiring,
+        noise,
+        shots,
+        input_weights,
+        output_weights,
+        reupload,
     )
     actor = _with_prior(actor, sizes, prior, prior_weight)
     return actor, MLPCritic(sizes[2], [critic_hidden], seed + 1, value_terms)

@@ -17,7 +17,9 @@ that exist, so the protocol can be stopped and resumed, and every probe's row is
 ``--round 2`` (the default) is the protocol's second round: the candidates of round 1 plus two
 with the planner as a teacher (``qmarl.learn.teacher``), the choice among all of them on the same
 tuning seeds, the final table on seeds 40-44, which neither round looked at. ``--round 1``
-reproduces the first round (its final seeds 30-34).
+reproduces the first round (its final seeds 30-34). ``--round 3`` measures the quantum actor's
+named options (trainable input and output scaling, data re-uploading) against round 2's choice
+``teach3``, each paired against it on the same seeds and episodes (final seeds 60-64).
 """
 
 from __future__ import annotations
@@ -49,8 +51,22 @@ ROUND2 = ROUND1 | {
     "teach": ['model.prior="none"', *TEACHER],
     "teach3": ['model.prior="rule"', "model.prior_weight=3.0", *TEACHER],
 }
-ROUNDS = {1: (ROUND1, (30, 31, 32, 33, 34)), 2: (ROUND2, (40, 41, 42, 43, 44))}
+# round 3: the quantum actor's named options on top of round 2's choice (teach3, the baseline):
+# trainable input and output scaling, data re-uploading (docs/learning.md, "Round 3")
+TEACH3 = ROUND2["teach3"]
+ROUND3 = {
+    "teach3": TEACH3,
+    "scale3": [*TEACH3, "model.input_weights=true", "model.output_weights=true"],
+    "reup3": [*TEACH3, "model.reupload=2"],
+}
+ROUNDS = {
+    1: (ROUND1, (30, 31, 32, 33, 34)),
+    2: (ROUND2, (40, 41, 42, 43, 44)),
+    3: (ROUND3, (60, 61, 62, 63, 64)),
+}
+BASELINES = {3: "teach3"}  # a round's candidate every other one is paired against
 CANDIDATES = ROUND2
+BASELINE: str | None = None
 TUNING_SEEDS = (0, 1, 2)
 
 
@@ -77,6 +93,7 @@ def task(args) -> dict:
         if cfg.teacher != "none":  # the teacher's episodes count in the budget
             cfg.updates -= cfg.teacher_episodes // cfg.envs
             cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed))
+            cfg.teacher_workers = 1
         cfg = resolve_env(cfg)
         lines: list[str] = []
         trainer = Trainer(cfg, env_factory(cfg), out=path, log=lines.append, progress=False)
@@ -126,6 +143,7 @@ def play_teacher(args) -> str:
 
     cfg = apply_overrides(load_config("configs/proposed.toml"), [f'env.drive="{drive}"', *TEACHER])
     cfg.seed, cfg.teacher_demos = seed, path
+    cfg.teacher_workers = 1  # a pool worker has no children (the same demonstrations either way)
     cfg = resolve_env(cfg)
     demos = demonstrations(cfg, env_factory(cfg), path, log=lambda *a: None)
     return f"teacher   {drive} s{seed}: {len(demos.actions)} decisions, mean {demos.returns.mean():.1f}"
@@ -194,6 +212,30 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
                 "{:+.1f} +- {:.1f}".format(*mean_ci([r[m] - rule_of[r["seed"]] for r in rs]))
                 for m in ("greedy", "sampled")
             )
+        if BASELINE and scheme in LEARNERS:
+            base = {
+                r["seed"]: r
+                for (s, c), b in groups.items()
+                if (s, c) == (scheme, BASELINE)
+                for r in b
+            }
+            if cand != BASELINE and all(r["seed"] in base for r in rs) and len(rs) > 1:
+                # the same held-out episodes as the baseline's: mean of greedy and sampled
+                paired += " ; minus {}, paired (mean of g and s): {:+.1f} +- {:.1f}".format(
+                    BASELINE,
+                    *mean_ci(
+                        [
+                            (
+                                r["greedy"]
+                                + r["sampled"]
+                                - base[r["seed"]]["greedy"]
+                                - base[r["seed"]]["sampled"]
+                            )
+                            / 2
+                            for r in rs
+                        ]
+                    ),
+                )
         under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
         seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
         lines.append(
@@ -215,13 +257,15 @@ def main(argv=None) -> int:
     )
     p.add_argument("--schemes", default=",".join(LEARNERS + REFERENCES))
     p.add_argument("--seeds", default=None, help="a subset of the phase's seeds, e.g. 30,31,32")
+    p.add_argument("--candidates", default=None, help="tune: a subset, e.g. teach3,scale3")
     p.add_argument("--choose", action="append", default=[], help="scheme=candidate")
     p.add_argument("--choose-from", default=None, help="another --out whose tuning decides")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--round", type=int, default=2, choices=sorted(ROUNDS))
     args = p.parse_args(argv)
-    global CANDIDATES
+    global CANDIDATES, BASELINE
     CANDIDATES, final_seeds = ROUNDS[args.round]
+    BASELINE = BASELINES.get(args.round)
     import factory3d  # noqa: F401  (GL backend before mujoco)
 
     out = Path(args.out)
@@ -243,6 +287,8 @@ def main(argv=None) -> int:
     for scheme in schemes:
         if scheme in LEARNERS:
             cands = list(CANDIDATES) if args.phase == "tune" else [chosen.get(scheme, "tuned")]
+            if args.phase == "tune" and args.candidates:
+                cands = [c for c in cands if c in args.candidates.split(",")]
         else:
             cands = ["reference"]
         for cand in cands:
