@@ -118,6 +118,7 @@ class MqttVehicles:
 
     async def episode(self, seed: int) -> None:
         """Play one episode: reset the twin, then drive rounds as the orders come."""
+        self._state_sent.clear()  # (states sent before, e.g. asked for by stateRequest)
         await self.publish(self.twin.reset(seed))
         while not self.twin.done:
             self._progress.clear()

@@ -118,13 +118,12 @@ def plot(out: dict, path: str) -> None:
     axes[0].set_xlabel("one-way latency, ms (jitter 20 ms, no loss; dispatch window 200 ms)")
     axes[1].set_xlabel("message loss (latency 50 ms, jitter 20 ms)")
     axes[0].set_ylabel(f"total reward per episode (mean of {out['episodes']} greedy episodes)")
-    axes[1].set_xscale("symlog", linthresh=0.01)
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="lower left")
     fig.suptitle(
-        "Server execution over VDA 5050 with a late order's fallback 'repeat the last order'; "
-        "dashed: on-board execution (the same actor on the AMR)",
+        "Server execution over VDA 5050, a late order's fallback: repeat the last order (solid) "
+        "or the on-board actor (dotted); dashed: on-board execution (the same actor on the AMR)",
         fontsize=9,
     )
     fig.tight_layout()
@@ -195,6 +194,119 @@ def scale(args) -> None:
     print(f"  {'mean total reward over the factories':36s} {np.mean(rewards):9.2f}")
 
 
+def vehicles(args) -> None:
+    """The vehicles side of ``scale --split``: F factories' twins on the broker, one episode;
+    prints a JSON line of what they measured."""
+    import factory3d
+
+    os.environ.setdefault("QMARL_PHYSICS_CACHE", "off")
+
+    async def run():
+        twins = [
+            factory3d.FleetTwin(
+                factory3d.make_env(
+                    "lcd_factory", drive="abstract", n_amrs=args.n_amrs, episode_rounds=args.rounds
+                ),
+                manufacturer=f"factory{j:03d}",
+                validate_incoming=not args.trust,
+            )
+            for j in range(args.factories)
+        ]
+        fleet = [factory3d.MqttVehicles(t, args.broker) for t in twins]
+        t0 = time.perf_counter()
+        for v in fleet:
+            await v.connect()
+        t1 = time.perf_counter()
+        await asyncio.gather(*(v.episode(7_000_003) for v in fleet))
+        t2 = time.perf_counter()
+        lat = [x for v in fleet for x in v.latencies]
+        sent = sum(v.sent for v in fleet)
+        received = sum(v.received for v in fleet)
+        for v in fleet:
+            await v.close()
+        return {
+            "connect_s": t1 - t0,
+            "play_s": t2 - t1,
+            "latencies": lat,
+            "sent": sent,
+            "received": received,
+            "rewards": [sum(t.rewards) for t in twins],
+        }
+
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    out = asyncio.run(run())
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    out["cpu_s"] = r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
+    print(json.dumps(out))
+
+
+def scale_split(args) -> None:
+    """``scale --split``: the master control here, the vehicles in a second process."""
+    import subprocess
+    import sys
+
+    import torch
+
+    import factory3d
+    from qmarl.cli.common import env_factory
+    from qmarl.run.evaluate import load_policy
+    from qmarl.run.rollout import Policy
+    from qmarl.vda5050 import MasterControl, MqttMaster
+
+    cfg, actor = load_policy(args.run)
+    env = env_factory(cfg, episode_rounds=args.rounds)()
+    policy = Policy(actor, "cpu", torch.Generator().manual_seed(1))
+    serials = [f"amr{k}" for k in range(env.n)]
+    master = MasterControl(
+        {f"factory{j:03d}": serials for j in range(args.factories)},
+        lambda obs: policy.act(obs, greedy=True),
+        factory3d.MasterCodec.of_env(env, validate_incoming=not args.trust),
+        batch=args.batch,
+    )
+
+    async def run():
+        client = MqttMaster(master, args.broker)
+        await client.connect()
+        r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        cmd = [sys.executable, __file__, "vehicles", "--broker", args.broker]
+        cmd += ["--factories", str(args.factories), "--rounds", str(args.rounds)]
+        cmd += ["--n-amrs", str(env.n)] + (["--trust"] if args.trust else [])
+        proc = await asyncio.create_subprocess_exec(*cmd, stdout=subprocess.PIPE)
+        stdout, _ = await proc.communicate()
+        r1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - t0
+        received, sent = client.received, client.sent
+        await client.close()
+        cpu = r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
+        return json.loads(stdout.decode().strip().splitlines()[-1]), cpu, wall, received, sent
+
+    broker_cpu0 = _proc_cpu(args.broker_pid)
+    v, cpu, wall, received, sent = asyncio.run(run())
+    lat = np.array(v["latencies"])
+    n = args.factories * env.n
+    msgs = v["sent"] + sent
+    print(
+        f"{args.factories} factories x {env.n} AMRs = {n} vehicles (a second process), "
+        f"{args.rounds} rounds, broker {args.broker}, received messages "
+        + ("trusted" if args.trust else "validated")
+        + (", fleets batched" if args.batch else ", one policy call per fleet")
+    )
+    print(f"  {'vehicles connect':36s} {v['connect_s']:9.2f} s")
+    print(f"  {'episode wall time':36s} {v['play_s']:9.2f} s")
+    print(f"  {'messages published (both sides)':36s} {msgs:9d}")
+    print(f"  {'messages per second (episode)':36s} {msgs / v['play_s']:9.0f}")
+    print(f"  {'master: messages in / out':36s} {received:9d} / {sent}")
+    print(f"  {'state -> order p50':36s} {1e3 * np.percentile(lat, 50):9.1f} ms")
+    print(f"  {'state -> order p99':36s} {1e3 * np.percentile(lat, 99):9.1f} ms")
+    print(f"  {'CPU of the master control':36s} {cpu:9.1f} s ({cpu / wall:.2f} cores)")
+    print(f"  {'CPU of the vehicles process':36s} {v['cpu_s']:9.1f} s")
+    if args.broker_pid:
+        print(
+            f"  {'CPU of the broker process':36s} {_proc_cpu(args.broker_pid) - broker_cpu0:9.1f} s"
+        )
+    print(f"  {'master CPU per order':36s} {1e3 * cpu / max(1, master.orders):9.2f} ms")
+    print(f"  {'mean total reward over the factories':36s} {np.mean(v['rewards']):9.2f}")
+
+
 def _proc_cpu(pid: int | None) -> float:
     if not pid:
         return 0.0
@@ -212,6 +324,7 @@ def main() -> None:
     s.add_argument("--onboard-fallback", nargs="*", default=["proposed"])
     s.add_argument("--out", default="network_study.png")
     s.add_argument("--json", default="network_study.json")
+    s.add_argument("--replot", action="store_true", help="only redraw --out from --json")
     c = sub.add_parser("scale")
     c.add_argument("--run", required=True)
     c.add_argument("--factories", type=int, default=100)
@@ -224,9 +337,27 @@ def main() -> None:
     c.add_argument(
         "--batch", action="store_true", help="decide every complete fleet in one policy call"
     )
+    c.add_argument(
+        "--split", action="store_true", help="the vehicles in a second process (needs --broker)"
+    )
+    v = sub.add_parser("vehicles", help="(the second process of scale --split)")
+    v.add_argument("--broker", required=True)
+    v.add_argument("--factories", type=int, default=100)
+    v.add_argument("--rounds", type=int, default=5)
+    v.add_argument("--n-amrs", type=int, default=6)
+    v.add_argument("--trust", action="store_true")
     args = p.parse_args()
     os.environ.setdefault("QMARL_PHYSICS_CACHE", "off")
-    study(args) if args.what == "study" else scale(args)
+    if args.what == "study":
+        plot(json.loads(Path(args.json).read_text()), args.out) if args.replot else study(args)
+    elif args.what == "vehicles":
+        vehicles(args)
+    elif args.split:
+        if not args.broker:
+            p.error("--split needs --broker mqtt://HOST:PORT (a broker of its own process)")
+        scale_split(args)
+    else:
+        scale(args)
 
 
 if __name__ == "__main__":
