@@ -17,7 +17,12 @@ from qmarl.metrics import REPORT_LABELS as LABELS
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a trained run, greedy and sampled (Table IV)")
-    p.add_argument("run_dir", help="a run directory written by qmarl train")
+    p.add_argument(
+        "run_dir",
+        nargs="+",
+        help="a run directory written by qmarl train; several (the same scheme trained on several "
+        "seeds): each run on the same episodes, then their mean with a 95 %% confidence interval",
+    )
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes (default 100)")
     p.add_argument(
         "--scenario",
@@ -217,20 +222,35 @@ def print_table(result: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from qmarl.cli.serve import read_token
-
     if args.token_file and not args.policy_url:
         raise QmarlError("--token-file needs --policy-url")
     if args.tls_ca and not args.policy_url:
         raise QmarlError("--tls-ca needs --policy-url")
     if args.episodes < 1:
         raise QmarlError(f"--episodes must be >= 1, got {args.episodes}")
+    runs, args.run_dir = args.run_dir, args.run_dir[0]
+    if len(runs) > 1:
+        if args.vda5050 or args.link or args.policy_url:
+            raise QmarlError("several runs are evaluated in process only (no --vda5050, --link, "
+                             "--policy-url)")  # fmt: skip
+        return _run_seeds(args, runs)
     if args.vda5050 or args.link:
         from qmarl.cli.vda5050 import run_vda5050
 
         return run_vda5050(args, print_table)
-    result = evaluate_run(
-        args.run_dir,
+    result = _evaluate_args(args, args.run_dir)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+    return 0
+
+
+def _evaluate_args(args: argparse.Namespace, run_dir: str) -> dict:
+    from qmarl.cli.serve import read_token
+
+    return evaluate_run(
+        run_dir,
         args.episodes,
         args.seed,
         args.device,
@@ -244,8 +264,48 @@ def run(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         **physics_cache_kwargs(args),
     )
+
+
+def seeds_summary(results: list[dict]) -> dict:
+    """Per mode, the runs' mean total rewards and their mean with the half-width of a 95 %
+    Student-t confidence interval (nan for one run)."""
+    from qmarl.reproduce import confidence_interval
+
+    summary = {}
+    for mode in results[0]["modes"]:
+        means = [r["by_mode"][mode]["total_reward"]["mean"] for r in results]
+        mean, half = confidence_interval(means)
+        summary[mode] = {"runs": means, "mean": mean, "ci95": half}
+    return summary
+
+
+def _run_seeds(args: argparse.Namespace, runs: list[str]) -> int:
+    """Several runs of one scheme on one plan, each on the same evaluation episodes."""
+    from qmarl.run.evaluate import load_policy
+
+    kinds = {(cfg.scheme, cfg.scenario) for cfg, _ in map(load_policy, runs)}
+    if len(kinds) > 1:
+        raise QmarlError(
+            "several runs must be one scheme on one floor plan, got "
+            + ", ".join(f"{s} on {p}" for s, p in sorted(kinds))
+        )
+    results = [_evaluate_args(args, run) for run in runs]
+    summary = seeds_summary(results)
     if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print_table(result)
+        print(json.dumps({"runs": results, "summary": summary}, indent=2))
+        return 0
+    first = results[0]
+    print(
+        f"{first['scheme']} on {first['scenario']}: {len(runs)} runs, {args.episodes} episodes "
+        f"each (the same episodes: seed {args.seed}), total reward"
+    )
+    modes = first["modes"]
+    print(f"  {'run':48s}" + "".join(f" {m + ' mean':>14s}" for m in modes))
+    for run, r in zip(runs, results, strict=True):
+        cells = "".join(f" {r['by_mode'][m]['total_reward']['mean']:14.2f}" for m in modes)
+        print(f"  {run:48s}{cells}")
+    cells = "".join(
+        f" {summary[m]['mean']:8.2f} +- {summary[m]['ci95']:4.2f}".rjust(15) for m in modes
+    )
+    print(f"  {'mean, 95 % CI over the runs':48s}{cells}")
     return 0
