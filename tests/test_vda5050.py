@@ -332,6 +332,47 @@ def test_a_broker_with_passwords_takes_the_right_one_and_refuses_others(run_dir,
     assert "rejected" in err and "wrong" not in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.skipif(
+    _mosquitto() is None or shutil.which("openssl") is None,
+    reason="mosquitto or openssl is not installed",
+)
+def test_a_tls_broker_is_reached_with_its_ca_and_refused_without(run_dir, capsys, tmp_path):
+    from qmarl.vda5050.broker import free_port
+
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2"]
+        + ["-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1"]
+        + ["-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )
+    port = free_port()
+    conf = tmp_path / "mosquitto.conf"
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous true\ncertfile {cert}\nkeyfile {key}\n"
+        + ("user root\n" if hasattr(os, "geteuid") and os.geteuid() == 0 else "")
+    )
+    proc = subprocess.Popen([_mosquitto(), "-c", str(conf)], stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(100):
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        url = f"mqtts://127.0.0.1:{port}"
+        base = ["evaluate", run_dir, "--episodes", "1", "--mode", "greedy", "--json", "--vda5050"]
+        assert main(base + [url, "--mqtt-ca", str(cert)]) == 0
+        got = json.loads(capsys.readouterr().out)
+        assert main(base + [url]) == 2  # the system's CAs do not know this certificate
+        err = capsys.readouterr().err
+    finally:
+        proc.terminate()
+        proc.wait()
+    assert got["vda5050"]["counts"]["greedy"]["orders"] == 3 * 6
+    assert "CERTIFICATE_VERIFY_FAILED" in err and len(err.strip().splitlines()) == 1
+
+
 def _connect_packet(client_id: str, will_topic: str, will: bytes) -> bytes:
     """An MQTT 3.1.1 CONNECT with a retained QoS 1 last will (built by hand, so the test can
     drop the TCP connection without a DISCONNECT, as a crashed vehicle would)."""
