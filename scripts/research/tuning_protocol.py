@@ -86,7 +86,7 @@ def task(args) -> dict:
     res = {"scheme": scheme, "candidate": candidate, "seed": seed, "drive": drive}
     res["episodes"] = episodes
     if scheme in LEARNERS:
-        sets = list(CANDIDATES[candidate])
+        sets = list((ROUND2 | ROUND3)[candidate])  # (a spawned worker has the default round)
         sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
         cfg = apply_overrides(load_config(f"configs/{scheme}.toml"), sets)
         cfg.seed = seed
