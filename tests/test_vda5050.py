@@ -190,6 +190,9 @@ def test_bad_orders_become_vda5050_errors_and_never_raise(caplog):
     twin.handle(topic, M.encode(order | {"headerId": 50}))
     stale = _errors(twin.handle(topic, M.encode(order | {"headerId": 50})))
     assert "stale headerId" in stale[-1]["errorDescription"]
+    # a new order with a lower headerId is a master control that started again: followed
+    restarted = twin.handle(topic, M.encode(order | {"headerId": 0, "orderId": "again"}))
+    assert _errors(restarted)[-1]["errorType"] == "orderUpdateError"  # (this round has its order)
     # unknown vehicles and foreign topics: a log line, nothing sent, nothing raised
     assert twin.handle(topic.replace("amr0", "amr99"), M.encode(order)) == []
     assert twin.handle("some/other/topic", b"{}") == []
@@ -208,8 +211,12 @@ def test_the_master_control_rejects_bad_states_without_raising(caplog):
     assert master.handle(state.topic.replace("amr0", "amr7"), M.encode(state.message)) == []
     broken = copy.deepcopy(state.message)
     broken["information"] = []
+    broken["headerId"] += 1
     assert master.handle(state.topic, M.encode(broken)) == []
     assert master.rejected == 3
+    master.handle(state.topic, M.encode(state.message | {"headerId": 7}))
+    master.handle(state.topic, M.encode(state.message | {"headerId": 7}))  # again: stale
+    assert master.rejected == 4 and "stale headerId" in caplog.text
 
 
 def test_pause_holds_the_round_and_cancel_makes_the_vehicle_wait():

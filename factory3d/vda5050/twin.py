@@ -19,7 +19,9 @@ kg), the precision of that load and the warehouse loads its plant tells it (``in
 float, so they travel exactly), the round (``information`` ``round``) and its position at its
 bay. A bad message never raises: it becomes an error in the vehicle's next ``state.errors``
 (``validationError``, ``orderError``, ``noRouteError``, ``orderUpdateError``) and one log line;
-a message for a vehicle this twin does not have is a log line.
+a message for a vehicle this twin does not have is a log line. A ``headerId`` not above the
+last one is stale (a replayed order or instant action), except on an order the vehicle has not
+seen: a master control that started again counts from 0, and is followed.
 """
 
 from __future__ import annotations
@@ -170,12 +172,15 @@ class FleetTwin:
                 )
             key = (parts.serial, parts.kind)
             if msg["headerId"] <= self._seen.get(key, -1):
-                raise M.MessageError(
-                    f"{parts.kind}: stale headerId {msg['headerId']} (last {self._seen[key]})",
-                    references=[
-                        {"referenceKey": "headerId", "referenceValue": str(msg["headerId"])}
-                    ],
-                )
+                if parts.kind == "instantActions" or msg["orderId"] == self._last_order[k][0]:
+                    raise M.MessageError(
+                        f"{parts.kind}: stale headerId {msg['headerId']} (last {self._seen[key]})",
+                        references=[
+                            {"referenceKey": "headerId", "referenceValue": str(msg["headerId"])}
+                        ],
+                    )
+                # a new order with a lower headerId: a master control that started again
+                log.info("vda5050: %s: headerIds start again (a new master control?)", parts.serial)
             self._seen[key] = msg["headerId"]
             if parts.kind == "order":
                 return self._order(k, msg)

@@ -14,8 +14,8 @@ The observation layout is the factory's documented one (``qmarl.models.codec``):
 two left out for ``observation = "paper"``. Values are divided in float64 and rounded to
 float32 once, as the factory does, so a perfect link gives the in-process numbers bit for bit.
 
-Bad or unexpected messages (schema violations, unknown vehicles, a state without the entries
-above) are one log line each and counted in :attr:`MasterControl.rejected`; a vehicle whose
+Bad or unexpected messages (schema violations, unknown vehicles, a stale ``headerId``, a state
+without the entries above) are one log line each and counted in :attr:`MasterControl.rejected`; a vehicle whose
 ``connection`` goes OFFLINE or CONNECTIONBROKEN is no longer waited for (its last will), and is
 again once it reports ONLINE. A vehicle seen ONLINE (the retained message, when the master
 control starts after the fleet) without a state yet is asked for one (``stateRequest``), so
@@ -48,6 +48,8 @@ class Fleet:
     online: dict = field(default_factory=dict)
     reports: dict = field(default_factory=dict)
     """serial -> its latest VehicleReport"""
+    headers: dict = field(default_factory=dict)
+    """(serial, kind) -> the last headerId received"""
     requested: set = field(default_factory=set)
     """serials asked for their state (``stateRequest``) on coming online"""
     decided: set = field(default_factory=set)
@@ -116,6 +118,12 @@ class MasterControl:
 
     def _received(self, fleet: Fleet, kind: str, manufacturer: str, serial: str, msg: dict):
         """Record one vehicle's message; whether it may complete a round."""
+        last = fleet.headers.get((serial, kind), -1)
+        if kind == "connection":  # a vehicle (re)connecting counts its headerIds from anew
+            fleet.headers = {key: h for key, h in fleet.headers.items() if key[0] != serial}
+        elif msg["headerId"] <= last:
+            raise ValueError(f"stale headerId {msg['headerId']} (last {last})")
+        fleet.headers[(serial, kind)] = msg["headerId"]
         if kind == "connection":
             state = msg["connectionState"]
             fleet.online[serial] = state == "ONLINE"
