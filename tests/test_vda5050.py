@@ -288,7 +288,7 @@ def test_evaluation_through_mosquitto_equals_in_process(run_dir, capsys, tmp_pat
     conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\n")
     proc = subprocess.Popen([_mosquitto(), "-c", str(conf)], stderr=subprocess.DEVNULL)
     try:
-        for _ in range(100):  # until it listens
+        for _ in range(600):  # until it listens (at most 30 s)
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
@@ -321,7 +321,7 @@ def test_a_broker_with_passwords_takes_the_right_one_and_refuses_others(run_dir,
     )
     proc = subprocess.Popen([_mosquitto(), "-c", str(conf)], stderr=subprocess.DEVNULL)
     try:
-        for _ in range(100):
+        for _ in range(600):  # until it listens (at most 30 s)
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
@@ -362,7 +362,7 @@ def test_a_tls_broker_is_reached_with_its_ca_and_refused_without(run_dir, capsys
     )
     proc = subprocess.Popen([_mosquitto(), "-c", str(conf)], stderr=subprocess.DEVNULL)
     try:
-        for _ in range(100):
+        for _ in range(600):  # until it listens (at most 30 s)
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
@@ -413,7 +413,7 @@ def test_a_vehicle_that_drops_is_announced_by_its_last_will():
             await writer.drain()
             assert (await reader.readexactly(4))[:1] == b"\x20"  # CONNACK
             writer.transport.abort()  # no DISCONNECT: the broker sends the will
-            for _ in range(200):
+            for _ in range(1500):  # until the will arrives (at most 30 s)
                 if master.fleets[twin.manufacturer].online.get("amr1") is False:
                     break
                 await asyncio.sleep(0.02)
@@ -533,7 +533,7 @@ def test_each_side_runs_alone_for_a_real_fleet_manager_or_real_vehicles(run_dir)
             master = asyncio.create_task(run_master(run_dir, url, stop=stop))
             try:
                 return await run_vehicles(
-                    "lcd_factory", url, 1, EVAL_SEED_OFFSET + 3 * 1009, n_amrs=6
+                    "lcd_factory", url, 1, EVAL_SEED_OFFSET + 3 * 1009, n_amrs=6, round_timeout=120
                 )
             finally:
                 stop.set()

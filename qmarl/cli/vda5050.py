@@ -84,7 +84,9 @@ async def play_mqtt(
 
     async def play(broker_url: str):
         mqtt_master = MqttMaster(master, broker_url, qos, cafile)
-        vehicles = [factory3d.MqttVehicles(t, broker_url, qos, cafile) for t in twins]
+        vehicles = [
+            factory3d.MqttVehicles(t, broker_url, qos, cafile, round_timeout=120.0) for t in twins
+        ]
         try:
             t0 = time.perf_counter()
             await mqtt_master.connect()
