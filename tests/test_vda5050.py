@@ -569,3 +569,18 @@ def test_a_batching_master_control_decides_many_factories_in_one_call():
     assert batched == one_by_one
     assert calls == [3] * 3 * 3 * 2  # 3 factories, 3 rounds, 2 episodes
     assert batched_calls == [9] * 3 * 2
+
+
+def test_bad_command_lines_are_one_line_errors(run_dir, capsys):
+    from qmarl.cli.vda5050 import main as sides
+
+    for extra, text in (
+        (["--link", "latency=fast"], "not a number"),
+        (["--vda5050", "http://example.org"], "give mqtt://"),
+        (["--vda5050", "--noise", "nisq"], "does not combine with --noise"),
+    ):
+        assert main(["evaluate", run_dir, "--episodes", "1", *extra]) == 2
+        err = capsys.readouterr().err
+        assert text in err and len(err.strip().splitlines()) == 1, err
+    assert sides(["vehicles", "--broker", "tcp://nowhere"]) == 2
+    assert "give mqtt://" in capsys.readouterr().err

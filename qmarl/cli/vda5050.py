@@ -420,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m qmarl.cli.vda5050 vehicles|master ...``: one side only, for a real fleet
     manager (``vehicles``) or real vehicles (``master``) on the same broker."""
     import argparse
+    import sys
 
     p = argparse.ArgumentParser(prog="python -m qmarl.cli.vda5050", description=main.__doc__)
     sub = p.add_subparsers(dest="side", required=True)
@@ -469,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except QmarlError as exc:
-        print(f"{p.prog}: error: {exc}")
+        print(f"{p.prog}: error: {exc}", file=sys.stderr)
         return 2
     return 0
 
