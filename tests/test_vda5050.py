@@ -150,6 +150,8 @@ def test_one_round_of_orders_drives_the_factory_as_its_step_would():
     assert twin.rewards == [rewards["amr_0"]]
     states = [r.message for r in replies if r.topic.endswith("/state")]
     assert [s["loads"][0]["weight"] for s in states] == list(ref.c_amr)
+    assert orders[0][1]["timestamp"] == out[-1].message["timestamp"]  # the state's clock
+    assert states[0]["timestamp"] > orders[0][1]["timestamp"]  # a round later
     done = [a["actionStatus"] for a in states[0]["actionStates"]]
     assert done and set(done) == {"FINISHED"}
     assert twin.stats.orders == env.n and twin.stats.rejected == 0

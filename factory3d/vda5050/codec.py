@@ -32,6 +32,8 @@ class VehicleReport:
     warehouse_capacities: list[float]
     warehouses: list[str]
     errors: list[dict]
+    timestamp: str
+    """the state's own (the vehicle's clock)"""
 
 
 class MasterCodec:
@@ -95,6 +97,7 @@ class MasterCodec:
                 warehouse_capacities=[caps[w] for w in names],
                 warehouses=names,
                 errors=list(state["errors"]),
+                timestamp=state["timestamp"],
             )
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise M.MessageError(
@@ -109,13 +112,25 @@ class MasterCodec:
 
     # -- writing ---------------------------------------------------------------------------------
     def order(
-        self, manufacturer: str, serial: str, k: int, order_id: str, decision, seconds: float = 0.0
+        self,
+        manufacturer: str,
+        serial: str,
+        k: int,
+        order_id: str,
+        decision,
+        timestamp: str | None = None,
     ) -> tuple[str, dict]:
-        """``(topic, order)`` sending AMR ``k`` (``serial``) on errand ``decision = (i, p, q)``."""
+        """``(topic, order)`` sending AMR ``k`` (``serial``) on errand ``decision = (i, p, q)``,
+        stamped ``timestamp`` (the master control gives the one of the state it answers;
+        default: the start of the twin's clock) -- never the wall clock, so the messages
+        repeat with the seed."""
         key = (manufacturer, serial)
         self._headers[key] = self._headers.get(key, -1) + 1
         i, p, q = (int(x) for x in decision)
-        message = M.header(self._headers[key], serial, seconds, manufacturer) | {
+        head = M.header(self._headers[key], serial, 0.0, manufacturer)
+        if timestamp is not None:
+            head["timestamp"] = timestamp
+        message = head | {
             "orderId": order_id,
             "orderUpdateId": 0,
             **self.graph.order_body(k, i, p, q),

@@ -189,7 +189,12 @@ class MasterControl:
             order_id = f"e{key[0]}r{key[1]}"
             out += [
                 self.codec.order(
-                    fleet.manufacturer, s, fleet.serials.index(s), order_id, self.codec.decision(a)
+                    fleet.manufacturer,
+                    s,
+                    fleet.serials.index(s),
+                    order_id,
+                    self.codec.decision(a),
+                    fleet.reports[s].timestamp,  # an answer to that state, on the fleet's clock
                 )
                 for s, a in zip(live, actions[at : at + len(o)], strict=True)
             ]
