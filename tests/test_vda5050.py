@@ -586,3 +586,34 @@ def test_bad_command_lines_are_one_line_errors(run_dir, capsys):
         assert text in err and len(err.strip().splitlines()) == 1, err
     assert sides(["vehicles", "--broker", "tcp://nowhere"]) == 2
     assert "give mqtt://" in capsys.readouterr().err
+
+
+def test_the_physics_factory_plays_the_same_over_vda5050():
+    """The planar drive: orders with node positions, MuJoCo rounds, the same episode as the
+    factory's own loop with the same decisions."""
+    from qmarl.cli.vda5050 import play_memory
+
+    def make():
+        return factory3d.make_env("lcd_factory", drive="planar", n_amrs=3, episode_rounds=2)
+
+    def act(obs):  # a deterministic policy of the observation
+        return (obs[:, -3] * 1000).astype(int) % 8
+
+    env = make()
+    twin, master = _pair(env, act=act)
+    got = play_memory([twin], master, [21])[0][0]
+    ref = make()
+    obs, _ = ref.reset(seed=21)
+    total = 0.0
+    while ref.agents:
+        actions = act(np.stack([obs[a] for a in ref.possible_agents]))
+        obs, r, _, _, infos = ref.step(
+            dict(zip(ref.possible_agents, actions.tolist(), strict=True))
+        )
+        total += r["amr_0"]
+    episode = infos["amr_0"]["factory"]["episode"]
+    assert got["total_reward"] == total
+    assert got["processing_time"] == episode["processing_time"] > 0
+    assert twin.clock > 0  # simulated seconds of the MuJoCo rounds
+    env.close()
+    ref.close()
