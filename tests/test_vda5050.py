@@ -260,8 +260,13 @@ def test_the_master_rebuilds_the_observations_bit_for_bit(run_dir):
         master.handle(o.topic, M.encode(o.message))
     assert seen[0].dtype == np.float32
     np.testing.assert_array_equal(seen[0], np.stack([obs[a] for a in env.possible_agents]))
+    from qmarl.cli.evaluate import evaluate_run
+
     result = evaluate_vda5050(run_dir, 2, 3, bus="memory")
     assert result["vda5050"]["counts"]["greedy"]["orders"] == 2 * 3 * 6
+    assert result["by_mode"] == evaluate_run(run_dir, 2, 3, progress=False)["by_mode"]
+    trusted = evaluate_vda5050(run_dir, 2, 3, bus="memory", validate=False)
+    assert trusted["by_mode"] == result["by_mode"]
 
 
 def test_evaluation_through_the_embedded_broker_equals_in_process(run_dir, capsys):
