@@ -2,6 +2,7 @@
 
 import functools
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -213,6 +214,26 @@ def test_the_cache_key_follows_every_input_and_the_variable_moves_or_disables_it
     monkeypatch.delenv(teacher.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert resolve_cache_dir() == tmp_path / "qmarl-factory" / "teacher-demos"
+
+
+def test_the_key_hashes_the_environments_loaded_modules_not_its_other_tools(tmp_path, monkeypatch):
+    # an environment package with a module its environment runs and a tool it never loads
+    pkg = tmp_path / "fakeenv"
+    pkg.mkdir()
+    for name in ("__init__", "used", "tool"):
+        (pkg / f"{name}.py").write_text(f"NAME = {name!r}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import importlib
+
+    importlib.import_module("fakeenv.used")
+    digest = teacher._code_digest.__wrapped__
+    base = digest("fakeenv", "")
+    (pkg / "tool.py").write_text("NAME = 'edited'\n")
+    assert digest("fakeenv", "") == base  # not loaded: not what plays the demonstrations
+    (pkg / "used.py").write_text("NAME = 'edited'\n")
+    assert digest("fakeenv", "") != base
+    for name in ("fakeenv", "fakeenv.used"):
+        monkeypatch.delitem(sys.modules, name)
 
 
 def quiet(*args):

@@ -204,8 +204,11 @@ def _key_and_sizes(meta: dict, env_fn: Callable) -> tuple[str, list[int]]:
 
 @lru_cache(maxsize=8)
 def _code_digest(package: str, plan: str) -> str:
-    """SHA-256 of the source of ``package`` (the environment's) and of qmarl's :data:`_SOURCES`,
-    the MJCF files beside the floor plan ``plan``, the versions of :data:`_LIBRARIES`."""
+    """SHA-256 of the source of the modules of ``package`` (the environment's) that this
+    process has loaded once an environment is built (the code that plays the demonstrations,
+    not the package's other tools: an edit of its network or rendering modules keeps the key),
+    of qmarl's :data:`_SOURCES`, the MJCF files beside the floor plan ``plan`` and the versions
+    of :data:`_LIBRARIES`."""
     from importlib import metadata
 
     h = hashlib.sha256()
@@ -214,7 +217,12 @@ def _code_digest(package: str, plan: str) -> str:
     module = sys.modules.get(package)
     if module is not None and getattr(module, "__file__", None):
         root = Path(module.__file__).resolve().parent
-        files.append((root, root))
+        loaded = {
+            Path(m.__file__).resolve()
+            for name, m in list(sys.modules.items())
+            if (name == package or name.startswith(package + ".")) and getattr(m, "__file__", None)
+        }
+        files += [(root, f) for f in sorted(loaded) if f.suffix == ".py"]
     if plan:
         folder = Path(plan).resolve().parent
         files += [(folder, p) for p in sorted({*folder.glob("*.xml"), Path(plan).resolve()})]
