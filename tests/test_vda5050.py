@@ -590,7 +590,10 @@ def test_bad_command_lines_are_one_line_errors(run_dir, capsys):
         err = capsys.readouterr().err
         assert text in err and len(err.strip().splitlines()) == 1, err
     assert sides(["vehicles", "--broker", "tcp://nowhere"]) == 2
-    assert "give mqtt://" in capsys.readouterr().err
+    assert "--broker 'tcp://nowhere': give mqtt://" in capsys.readouterr().err
+    # the same sides as a qmarl verb
+    assert main(["vda5050", "master", run_dir, "--broker", "tcp://nowhere"]) == 2
+    assert "qmarl vda5050: error: --broker" in capsys.readouterr().err
 
 
 def test_the_physics_factory_plays_the_same_over_vda5050():

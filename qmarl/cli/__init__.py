@@ -22,11 +22,12 @@ from qmarl.cli import (
     scenario,
     serve,
     train,
+    vda5050,
 )
 from qmarl.errors import QmarlError
 from qmarl.runtime import configure_torch
 
-COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario, physics]
+COMMANDS = [demo, train, evaluate, render, reproduce, serve, circuit, scenario, physics, vda5050]
 
 
 def build_parser() -> argparse.ArgumentParser:

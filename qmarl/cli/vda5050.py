@@ -9,7 +9,7 @@ impairs the messages in the twin's time (``factory3d.Link``); with a perfect lin
 equal the in-process evaluation's for the same run and seed. ``bus="memory"`` plays the same
 messages through an in-memory queue instead of a broker (the network study's fast path).
 
-Each side also runs on its own (``python -m qmarl.cli.vda5050 vehicles|master``), for a real
+Each side also runs on its own (``qmarl vda5050 vehicles|master``), for a real
 fleet manager driving the simulated vehicles, or a trained policy driving real vehicles.
 """
 
@@ -117,9 +117,9 @@ async def play_mqtt(
     return await play(url)
 
 
-def _check_url(url: str) -> str:
+def _check_url(url: str, flag: str = "--vda5050") -> str:
     if not url.startswith(("mqtt://", "mqtts://")):
-        raise QmarlError(f"--vda5050 {redact(url)!r}: give mqtt://HOST:PORT (mqtts:// for TLS)")
+        raise QmarlError(f"{flag} {redact(url)!r}: give mqtt://HOST:PORT (mqtts:// for TLS)")
     return url
 
 
@@ -416,14 +416,8 @@ async def run_master(
         await client.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m qmarl.cli.vda5050 vehicles|master ...``: one side only, for a real fleet
-    manager (``vehicles``) or real vehicles (``master``) on the same broker."""
-    import argparse
-    import sys
-
-    p = argparse.ArgumentParser(prog="python -m qmarl.cli.vda5050", description=main.__doc__)
-    sub = p.add_subparsers(dest="side", required=True)
+def _add_sides(sub) -> None:
+    """The ``vehicles`` and ``master`` subcommands (one side only) on ``sub``."""
     v = sub.add_parser("vehicles", help="the factory's AMRs as VDA 5050 vehicles")
     v.add_argument("--broker", required=True, metavar="mqtt://HOST:PORT")
     v.add_argument("--scenario", default="lcd_factory")
@@ -442,14 +436,28 @@ def main(argv: list[str] | None = None) -> int:
     for q in (v, m):
         q.add_argument("--manufacturer", default="qmarl-factory")
         q.add_argument("--mqtt-ca", default=None, help="CA certificates of an mqtts:// broker")
-    args = p.parse_args(argv)
+        q.set_defaults(run=run_side)
+
+
+def register(sub) -> None:
+    """``qmarl vda5050 vehicles|master``: one side of VDA 5050 on a broker of your own."""
+    p = sub.add_parser(
+        "vda5050",
+        help="one side of VDA 5050 on your broker: the simulated vehicles, or the policy",
+        description=main.__doc__,
+    )
+    _add_sides(p.add_subparsers(dest="side", metavar="SIDE", required=True))
+
+
+def run_side(args) -> int:
+    """Run the side ``args.side`` until its episodes end (vehicles) or it is stopped."""
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         if args.side == "vehicles":
             asyncio.run(
                 run_vehicles(
                     args.scenario,
-                    _check_url(args.broker),
+                    _check_url(args.broker, "--broker"),
                     args.episodes,
                     args.seed,
                     args.drive,
@@ -464,15 +472,33 @@ def main(argv: list[str] | None = None) -> int:
             serials = args.serials.split(",") if args.serials else None
             asyncio.run(
                 run_master(
-                    args.run_dir, _check_url(args.broker), args.manufacturer, serials, args.mqtt_ca
+                    args.run_dir,
+                    _check_url(args.broker, "--broker"),
+                    args.manufacturer,
+                    serials,
+                    args.mqtt_ca,
                 )
             )
     except KeyboardInterrupt:
         return 130
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``qmarl vda5050 vehicles|master ...`` (also ``python -m qmarl.cli.vda5050``): one side
+    only, for a real fleet manager (``vehicles``) or real vehicles (``master``) on the same
+    broker."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m qmarl.cli.vda5050", description=main.__doc__)
+    _add_sides(p.add_subparsers(dest="side", required=True))
+    args = p.parse_args(argv)
+    try:
+        return run_side(args)
     except QmarlError as exc:
         print(f"{p.prog}: error: {exc}", file=sys.stderr)
         return 2
-    return 0
 
 
 if __name__ == "__main__":
