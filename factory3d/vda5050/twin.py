@@ -74,7 +74,8 @@ class FleetTwin:
     is the on-board actor for ``link.fallback == "onboard"``; ``manufacturer`` names the
     fleet in the topics (one per factory when several share a broker);
     ``validate_outgoing`` checks what the twin sends against the schemas as well (every
-    receiver validates what it gets, so this is for tests: jsonschema takes 1-3 ms a message);
+    receiver validates what it gets, so this is for tests: validation is the costly part of a
+    message, docs/benchmarks.md);
     ``validate_incoming=False`` trusts the master control (a measurement of what validation
     costs, never a default).
     """
