@@ -71,9 +71,13 @@ def test_default_actor_is_the_papers_bit_for_bit():
         assert (opts["input_weights"], opts["output_weights"], opts["reupload"]) == (False,) * 2 + (
             1,
         )
-    for path in ("configs/paper.toml", "configs/proposed.toml", "configs/comp1.toml"):
-        cfg = load_config(path)
-        assert not set(OPTIONS) & set(cfg.model.get(cfg.scheme, {})), path
+    cfg = load_config("configs/paper.toml")
+    assert not set(OPTIONS) & set(cfg.model.get(cfg.scheme, {}))
+    # round 3 of the tuning protocol made the scaling proposed's CLI default (docs/learning.md)
+    cfg = load_config("configs/proposed.toml")
+    actor, critic, _ = build_models(cfg, list(SIZES))
+    assert (actor.input_weights is not None, actor.output_weights is not None) == (True, True)
+    assert count_parameters(actor) + count_parameters(critic) == 68 + 54
 
 
 def test_input_weights_at_one_change_nothing_and_keep_the_light_cone():

@@ -65,6 +65,11 @@ ROUNDS = {
     3: (ROUND3, (60, 61, 62, 63, 64)),
 }
 BASELINES = {3: "teach3"}  # a round's candidate every other one is paired against
+# the quantum actor's options as every round before round 3's choice measured them (off), under
+# every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
+# make default now
+QUANTUM_ACTOR_OFF = ["model.input_weights=false", "model.output_weights=false", "model.reupload=1"]
+QUANTUM_ACTORS = ("proposed", "comp1")
 CANDIDATES = ROUND2
 BASELINE: str | None = None
 TUNING_SEEDS = (0, 1, 2)
@@ -87,6 +92,8 @@ def task(args) -> dict:
     res["episodes"] = episodes
     if scheme in LEARNERS:
         sets = list((ROUND2 | ROUND3)[candidate])  # (a spawned worker has the default round)
+        if scheme in QUANTUM_ACTORS:
+            sets = [*QUANTUM_ACTOR_OFF, *sets]
         sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
         cfg = apply_overrides(load_config(f"configs/{scheme}.toml"), sets)
         cfg.seed = seed
