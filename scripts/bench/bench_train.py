@@ -23,10 +23,14 @@ row (one thread, no debug images, alone). Warm the cache first (``qmarl physics 
 demonstrations cache (before the cache), played in worker processes into a fresh cache (cold),
 read from that cache (warm), beside ``configs/comp4.toml`` (no teacher); the columns are the
 CLI's own split (teacher: the demonstrations played or read; cloning; env; actor; update) and
-start-up (everything else: imports, environments, checkpoints, the plot), the last one the wall
-time per training episode over comp4's.
+start-up (everything else: imports, environments, checkpoints, the plot), then the wall time per
+training episode over the first row's (comp4's) and the update's time per PPO epoch (one epoch:
+one pass over an update's T x N x K decisions, with the teacher's cloning minibatch beside it).
+``--rows comp4,warm`` picks rows (a warm row without a cold one reads ``--demos DIR``, filled
+first and untimed when empty).
 
     python scripts/bench/bench_train.py --split --updates 100 --repeats 3
+    python scripts/bench/bench_train.py --split --rows comp4,warm --updates 500 --repeats 1
 
 ``--drives`` compares the environment time per training episode of the paper's abstract
 factory (``--drive abstract``) with the planar drive's on a warm cache, on a cold one (a fresh
@@ -44,6 +48,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from qmarl.config import load_config
+
+PROPOSED = "configs/proposed.toml"
 
 SPLIT = re.compile(r"time env ([0-9.]+) s .*actor ([0-9.]+) s, update ([0-9.]+) s")
 TEACHER = re.compile(r"teacher ([0-9.]+) s, cloning ([0-9.]+) s")
@@ -180,27 +188,39 @@ def bench_drives(args) -> None:
 
 def bench_split(args) -> None:
     """The default run's split, its teacher played as before, cold, warm; comp4 beside it."""
-    rows = [  # (label, config, teacher cache: off / a fresh folder / the cold row's, workers)
-        ("comp4 (no teacher)", "configs/comp4.toml", "off", 0),
-        ("proposed, teacher in 1 process, no cache (before)", "configs/proposed.toml", "off", 1),
-        ("proposed, teacher in worker processes, cache cold", "configs/proposed.toml", "cold", 0),
-        ("proposed, teacher cache warm", "configs/proposed.toml", "warm", 0),
+    rows = [  # (key, label, config, teacher cache: off / a fresh folder / the cold row's, workers)
+        ("comp4", "comp4 (no teacher)", "configs/comp4.toml", "off", 0),
+        ("before", "proposed, teacher in 1 process, no cache (before)", PROPOSED, "off", 1),
+        ("cold", "proposed, teacher in worker processes, cache cold", PROPOSED, "cold", 0),
+        ("warm", "proposed, teacher cache warm", PROPOSED, "warm", 0),
     ]
+    rows = [row for row in rows if row[0] in args.rows.split(",")]
+    epochs = load_config(PROPOSED).epochs
     print(
         f"qmarl train --config CONFIG --updates {args.updates} (warm physics cache, debug images "
         f"on), median of {args.repeats} fresh processes; seconds of the whole run"
     )
     print(
         "| run | wall [s] | teacher [s] | cloning [s] | env [s] | actor [s] | update [s] | "
-        "start-up and rest [s] | per episode [s] | per episode / comp4 |"
+        "start-up and rest [s] | per episode [s] | per episode / first row | update per epoch "
+        "[ms] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    per_comp4 = None
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    per_first = None
     with tempfile.TemporaryDirectory() as d:
-        for label, config, cache, workers in rows:
+        demos = Path(args.demos) if args.demos else Path(d) / "demos"
+        filled = demos.is_dir() and any(demos.iterdir())
+        if "warm" in args.rows.split(",") and "cold" not in args.rows.split(",") and not filled:
+            # no cold row: the warm row reads --demos, filled first (untimed) when it is empty
+            argv = ["train", "--config", PROPOSED, "--updates", str(args.updates), "--seed", "0"]
+            argv += ["--out", str(Path(d) / "fill"), "--force", "--quiet"]
+            _finish(*_start([*argv, "--teacher-cache", str(demos)]))
+        for key, label, config, cache, workers in rows:
             runs = []
             for r in range(args.repeats):
                 folder = "off" if cache == "off" else str(Path(d) / f"demos{r}")  # warm: cold's
+                if key == "warm" and "cold" not in args.rows.split(","):
+                    folder = str(demos)
                 argv = ["train", "--config", config, "--updates", str(args.updates), "--seed", "0"]
                 argv += ["--out", str(Path(d) / f"{cache}-{r}"), "--force", "--quiet"]
                 argv += ["--teacher-cache", folder, "--teacher-workers", str(workers)]
@@ -208,18 +228,17 @@ def bench_split(args) -> None:
             m = {k: statistics.median(run[k] for run in runs) for k in runs[0]}
             rest = m["wall"] - sum(m[k] for k in ("teacher", "cloning", "env", "actor", "update"))
             per = m["wall"] / m["episodes"]
-            per_comp4 = per_comp4 or per
+            per_first = per_first or per
+            per_epoch = 1000 * m["update"] / (args.updates * epochs)
             print(
                 f"| {label} | {m['wall']:.1f} | {m['teacher']:.1f} | {m['cloning']:.1f} | "
                 f"{m['env']:.1f} | {m['actor']:.1f} | {m['update']:.1f} | {rest:.1f} | "
-                f"{per:.3f} | {per / per_comp4:.1f} |",
+                f"{per:.3f} | {per / per_first:.1f} | {per_epoch:.2f} |",
                 flush=True,
             )
 
 
 def _envs(config: str) -> int:
-    from qmarl.config import load_config
-
     return load_config(config).envs
 
 
@@ -251,6 +270,16 @@ def main() -> None:
     ap.add_argument("--first-contact", action="store_true", help="start-up times instead")
     ap.add_argument("--drives", action="store_true", help="abstract vs planar, cold and warm")
     ap.add_argument("--split", action="store_true", help="a default run's split, comp4 beside")
+    ap.add_argument(
+        "--rows",
+        default="comp4,before,cold,warm",
+        help="--split: which rows (comp4, before, cold, warm; warm alone fills its cache first)",
+    )
+    ap.add_argument(
+        "--demos",
+        help="--split: the warm row's demonstrations folder when no cold row runs (kept between "
+        "runs; filled, untimed, when empty)",
+    )
     ap.add_argument("--cold-updates", type=int, default=5, help="--drives: updates of cold rows")
     args = ap.parse_args()
     if args.first_contact:
