@@ -529,7 +529,7 @@ def test_the_master_control_can_ask_the_policy_server(run_dir, capsys, tmp_path)
 
 
 def test_each_side_runs_alone_for_a_real_fleet_manager_or_real_vehicles(run_dir):
-    """The vehicles (``python -m qmarl.cli.vda5050 vehicles``) and the master control
+    """The vehicles (``qmarl vda5050 vehicles``) and the master control
     (``... master``) as separate programs on one broker play the in-process greedy episode."""
     from qmarl.cli.vda5050 import run_master, run_vehicles
     from qmarl.run.evaluate import EVAL_SEED_OFFSET, evaluate_policy, load_policy
@@ -579,8 +579,6 @@ def test_a_batching_master_control_decides_many_factories_in_one_call():
 
 
 def test_bad_command_lines_are_one_line_errors(run_dir, capsys):
-    from qmarl.cli.vda5050 import main as sides
-
     for extra, text in (
         (["--link", "latency=fast"], "not a number"),
         (["--vda5050", "http://example.org"], "give mqtt://"),
@@ -589,9 +587,8 @@ def test_bad_command_lines_are_one_line_errors(run_dir, capsys):
         assert main(["evaluate", run_dir, "--episodes", "1", *extra]) == 2
         err = capsys.readouterr().err
         assert text in err and len(err.strip().splitlines()) == 1, err
-    assert sides(["vehicles", "--broker", "tcp://nowhere"]) == 2
+    assert main(["vda5050", "vehicles", "--broker", "tcp://nowhere"]) == 2
     assert "--broker 'tcp://nowhere': give mqtt://" in capsys.readouterr().err
-    # the same sides as a qmarl verb
     assert main(["vda5050", "master", run_dir, "--broker", "tcp://nowhere"]) == 2
     assert "qmarl vda5050: error: --broker" in capsys.readouterr().err
 

@@ -444,7 +444,8 @@ def register(sub) -> None:
     p = sub.add_parser(
         "vda5050",
         help="one side of VDA 5050 on your broker: the simulated vehicles, or the policy",
-        description=main.__doc__,
+        description="One side only, on a broker of your own: `vehicles` (the factory's AMRs, for "
+        "a real fleet manager) or `master` (a trained run's policy, for real vehicles).",
     )
     _add_sides(p.add_subparsers(dest="side", metavar="SIDE", required=True))
 
@@ -482,24 +483,3 @@ def run_side(args) -> int:
     except KeyboardInterrupt:
         return 130
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``qmarl vda5050 vehicles|master ...`` (also ``python -m qmarl.cli.vda5050``): one side
-    only, for a real fleet manager (``vehicles``) or real vehicles (``master``) on the same
-    broker."""
-    import argparse
-    import sys
-
-    p = argparse.ArgumentParser(prog="python -m qmarl.cli.vda5050", description=main.__doc__)
-    _add_sides(p.add_subparsers(dest="side", required=True))
-    args = p.parse_args(argv)
-    try:
-        return run_side(args)
-    except QmarlError as exc:
-        print(f"{p.prog}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
