@@ -75,3 +75,15 @@ def test_the_floor_count_sees_a_chain():
         "d": 2,
     }
     assert find_cycle({"a": {"b"}, "b": {"a"}}) == ["a", "b", "a"]
+
+
+def test_no_module_of_either_package_is_over_500_lines():
+    import factory3d
+
+    long = []
+    for root in (ROOT, Path(factory3d.__file__).resolve().parent):
+        for path in sorted(root.rglob("*.py")):
+            n = len(path.read_text().splitlines())
+            if n > 500:
+                long.append(f"{path.relative_to(root.parent)}: {n}")
+    assert not long, "modules over 500 lines (split them by what they hold): " + "; ".join(long)
