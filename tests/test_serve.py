@@ -104,8 +104,12 @@ def test_act_equals_in_process_argmax_and_batch_equals_singles(server):
     assert set(first["decoded"]) == {"warehouse", "quantity_kg", "quality_control"}
     assert abs(sum(first["probabilities"]) - 1) < 1e-5
     meta = client.policy()
-    assert (
-        meta["scheme"] == "proposed" and meta["parameters"] == 54 and meta["circuit"]["qubits"] == 8
+    trainable = sum(p.numel() for p in actor.parameters() if p.requires_grad)
+    assert trainable >= 54  # the circuit's angles, and the default's input and output weights
+    assert (meta["scheme"], meta["parameters"], meta["circuit"]["qubits"]) == (
+        "proposed",
+        trainable,
+        8,
     )
 
 
