@@ -38,6 +38,21 @@ def env_factory(cfg: TrainConfig, **extra):
     return functools.partial(factory3d.make_env, scenario, **(kwargs | extra))
 
 
+def sizes_of_env(**extra):
+    """``sizes_of(cfg)``: the sizes (agents, observation, state, actions) of ``cfg``'s
+    environment with ``extra`` make_env arguments, from one environment built and closed."""
+    from qmarl.run.envpool import env_sizes
+
+    def sizes_of(cfg: TrainConfig) -> list[int]:
+        env = env_factory(cfg, **extra)()
+        try:
+            return env_sizes(env)
+        finally:
+            env.close()
+
+    return sizes_of
+
+
 def resolve_env(cfg: TrainConfig) -> TrainConfig:
     """Fill ``cfg.env`` with every value the environment actually uses (floor-plan defaults
     included), so the run's config.toml reproduces the run; unknown keys fail here."""

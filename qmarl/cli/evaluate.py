@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from qmarl.cli.common import add_physics_cache_flag, physics_cache_kwargs
+from qmarl.cli.common import add_physics_cache_flag, physics_cache_kwargs, sizes_of_env
 from qmarl.errors import QmarlError
 from qmarl.metrics import REPORT_LABELS as LABELS
 
@@ -84,15 +84,9 @@ def evaluate_run(
     ``noise`` and ``shots`` put a quantum actor on a noisy device for this evaluation only;
     ``scenario`` plays the policy on another floor plan of the same fleet and warehouses."""
     from qmarl.cli.common import env_factory
-    from qmarl.run.envpool import env_sizes
     from qmarl.run.evaluate import evaluate_policy, load_policy, summarize
 
-    def sizes_of(cfg):
-        env = env_factory(cfg, **env_kwargs)()
-        try:
-            return env_sizes(env)
-        finally:
-            env.close()
+    sizes_of = sizes_of_env(**env_kwargs)
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     device_info = _on_device(actor, cfg.scheme, noise, shots)

@@ -163,8 +163,7 @@ def evaluate_vda5050(
     import torch
 
     import factory3d
-    from qmarl.cli.common import env_factory
-    from qmarl.run.envpool import env_sizes
+    from qmarl.cli.common import env_factory, sizes_of_env
     from qmarl.run.evaluate import EVAL_SEED_OFFSET, load_policy, summarize
     from qmarl.run.rollout import Policy
     from qmarl.vda5050 import MasterControl
@@ -175,12 +174,7 @@ def evaluate_vda5050(
         raise QmarlError(str(exc)) from None
     url = None if broker in (None, EMBEDDED) else _check_url(broker)
 
-    def sizes_of(cfg):
-        env = env_factory(cfg, **env_kwargs)()
-        try:
-            return env_sizes(env)
-        finally:
-            env.close()
+    sizes_of = sizes_of_env(**env_kwargs)
 
     cfg, actor = load_policy(run_dir, sizes_of=sizes_of, device=device)
     if getattr(actor, "plans", False):
