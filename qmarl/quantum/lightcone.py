@@ -156,6 +156,36 @@ class LightconeExpectation(torch.autograd.Function):
         return grad_mono, grad_theta, None, None
 
 
+class ChunkProduct(torch.autograd.Function):
+    """The monomials ``m_t = prod_c kron_c[t]`` (N, B) of the chunks' Kronecker products ``kron``
+    (C * d^w, B), gathered at ``gather`` (C * N): when the input needs a gradient, one node
+    whose backward adds each chunk's share straight into ``kron``'s gradient (autograd's would
+    stack the C shares first). The products are taken in the forward's order, chunk 0 first,
+    and their gradients in autograd's, so the bits are those of the plain products."""
+
+    @staticmethod
+    def forward(ctx, kron, gather, chunks: int):
+        parts = kron.index_select(0, gather).view(chunks, -1, kron.shape[1])
+        prefix = [parts[0]]  # prefix[c] = parts[0] * ... * parts[c]
+        for ch in range(1, chunks):
+            prefix.append(prefix[-1] * parts[ch])
+        ctx.save_for_backward(gather, parts, *prefix[:-1])
+        ctx.rows = kron.shape[0]
+        return prefix[-1]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        gather, parts, *prefix = ctx.saved_tensors
+        chunks, n = parts.shape[0], parts.shape[1]
+        out = grad.new_zeros(ctx.rows, grad.shape[1])
+        for ch in range(chunks - 1, 0, -1):  # d(prefix[c-1] * parts[c]) = (grad * prefix, ...)
+            out.index_add_(0, gather[ch * n : (ch + 1) * n], grad * prefix[ch - 1])
+            grad = grad * parts[ch]
+        out.index_add_(0, gather[:n], grad)
+        return out, None, None
+
+
 class LightconeEngine(PlanCache):
     """Exact expectations of an encoder + :class:`Ansatz` + diagonal readout, light cone only."""
 
@@ -279,12 +309,18 @@ class LightconeEngine(PlanCache):
         chunks, width, b = c["chunks"], c["width"], x.shape[0]
         rows = self.letter_rows(x)
         picked = rows.view(chunks, width, -1, b)  # (C, w, d, B)
+        # Slices are taken with ``unbind``, never by indexing: an indexed slice's backward
+        # fills a zero tensor the size of the whole for each slice (most of an input gradient's
+        # time, measured), ``unbind``'s is one stack, and the sums are the same bits.
         if width == 4:  # both pairs in one broadcast, then the pair of pairs
-            pairs = picked.view(chunks, 2, 2, -1, b)
-            pairs = (pairs[:, :, 0, :, None] * pairs[:, :, 1, None]).flatten(2, 3)
-            kron = (pairs[:, 0, :, None] * pairs[:, 1, None]).reshape(-1, b)
+            first, second = picked.view(chunks, 2, 2, -1, b).unbind(2)
+            pairs = (first[:, :, :, None] * second[:, :, None]).flatten(2, 3)
+            left, right = pairs.unbind(1)
+            kron = (left[:, :, None] * right[:, None]).reshape(-1, b)
         else:
-            kron = _kron(picked, 0, width).reshape(-1, b)  # (C * d^w, B)
+            kron = _kron(picked.unbind(1), 0, width).reshape(-1, b)  # (C * d^w, B)
+        if kron.requires_grad:
+            return ChunkProduct.apply(kron, c["gather"], chunks)
         parts = kron.index_select(0, c["gather"]).view(chunks, -1, b)  # (C, N, B)
         out = parts[0]
         for ch in range(1, chunks):
@@ -313,11 +349,11 @@ def _weighted_others(g: torch.Tensor, total: torch.Tensor, weight: torch.Tensor)
     return weight[..., None] * before * after
 
 
-def _kron(picked: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
-    """Kronecker products (C, d^(hi-lo), B) of the letter rows ``picked[:, lo:hi]``, the first
-    qubit most significant, as a balanced tree of broadcasts."""
+def _kron(picked: tuple[torch.Tensor, ...], lo: int, hi: int) -> torch.Tensor:
+    """Kronecker products (C, d^(hi-lo), B) of the letter rows ``picked[lo:hi]`` (each (C, d, B)),
+    the first qubit most significant, as a balanced tree of broadcasts."""
     if hi - lo == 1:
-        return picked[:, lo]
+        return picked[lo]
     mid = (lo + hi) // 2
     left, right = _kron(picked, lo, mid), _kron(picked, mid, hi)
     return (left[:, :, None] * right[:, None, :]).flatten(1, 2)
