@@ -353,14 +353,49 @@ class RuleActor(nn.Module):
     * quality control: only when the load's precision is below ``qc_below`` (0: never, as QC
       costs ``w_d tau_qual = 0.3`` plus the detour and gains at most ``1 - 0.619``).
 
-    Its logits are 0 on the chosen action and -1e9 elsewhere, so greedy and sampled agree.
+    Named options, each off at its default (the rule above, bit for bit):
+
+    * ``qc_defects``: also QC when the load's defects, ``own load * (1 - precision)`` as a
+      fraction of the AMR capacity, reach this (0: never by this test); QC removes them all,
+      and a defect left on board costs precision in every later round until it is delivered;
+    * ``fit_after_qc``: a level fits what is left after the QC the rule requests, ``own load *
+      precision``, rather than the observed load (the defects QC removes cannot be delivered);
+    * ``reserve``: a level fits when the AMR keeps at least ``reserve + fill_reserve * (f -
+      1/2)`` of its capacity on board after delivering it, ``f`` the chosen warehouse's fill
+      (a fuller warehouse: the AMR keeps more and conveys less; an emptier one: it may ask for
+      more than it carries);
+    * ``large_above``: at an own load of at least this, the largest level whatever the rest
+      (the intake of the next round then fits; 1: only a full AMR, which takes it anyway).
     """
 
     def __init__(
-        self, layout: FactoryLayout, gain: float, p_min: float, p_max: float, qc_below: float
+        self,
+        layout: FactoryLayout,
+        gain: float,
+        p_min: float,
+        p_max: float,
+        qc_below: float,
+        qc_defects: float = 0.0,
+        fit_after_qc: bool = False,
+        reserve: float = 0.0,
+        fill_reserve: float = 0.0,
+        large_above: float = 1.0,
     ):
         super().__init__()
+        for name, value, lo, hi in (
+            ("qc_defects", qc_defects, 0.0, 1.0),
+            ("reserve", reserve, -1.0, 1.0),
+            ("fill_reserve", fill_reserve, -4.0, 4.0),
+            ("large_above", large_above, 0.0, 1.0),
+        ):
+            if not lo <= value <= hi:
+                raise ConfigError(f"rule {name} must be in [{lo:g}, {hi:g}], got {value}")
+        if not isinstance(fit_after_qc, bool):
+            raise ConfigError(f"rule fit_after_qc must be true or false, got {fit_after_qc!r}")
         self.layout, self.gain, self.qc_below = layout, gain, qc_below
+        self.qc_defects, self.fit_after_qc = float(qc_defects), fit_after_qc
+        self.reserve, self.fill_reserve = float(reserve), float(fill_reserve)
+        self.large_above = float(large_above)
         n = layout.n_levels
         self.levels = np.linspace(p_min, p_max, n) if n > 1 else np.array([p_min])
 
@@ -369,19 +404,33 @@ class RuleActor(nn.Module):
         lay = self.layout
         bits = obs[:, : lay.bits] > 0.5
         k = (bits * (1 << np.arange(lay.bits - 1, -1, -1))).sum(axis=1)
-        share = np.exp(-self.gain * obs[:, lay.warehouses])
+        fill = obs[:, lay.warehouses]
+        share = np.exp(-self.gain * fill)
         share /= share.sum(axis=1, keepdims=True)
         pos = (k + 0.5) / lay.n_agents
         dest = np.minimum(
             (np.cumsum(share, axis=1) < pos[:, None]).sum(axis=1), lay.n_warehouses - 1
         )
         own = obs[:, lay.own_load]
-        fits = self.levels[None, :] <= own[:, None] + 1e-9
-        level = np.where(fits.any(axis=1), fits.sum(axis=1) - 1, 0)
-        if self.qc_below > 0:  # (the paper's observation has no precision entry: never QC)
-            qc = (obs[:, lay.precision] < self.qc_below).astype(int)
+        if self.qc_below > 0 or self.qc_defects > 0:
+            # (the paper's observation has no precision entry: never QC)
+            prec = obs[:, lay.precision]
+            qc = prec < self.qc_below
+            if self.qc_defects > 0:
+                qc |= own * (1.0 - prec) >= self.qc_defects
+            qc = qc.astype(int)
         else:
             qc = np.zeros(len(obs), dtype=int)
+        if self.fit_after_qc:
+            own = np.where(qc == 1, own * obs[:, lay.precision], own)
+        room = own
+        if self.reserve != 0.0 or self.fill_reserve != 0.0:
+            f = fill[np.arange(len(obs)), dest]
+            room = own - (self.reserve + self.fill_reserve * (f - 0.5))
+        fits = self.levels[None, :] <= room[:, None] + 1e-9
+        level = np.where(fits.any(axis=1), fits.sum(axis=1) - 1, 0)
+        if self.large_above < 1.0:
+            level = np.where(own >= self.large_above, len(self.levels) - 1, level)
         return lay.action(dest, level, qc)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -307,9 +307,32 @@ def _rule(
     p_min: float = 0.12,
     p_max: float = 0.36,
     qc_below: float = 0.0,
+    qc_defects: float = 0.0,
+    fit_after_qc: bool = False,
+    reserve: float = 0.0,
+    fill_reserve: float = 0.0,
+    large_above: float = 1.0,
 ):
+    """The hand rule (:class:`qmarl.models.nets.RuleActor`); every option after ``qc_below``
+    is off at its default, so ``_rule_actor`` (the prior and the planner's base) is unchanged,
+    and ``configs/rule.toml`` sets the tuned ones."""
     n, o, st, a = sizes
-    return RuleActor(FactoryLayout.from_sizes(n, o, a, st), gain, p_min, p_max, qc_below), None
+    layout = FactoryLayout.from_sizes(n, o, a, st)
+    return (
+        RuleActor(
+            layout,
+            gain,
+            p_min,
+            p_max,
+            qc_below,
+            qc_defects=qc_defects,
+            fit_after_qc=fit_after_qc,
+            reserve=reserve,
+            fill_reserve=fill_reserve,
+            large_above=large_above,
+        ),
+        None,
+    )
 
 
 def _planner(
