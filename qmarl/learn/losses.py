@@ -18,7 +18,7 @@ import torch
 
 from qmarl.config import TrainConfig
 from qmarl.learn.advantage import factor_advantages, factor_log_probs, td_errors
-from qmarl.learn.teacher import cloning_loss, minibatch
+from qmarl.learn.teacher import cloning_loss, demo_prior, minibatch
 
 __all__ = ["ActorLoss", "CriticLoss"]
 
@@ -60,7 +60,10 @@ class ActorLoss:
     ``(obs, actions)`` tensors (None without a teacher), minibatches drawn with ``gen``."""
 
     def __init__(self, cfg: TrainConfig, actor, layout, demos=None, gen=None):
-        self.cfg, self.actor, self.layout, self.demos, self.gen = cfg, actor, layout, demos, gen
+        self.cfg, self.actor, self.layout, self.gen = cfg, actor, layout, gen
+        self.demos = None if demos is None else (*demos, demo_prior(actor, demos[0]))
+        self._batch: dict | None = None  # the batch whose rule prior is ``_prior`` (its epochs)
+        self._prior: torch.Tensor | None = None
 
     def __call__(self, b: dict, weight: torch.Tensor, old_logp):
         """(actor loss, entropy, old log-probabilities): MAPG's
@@ -75,7 +78,11 @@ class ActorLoss:
             mean = weight.mean() if dims is None else weight.mean(dim=dims)
             std = weight.std() if dims is None else weight.std(dim=dims)
             weight = (weight - mean) / (std + 1e-8)
-        log_pi = torch.log_softmax(self.actor(b["obs"].reshape(t * k * n, o)), dim=-1)
+        obs = b["obs"].reshape(t * k * n, o)
+        if b is not self._batch:  # a new batch: its rule prior once for all its epochs
+            self._batch, self._prior = b, demo_prior(self.actor, obs)
+        logits = self.actor(obs) if self._prior is None else self.actor(obs, prior=self._prior)
+        log_pi = torch.log_softmax(logits, dim=-1)
         actions = b["actions"].reshape(-1).long()
         if factored:
             logp = factor_log_probs(log_pi, actions, self.layout).reshape(t, k, n, -1)
@@ -97,6 +104,6 @@ class ActorLoss:
         if cfg.entropy_coef > 0:
             actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
         if cfg.teacher_weight > 0 and self.demos is not None:  # kickstarting (qmarl.learn.teacher)
-            batch = minibatch(*self.demos, cfg.teacher_batch, self.gen)
+            batch = minibatch(self.demos, cfg.teacher_batch, self.gen)
             actor_loss = actor_loss + cfg.teacher_weight * cloning_loss(self.actor, *batch) * t * n
         return actor_loss, entropy, old_logp

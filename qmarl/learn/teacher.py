@@ -355,10 +355,28 @@ def _play_in_workers(cfg, env_fn, seeds: list[int], workers: int, bar) -> list |
     return out
 
 
-def cloning_loss(actor: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """``L_BC = -mean log pi(a* | z)`` (eq. BC of the module docstring) on a batch."""
-    log_pi = torch.log_softmax(actor(obs), dim=-1)
+def cloning_loss(
+    actor: torch.nn.Module,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    prior: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``L_BC = -mean log pi(a* | z)`` (eq. BC of the module docstring) on a batch; ``prior``:
+    the rule prior of ``obs`` (:func:`demo_prior`), for an actor that has one."""
+    logits = actor(obs) if prior is None else actor(obs, prior=prior)
+    log_pi = torch.log_softmax(logits, dim=-1)
     return -log_pi.gather(1, actions[:, None]).mean()
+
+
+def demo_prior(actor: torch.nn.Module, obs: torch.Tensor) -> torch.Tensor | None:
+    """The rule prior of observations ``obs`` (None for an actor without one): a function of the
+    observation alone, so computed once for the demonstrations (then indexed with the
+    minibatches) or for an update's batch (then kept for its epochs)."""
+    prior = getattr(actor, "prior", None)
+    if prior is None:
+        return None
+    with torch.no_grad():
+        return prior(obs)
 
 
 def pretrain(actor, demos: Demonstrations, cfg: TrainConfig, gen: torch.Generator, log=print):
@@ -367,11 +385,12 @@ def pretrain(actor, demos: Demonstrations, cfg: TrainConfig, gen: torch.Generato
     demonstrations whose greedy action the actor now agrees with."""
     obs = torch.as_tensor(demos.obs, device=cfg.device)
     actions = torch.as_tensor(demos.actions, device=cfg.device)
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, foreach=True)
+    tensors = (obs, actions, demo_prior(actor, obs))
     with torch.no_grad():
-        before = cloning_loss(actor, obs, actions).item()
+        before = cloning_loss(actor, *tensors).item()
     for _ in range(cfg.teacher_steps):
-        loss = cloning_loss(actor, *minibatch(obs, actions, cfg.teacher_batch, gen))
+        loss = cloning_loss(actor, *minibatch(tensors, cfg.teacher_batch, gen))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -385,12 +404,14 @@ def pretrain(actor, demos: Demonstrations, cfg: TrainConfig, gen: torch.Generato
     return {"loss_before": before, "loss_after": after, "agreement": agree}
 
 
-def minibatch(obs: torch.Tensor, actions: torch.Tensor, size: int, gen: torch.Generator):
-    """``size`` demonstrations drawn uniformly with replacement (all of them if fewer)."""
-    if size <= 0 or size >= len(actions):
-        return obs, actions
-    idx = torch.randint(len(actions), (size,), generator=gen).to(actions.device)
-    return obs[idx], actions[idx]
+def minibatch(tensors: tuple, size: int, gen: torch.Generator) -> tuple:
+    """``size`` demonstrations drawn uniformly with replacement (all of them if fewer): the same
+    rows of each of ``tensors`` (observations, actions, ...; a None stays None)."""
+    n = len(tensors[0])
+    if size <= 0 or size >= n:
+        return tensors
+    idx = torch.randint(n, (size,), generator=gen).to(tensors[0].device)
+    return tuple(None if x is None else x[idx] for x in tensors)
 
 
 # -- files ------------------------------------------------------------------------------------

@@ -362,12 +362,16 @@ class Trainer:
 def _optimizers(cfg: TrainConfig, actor, critic):
     """Adam for the actor (None when it has no parameters) and the critic (None without one)."""
     opt_a = (
-        torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay)
+        torch.optim.Adam(
+            actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay, foreach=True
+        )
         if count_parameters(actor)
         else None
     )
     opt_c = (
-        torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay)
+        torch.optim.Adam(
+            critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay, foreach=True
+        )
         if critic is not None
         else None
     )

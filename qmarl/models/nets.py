@@ -475,6 +475,9 @@ class PriorActor(nn.Module):
             return out
         return factors.to(obs.dtype).T[chosen] @ factors.to(obs.dtype)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """The logits; ``prior``: :meth:`prior` of ``obs`` when the caller has it already (an
+        update's batch in its epochs, the teacher's demonstrations: a function of ``obs`` alone)."""
         logits = self.base(obs)
-        return logits + self.weight * self.prior(obs).to(logits.dtype)
+        prior = self.prior(obs) if prior is None else prior
+        return logits + self.weight * prior.to(logits.dtype)

@@ -39,17 +39,19 @@ probability readout) has no structure here and is left to the Schrödinger-pictu
 
 **The batch.** Each sample's monomials are products of the Kronecker products of the reachable
 letters ``(1, r_q[...])`` of four-qubit chunks (3^4 = 81 entries per chunk for RY encoding,
-4^4 = 256 for dense), gathered at the terms' letters. Tensors over the batch keep the batch as
-the last (contiguous) axis, so every gather copies whole rows and the outputs are one GEMM
-``T^T (S * n_out, N) @ m (N, B)``.
+4^4 = 256 for dense), gathered at the terms' letters: on the CPU one compiled loop over the terms
+(:mod:`qmarl.quantum.kernels`, the same bits as the gathers and products it replaces). Tensors
+over the batch keep the batch as the last (contiguous) axis, so every gather copies whole rows
+and the outputs are one GEMM ``T^T (S * n_out, N) @ m (N, B)``.
 
 **Backward.** The contraction is one autograd node (:class:`LightconeExpectation`) with a
 hand-written backward: ``dL/dT = g m^T`` (one GEMM), then through the paths' products (each
 factor's gradient is the product of the path's other factors) to the rotation entries, and to
 the angles by the entries' own derivatives, which the forward's single GEMM of trig products
 already tabled (``dR/da = Rz Ry dRx/da`` and so on, linear in the same 27 products). Only when
-the input needs a gradient does ``dL/dm = T^T g`` continue, by autograd, through the monomials
-to the encoder. All of it is real arithmetic; nothing is complex.
+the input needs a gradient (trainable input weights) does ``dL/dm = T^T g`` continue: into the
+chunks' Kronecker products by :class:`ChunkProduct`'s own backward (the compiled loop's twin),
+then by autograd through the Kronecker products and the encoder. All of it is real arithmetic; nothing is complex.
 
 Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
 are unchanged (compared by value, as the adjoint path's plan).
@@ -61,6 +63,7 @@ import math
 
 import torch
 
+from qmarl.quantum import kernels
 from qmarl.quantum.ansatz import Ansatz, PlanCache
 from qmarl.quantum.encoding import Encoding
 from qmarl.quantum.lightcone_paths import (
@@ -165,25 +168,55 @@ class ChunkProduct(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, kron, gather, chunks: int):
-        parts = kron.index_select(0, gather).view(chunks, -1, kron.shape[1])
-        prefix = [parts[0]]  # prefix[c] = parts[0] * ... * parts[c]
-        for ch in range(1, chunks):
-            prefix.append(prefix[-1] * parts[ch])
-        ctx.save_for_backward(gather, parts, *prefix[:-1])
-        ctx.rows = kron.shape[0]
-        return prefix[-1]
+        ctx.save_for_backward(kron, gather)
+        ctx.chunks = chunks
+        return _chunk_product(kron, gather, chunks)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        gather, parts, *prefix = ctx.saved_tensors
-        chunks, n = parts.shape[0], parts.shape[1]
-        out = grad.new_zeros(ctx.rows, grad.shape[1])
+        kron, gather = ctx.saved_tensors
+        chunks, n = ctx.chunks, grad.shape[0]
+        out = grad.new_zeros(kron.shape)
+        if _compiled(kron):
+            kernels.chunk_product_grad(
+                kron.detach().numpy(),
+                gather.numpy(),
+                chunks,
+                grad.contiguous().numpy(),
+                out.numpy(),
+            )
+            return out, None, None
+        parts = kron.index_select(0, gather).view(chunks, n, -1)
+        prefix = [parts[0]]  # prefix[c] = parts[0] * ... * parts[c]
+        for ch in range(1, chunks - 1):
+            prefix.append(prefix[-1] * parts[ch])
         for ch in range(chunks - 1, 0, -1):  # d(prefix[c-1] * parts[c]) = (grad * prefix, ...)
             out.index_add_(0, gather[ch * n : (ch + 1) * n], grad * prefix[ch - 1])
             grad = grad * parts[ch]
         out.index_add_(0, gather[:n], grad)
         return out, None, None
+
+
+def _compiled(x: torch.Tensor) -> bool:
+    """Whether :mod:`qmarl.quantum.kernels` takes ``x``: a real CPU tensor, not a subclass."""
+    return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+
+
+def _chunk_product(kron: torch.Tensor, gather: torch.Tensor, chunks: int) -> torch.Tensor:
+    """The monomials (N, B) ``prod_c kron[gather_c]``, chunk 0 first."""
+    n, b = gather.shape[0] // chunks, kron.shape[1]
+    if _compiled(kron):
+        out = kron.new_empty(n, b)
+        kernels.chunk_product(
+            kron.detach().contiguous().numpy(), gather.numpy(), chunks, out.numpy()
+        )
+        return out
+    parts = kron.index_select(0, gather).view(chunks, n, b)
+    out = parts[0]
+    for ch in range(1, chunks):
+        out = out * parts[ch]
+    return out
 
 
 class LightconeEngine(PlanCache):
@@ -321,11 +354,7 @@ class LightconeEngine(PlanCache):
             kron = _kron(picked.unbind(1), 0, width).reshape(-1, b)  # (C * d^w, B)
         if kron.requires_grad:
             return ChunkProduct.apply(kron, c["gather"], chunks)
-        parts = kron.index_select(0, c["gather"]).view(chunks, -1, b)  # (C, N, B)
-        out = parts[0]
-        for ch in range(1, chunks):
-            out = out * parts[ch]
-        return out
+        return _chunk_product(kron, c["gather"], chunks)
 
     def expectations(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``<O>`` (S, B, n_out) for inputs ``x`` (B, n_inputs) and parameters ``theta`` (S, P)."""
