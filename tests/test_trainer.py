@@ -10,6 +10,7 @@ import torch
 from cli_helpers import tiny_train
 
 from qmarl.config import TrainConfig
+from qmarl.errors import QmarlError
 from qmarl.learn.trainer import Trainer, build_models, td_errors
 from qmarl.models.nets import count_parameters
 from qmarl.models.schemes import SCHEMES
@@ -267,3 +268,24 @@ def test_cli_refuses_bad_input_with_one_line_and_keeps_files(tmp_path):
 def _files(folder):
     """Every file below ``folder`` (relative path -> bytes)."""
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_non_finite_gradient_is_refused_naming_the_parameter():
+    """The gradients are checked with one total norm per model; a non-finite one is named."""
+    env_fn = functools.partial(TargetGame, n_agents=2, horizon=4)
+    trainer = Trainer(
+        TrainConfig(scheme="comp3", updates=2, seed=0), env_fn, log=lambda *a: None, progress=False
+    )
+    real_start = trainer._start
+
+    def start(*args, **kwargs):
+        out = real_start(*args, **kwargs)
+        name, p = list(trainer.critic.named_parameters())[-1]
+        p.register_hook(lambda g: g * float("nan"))
+        start.name = name
+        return out
+
+    trainer._start = start
+    with pytest.raises(QmarlError, match=r"update 1: non-finite gradient of critic\.") as info:
+        trainer.train()
+    assert start.name in str(info.value)

@@ -274,11 +274,17 @@ class Trainer:
             opt_a.zero_grad()
             actor_loss.backward()
         for name, module in (("actor", self.actor), ("critic", self.critic)):
-            for pname, p in module.named_parameters():
-                if p.grad is not None and not torch.isfinite(p.grad).all():
-                    self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), update)
+            params = list(module.parameters())
+            grads = [p.grad for p in params if p.grad is not None]
+            if not grads:
+                continue
+            total = torch.nn.utils.get_total_norm(grads)  # (clip_grad_norm_'s own two steps)
+            if not torch.isfinite(total):  # one check for all; then which one it was
+                for pname, p in module.named_parameters():
+                    if p.grad is not None and not torch.isfinite(p.grad).all():
+                        self._check_finite(f"gradient of {name}.{pname}", p.grad.sum(), update)
             if self.cfg.max_grad_norm > 0:
-                torch.nn.utils.clip_grad_norm_(module.parameters(), self.cfg.max_grad_norm)
+                torch.nn.utils.clip_grads_with_norm_(params, self.cfg.max_grad_norm, total)
         opt_c.step()
         if opt_a is not None:
             opt_a.step()
