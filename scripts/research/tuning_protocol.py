@@ -5,7 +5,8 @@ config with the options of each candidate on top). Phase ``tune`` trains each ca
 the tuning seeds and evaluates it greedy and sampled on held-out episodes; phase ``final``
 trains each scheme's chosen candidate (the best mean of greedy and sampled over the tuning
 seeds, or ``--choose scheme=candidate``) on seeds never looked at and evaluates it the same
-way, beside the references (``rule``, ``planner``, ``comp4``: evaluated, never trained).
+way, beside the references (``rule``, ``rule_tuned`` (configs/rule.toml), ``planner``, ``comp4``:
+evaluated, never trained).
 Every (scheme, candidate, seed) result is a JSON file under ``--out``; a rerun skips the ones
 that exist, so the protocol can be stopped and resumed, and every probe's row is kept.
 
@@ -36,7 +37,9 @@ import numpy as np
 from qmarl.config import apply_overrides  # noqa: E402
 
 LEARNERS = ("proposed", "comp1", "comp2", "comp3")
-REFERENCES = ("comp4", "rule", "planner")
+REFERENCES = ("comp4", "rule", "rule_tuned", "planner")
+# rule: the rule with its defaults (the learners' prior and the planner's base, every round's
+# yardstick); rule_tuned: configs/rule.toml's tuned rule (docs/learning.md, "The best hand rule")
 # the same candidates for every learning scheme: (name, [--set overrides on its config])
 ROUND1 = {  # (the configs as they were when round 1 ran: no teacher)
     "tuned": ['model.prior="none"', 'train.teacher="none"'],
@@ -109,7 +112,12 @@ def task(args) -> dict:
         res["teacher"] = [x for x in lines if x.startswith("teacher")]
         actor, modes = trainer.actor, ("greedy", "sampled")
     else:
-        cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
+        if scheme == "rule_tuned":
+            cfg = apply_overrides(load_config("configs/rule.toml"), [f'env.drive="{drive}"'])
+            cfg.seed = seed
+            cfg = resolve_env(cfg)
+        else:
+            cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
         probe = env_factory(cfg)()
         actor, _, _ = build_models(cfg, env_sizes(probe))
         probe.close()
@@ -189,10 +197,12 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
         s: np.mean([r["greedy"] for r in rs]) for (s, _), rs in groups.items() if s in REFERENCES
     }
     rule_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "rule"}
+    tuned_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "rule_tuned"}
     lines = [
         "| scheme | candidate | seeds | greedy | sampled | normalised to rule (g / s) | "
-        "fraction to planner (g / s) | minus rule, paired (g / s) | warehouse underflow kg (g) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "fraction to planner (g / s) | minus rule, paired (g / s) | "
+        "minus tuned rule, paired (g / s) | warehouse underflow kg (g) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (scheme, cand), rs in sorted(groups.items()):
         cells = []
@@ -243,11 +253,17 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
                         ]
                     ),
                 )
+        tuned = ""
+        if all(r["seed"] in tuned_of for r in rs) and len(rs) > 1:
+            tuned = " / ".join(
+                "{:+.1f} +- {:.1f}".format(*mean_ci([r[m] - tuned_of[r["seed"]] for r in rs]))
+                for m in ("greedy", "sampled")
+            )
         under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
         seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
         lines.append(
             f"| {scheme} | {cand} | {seeds_txt} | {cells[0]} | {cells[1]} | {norm} | {frac} | "
-            f"{paired} | {under:.0f} |"
+            f"{paired} | {tuned} | {under:.0f} |"
         )
     return "\n".join(lines)
 
