@@ -140,3 +140,32 @@ def test_the_tuned_rule_is_the_one_in_configs_rule_toml():
     assert tuned.qc_below == 0.7 and tuned.fit_after_qc and tuned.reserve == 0.3
     obs = random_observations(2000, seed=1)
     assert not np.array_equal(tuned.choose(obs), _rule_actor(SIZES).choose(obs))
+
+
+def test_the_tuned_rule_in_code_is_the_one_configs_rule_toml_sets():
+    from qmarl.config import load_config
+    from qmarl.models.schemes import TUNED_RULE
+
+    assert load_config("configs/rule.toml").model["rule"] == TUNED_RULE
+
+
+def test_prior_and_planner_base_take_the_tuned_rule():
+    import torch
+
+    from qmarl.models.schemes import TUNED_RULE, _rule
+
+    tuned = _rule(SIZES, 0, **TUNED_RULE)[0]
+    obs = random_observations(2000, seed=5)
+    assert (tuned.choose(obs) != _rule_actor(SIZES).choose(obs)).any()
+    actor, _ = get_scheme("comp2").build(SIZES, seed=0, options={"prior": "rule_tuned"})
+    assert np.array_equal(actor.rule.choose(obs), tuned.choose(obs))
+    default, _ = get_scheme("comp2").build(SIZES, seed=0, options={"prior": "rule"})
+    assert np.array_equal(default.rule.choose(obs), _rule_actor(SIZES).choose(obs))
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    assert not torch.equal(actor.prior(x), default.prior(x))
+    planner, _ = get_scheme("planner").build(SIZES, seed=0, options={"base": "rule_tuned"})
+    assert np.array_equal(planner.rule.choose(obs), tuned.choose(obs))
+    with pytest.raises(ConfigError, match="base must be one of rule, rule_tuned, got 'best'"):
+        get_scheme("planner").build(SIZES, seed=0, options={"base": "best"})
+    with pytest.raises(ConfigError, match="prior must be one of none, rule, rule_tuned"):
+        get_scheme("comp2").build(SIZES, seed=0, options={"prior": "best"})

@@ -441,7 +441,7 @@ class RuleActor(nn.Module):
         return logits
 
 
-PRIORS = ("none", "rule")
+PRIORS = ("none", "rule", "rule_tuned")  # rule: the rule's defaults; rule_tuned: TUNED_RULE's
 
 
 class PriorActor(nn.Module):

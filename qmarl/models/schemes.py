@@ -116,17 +116,34 @@ def _device(noise: str, shots: int) -> dict:
     return {"noise": model, "shots": shots or None}
 
 
-def _rule_actor(sizes: Sizes) -> RuleActor:
-    """The hand rule with the ``rule`` scheme's default settings."""
-    return _rule(sizes, 0)[0]
+TUNED_RULE = {
+    "gain": 5.0,
+    "qc_below": 0.7,
+    "qc_defects": 0.15,
+    "fit_after_qc": True,
+    "reserve": 0.3,
+    "fill_reserve": 0.4,
+}
+"""The tuned rule's options (docs/learning.md, "The best hand rule"), as ``configs/rule.toml``
+sets them (``tests/test_rule.py`` holds the two equal): what ``prior = "rule_tuned"`` and the
+planner's ``base = "rule_tuned"`` use."""
+
+BASES = ("rule", "rule_tuned")
+
+
+def _rule_actor(sizes: Sizes, which: str = "rule") -> RuleActor:
+    """The hand rule with the ``rule`` scheme's default settings (``which = "rule"``) or the
+    tuned ones (``"rule_tuned"``, :data:`TUNED_RULE`)."""
+    return _rule(sizes, 0, **(TUNED_RULE if which == "rule_tuned" else {}))[0]
 
 
 def _with_prior(actor: nn.Module, sizes: Sizes, prior: str, weight: float) -> nn.Module:
-    """``actor``, or with ``prior = "rule"`` the residual policy on the hand rule
-    (:class:`qmarl.models.nets.PriorActor`, weight ``prior_weight``)."""
+    """``actor``, or with ``prior = "rule"`` (``"rule_tuned"``) the residual policy on the hand
+    rule with its defaults (tuned options) (:class:`qmarl.models.nets.PriorActor`, weight
+    ``prior_weight``)."""
     if prior not in PRIORS:
         raise ConfigError(f"prior must be one of {', '.join(PRIORS)}, got {prior!r}")
-    return actor if prior == "none" else PriorActor(actor, _rule_actor(sizes), weight)
+    return actor if prior == "none" else PriorActor(actor, _rule_actor(sizes, prior), weight)
 
 
 def _quantum_actor(
@@ -343,8 +360,14 @@ def _planner(
     depth: int = 2,
     passes: int = 1,
     gamma: float = 0.99,
+    base: str = "rule",
 ):
-    return PlannerActor(_rule_actor(sizes), sizes[3], samples, depth, passes, gamma, seed), None
+    """The look-ahead planner; ``base``: the rule its futures roll forward, with its defaults
+    (``"rule"``) or the tuned options (``"rule_tuned"``)."""
+    if base not in BASES:
+        raise ConfigError(f"base must be one of {', '.join(BASES)}, got {base!r}")
+    rule = _rule_actor(sizes, base)
+    return PlannerActor(rule, sizes[3], samples, depth, passes, gamma, seed), None
 
 
 SCHEMES: dict[str, Scheme] = {
