@@ -62,7 +62,7 @@ class ActorLoss:
     def __init__(self, cfg: TrainConfig, actor, layout, demos=None, gen=None):
         self.cfg, self.actor, self.layout, self.gen = cfg, actor, layout, gen
         self.demos = None if demos is None else (*demos, demo_prior(actor, demos[0]))
-        self._batch: dict | None = None  # the batch whose rule prior is ``_prior`` (its epochs)
+        self._obs: torch.Tensor | None = None  # the batch whose rule prior is ``_prior`` (held)
         self._prior: torch.Tensor | None = None
 
     def __call__(self, b: dict, weight: torch.Tensor, old_logp):
@@ -79,8 +79,8 @@ class ActorLoss:
             std = weight.std() if dims is None else weight.std(dim=dims)
             weight = (weight - mean) / (std + 1e-8)
         obs = b["obs"].reshape(t * k * n, o)
-        if b is not self._batch:  # a new batch: its rule prior once for all its epochs
-            self._batch, self._prior = b, demo_prior(self.actor, obs)
+        if b["obs"] is not self._obs:  # a new batch: its rule prior once for all its epochs
+            self._obs, self._prior = b["obs"], demo_prior(self.actor, obs)
         logits = self.actor(obs) if self._prior is None else self.actor(obs, prior=self._prior)
         log_pi = torch.log_softmax(logits, dim=-1)
         actions = b["actions"].reshape(-1).long()

@@ -51,7 +51,8 @@ the angles by the entries' own derivatives, which the forward's single GEMM of t
 already tabled (``dR/da = Rz Ry dRx/da`` and so on, linear in the same 27 products). Only when
 the input needs a gradient (trainable input weights) does ``dL/dm = T^T g`` continue: into the
 chunks' Kronecker products by :class:`ChunkProduct`'s own backward (the compiled loop's twin),
-then by autograd through the Kronecker products and the encoder. All of it is real arithmetic; nothing is complex.
+then by autograd through the Kronecker products and the encoder. All of it is real arithmetic;
+nothing is complex.
 
 Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
 are unchanged (compared by value, as the adjoint path's plan).
@@ -199,7 +200,7 @@ class ChunkProduct(torch.autograd.Function):
 
 
 def _compiled(x: torch.Tensor) -> bool:
-    """Whether :mod:`qmarl.quantum.kernels` takes ``x``: a real CPU tensor, not a subclass."""
+    """Whether :mod:`qmarl.quantum.kernels` takes ``x``: a real floating-point CPU tensor."""
     return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
 
 
