@@ -128,7 +128,7 @@ TUNED_RULE = {
 sets them (``tests/test_rule.py`` holds the two equal): what ``prior = "rule_tuned"`` and the
 planner's ``base = "rule_tuned"`` use."""
 
-BASES = ("rule", "rule_tuned")
+BASES = tuple(p for p in PRIORS if p != "none")  # the rules a planner can roll forward
 
 
 def _rule_actor(sizes: Sizes, which: str = "rule") -> RuleActor:

@@ -18,7 +18,8 @@ import json
 import time
 
 import numpy as np
-from scipy import stats
+
+from qmarl.reproduce import confidence_interval as ci
 
 TUNING_SEEDS = (0, 1, 2)
 FINAL_SEEDS = (60, 61, 62, 63, 64)
@@ -43,14 +44,6 @@ def evaluate(options: dict, drive: str, seed: int, episodes: int) -> dict:
     keys = ("total_reward", "warehouse_underflow", "warehouse_overflow", "amr_overflow")
     keys += ("amr_underflow", "precision", "processing_time")
     return {k: float(np.mean([e[k] for e in eps])) for k in keys if k in eps[0]}
-
-
-def ci(values) -> tuple[float, float]:
-    """Mean and the 95 % Student-t half-width over seeds."""
-    v = np.asarray(values, float)
-    if len(v) < 2:
-        return float(v.mean()), float("nan")
-    return float(v.mean()), float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
 
 
 def over_seeds(options: dict, drive: str, seeds, episodes: int) -> dict:
