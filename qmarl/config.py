@@ -370,12 +370,25 @@ def dump_toml(cfg: TrainConfig) -> str:
     lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.env.items() if v is not None]
     lines += ["", f"[model.{cfg.scheme}]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in cfg.model_options().items()]
+    if cfg.teacher != "none" and cfg.teacher != cfg.scheme:  # the teacher's options too
+        from qmarl.models.schemes import get_scheme
+
+        lines += ["", f"[model.{cfg.teacher}]"]
+        options = get_scheme(cfg.teacher).resolve(cfg.model.get(cfg.teacher, {}))
+        lines += [f"{k} = {_toml_value(v)}" for k, v in options.items()]
     return "\n".join(lines) + "\n"
 
 
+def _scheme_names() -> tuple[str, ...]:
+    from qmarl.models.schemes import SCHEMES  # (torch, as in model_options)
+
+    return tuple(SCHEMES)
+
+
 def apply_overrides(cfg: TrainConfig, sets: list[str]) -> TrainConfig:
-    """``table.key=value`` overrides (the value in TOML) onto ``cfg``: ``train.*``, ``env.*``
-    and ``model.*`` (the scheme's options); the result validated."""
+    """``table.key=value`` overrides (the value in TOML) onto ``cfg``: ``train.*``, ``env.*``,
+    ``model.*`` (the run's scheme's options) and ``model.<scheme>.*`` (another scheme's, e.g.
+    the teacher's ``model.planner.base``); the result validated."""
     for item in sets:
         key, _, raw = item.partition("=")
         try:
@@ -388,7 +401,15 @@ def apply_overrides(cfg: TrainConfig, sets: list[str]) -> TrainConfig:
         elif table == "env":
             cfg.env = cfg.env | {name: value}
         elif table == "model":
-            cfg.model = cfg.model | {cfg.scheme: cfg.model.get(cfg.scheme, {}) | {name: value}}
+            scheme, dot, option = name.partition(".")
+            if not dot:  # model.<key>: the run's own scheme
+                scheme, option = cfg.scheme, name
+            elif scheme not in _scheme_names():
+                raise ConfigError(
+                    f"--set {item!r}: no scheme '{scheme}' (model.<scheme>.<key>; schemes: "
+                    f"{', '.join(_scheme_names())})"
+                )
+            cfg.model = cfg.model | {scheme: cfg.model.get(scheme, {}) | {option: value}}
         else:
             raise ConfigError(f"--set {item!r}: the key must start with train., env. or model.")
     return cfg.validate("--set")

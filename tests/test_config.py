@@ -2,7 +2,7 @@
 
 import pytest
 
-from qmarl.config import TrainConfig, dump_toml, load_config
+from qmarl.config import TrainConfig, apply_overrides, dump_toml, load_config
 from qmarl.errors import ConfigError
 from qmarl.models.schemes import SCHEMES, get_scheme
 
@@ -51,7 +51,26 @@ def test_every_scheme_file_loads_and_records_itself(tmp_path, scheme):
     again = tmp_path / "config.toml"
     again.write_text(dump_toml(cfg))
     back = load_config(again)
-    assert back == cfg.__class__(**(vars(cfg) | {"model": {scheme: cfg.model_options()}}))
+    model = {scheme: cfg.model_options()}
+    if cfg.teacher != "none":  # the teacher's options are recorded beside the scheme's
+        model[cfg.teacher] = get_scheme(cfg.teacher).resolve(cfg.model.get(cfg.teacher, {}))
+    assert back == cfg.__class__(**(vars(cfg) | {"model": model}))
+
+
+def test_another_schemes_option_is_set_and_recorded(tmp_path):
+    cfg = apply_overrides(
+        load_config("configs/proposed.toml"),
+        ['model.planner.base="rule_tuned"', "model.prior_weight=2.0"],
+    )
+    assert cfg.model["planner"]["base"] == "rule_tuned"
+    assert cfg.model["proposed"]["prior_weight"] == 2.0
+    again = tmp_path / "config.toml"
+    again.write_text(dump_toml(cfg))
+    assert load_config(again).model["planner"]["base"] == "rule_tuned"
+    with pytest.raises(ConfigError, match="no scheme 'plan'"):
+        apply_overrides(cfg, ['model.plan.base="rule"'])
+    with pytest.raises(ConfigError, match="scheme planner has no option 'bas'"):
+        apply_overrides(cfg, ['model.planner.bas="rule"'])
 
 
 def test_extends_merges_tables_and_the_file_wins(tmp_path):

@@ -21,6 +21,10 @@ tuning seeds, the final table on seeds 40-44, which neither round looked at. ``-
 reproduces the first round (its final seeds 30-34). ``--round 3`` measures the quantum actor's
 named options (trainable input and output scaling, data re-uploading) against round 2's choice
 ``teach3``, each paired against it on the same seeds and episodes (final seeds 60-64).
+``--round 4`` gives each scheme's config as it is (``default``, round 3's choice) what the tuned
+rule knows: as its prior, as its teacher's base policy, or both (final seeds 70-74). Phase
+``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
+seeds, or ``--seeds``).
 """
 
 from __future__ import annotations
@@ -62,12 +66,22 @@ ROUND3 = {
     "scale3": [*TEACH3, "model.input_weights=true", "model.output_weights=true"],
     "reup3": [*TEACH3, "model.reupload=2"],
 }
+# round 4: what the tuned rule (configs/rule.toml) knows, on top of each scheme's config as it is
+# (round 3's choice): as the residual policy's prior, as the teacher's base policy, or both
+# (docs/learning.md, "Round 4")
+ROUND4 = {
+    "default": [],
+    "prior_best": ['model.prior="rule_tuned"'],
+    "teacher_best": ['model.planner.base="rule_tuned"'],
+    "best": ['model.prior="rule_tuned"', 'model.planner.base="rule_tuned"'],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
     3: (ROUND3, (60, 61, 62, 63, 64)),
+    4: (ROUND4, (70, 71, 72, 73, 74)),
 }
-BASELINES = {3: "teach3"}  # a round's candidate every other one is paired against
+BASELINES = {3: "teach3", 4: "default"}  # a round's candidate every other one is paired against
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
@@ -78,9 +92,26 @@ BASELINE: str | None = None
 TUNING_SEEDS = (0, 1, 2)
 
 
+def candidate_sets(rnd: int, scheme: str, candidate: str) -> list[str]:
+    """The ``--set`` overrides of ``candidate`` (round ``rnd``) on ``configs/<scheme>.toml``."""
+    sets = list(ROUNDS[rnd][0][candidate])
+    if rnd <= 3 and scheme in QUANTUM_ACTORS:  # (those rounds ran before these options)
+        sets = [*QUANTUM_ACTOR_OFF, *sets]
+    return sets
+
+
+def learner_config(rnd: int, scheme: str, candidate: str, drive: str, updates: int):
+    from qmarl.config import load_config
+
+    sets = [*candidate_sets(rnd, scheme, candidate), f'env.drive="{drive}"']
+    return apply_overrides(
+        load_config(f"configs/{scheme}.toml"), [*sets, f"train.updates={updates}"]
+    )
+
+
 def task(args) -> dict:
     """Train (learners) and evaluate one (scheme, candidate, seed); write its JSON."""
-    scheme, candidate, seed, drive, updates, episodes, path = args
+    scheme, candidate, seed, drive, updates, episodes, path, rnd = args
     from qmarl.runtime import configure_torch
 
     configure_torch()
@@ -94,15 +125,12 @@ def task(args) -> dict:
     res = {"scheme": scheme, "candidate": candidate, "seed": seed, "drive": drive}
     res["episodes"] = episodes
     if scheme in LEARNERS:
-        sets = list((ROUND2 | ROUND3)[candidate])  # (a spawned worker has the default round)
-        if scheme in QUANTUM_ACTORS:
-            sets = [*QUANTUM_ACTOR_OFF, *sets]
-        sets += [f'env.drive="{drive}"', f"train.updates={updates}"]
-        cfg = apply_overrides(load_config(f"configs/{scheme}.toml"), sets)
+        cfg = learner_config(rnd, scheme, candidate, drive, updates)
         cfg.seed = seed
         if cfg.teacher != "none":  # the teacher's episodes count in the budget
             cfg.updates -= cfg.teacher_episodes // cfg.envs
-            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed))
+            base = cfg.model.get("planner", {}).get("base", "rule")
+            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, base))
             cfg.teacher_workers = 1
         cfg = resolve_env(cfg)
         lines: list[str] = []
@@ -141,14 +169,19 @@ def task(args) -> dict:
     return res
 
 
-def demos_path(out: Path, drive: str, seed: int) -> Path:
-    """The teacher's demonstrations of one (factory, seed), shared by every scheme's run."""
-    return out / "teacher" / f"{drive}_s{seed}.npz"
+def demos_path(out: Path, drive: str, seed: int, base: str = "rule") -> Path:
+    """The teacher's demonstrations of one (factory, seed, planner's base policy), shared by
+    every scheme's run."""
+    return (
+        out
+        / "teacher"
+        / (f"{drive}_s{seed}.npz" if base == "rule" else f"{drive}_s{seed}_{base}.npz")
+    )
 
 
 def play_teacher(args) -> str:
     """Play (or find) the teacher's demonstrations of one seed; the training tasks read them."""
-    drive, seed, path = args
+    drive, seed, path, base = args
     from qmarl.runtime import configure_torch
 
     configure_torch()
@@ -156,12 +189,16 @@ def play_teacher(args) -> str:
     from qmarl.config import load_config
     from qmarl.learn.teacher import demonstrations
 
-    cfg = apply_overrides(load_config("configs/proposed.toml"), [f'env.drive="{drive}"', *TEACHER])
+    sets = [f'env.drive="{drive}"', *TEACHER, f'model.planner.base="{base}"']
+    cfg = apply_overrides(load_config("configs/proposed.toml"), sets)
     cfg.seed, cfg.teacher_demos = seed, path
     cfg.teacher_workers = 1  # a pool worker has no children (the same demonstrations either way)
     cfg = resolve_env(cfg)
     demos = demonstrations(cfg, env_factory(cfg), path, log=lambda *a: None)
-    return f"teacher   {drive} s{seed}: {len(demos.actions)} decisions, mean {demos.returns.mean():.1f}"
+    return (
+        f"teacher   {drive} s{seed} ({base}): {len(demos.actions)} decisions, "
+        f"mean {demos.returns.mean():.1f}"
+    )
 
 
 def results(out: Path) -> list[dict]:
@@ -270,7 +307,7 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("phase", choices=("tune", "final", "table"))
+    p.add_argument("phase", choices=("tune", "final", "table", "teach"))
     p.add_argument("--drive", default="abstract", choices=("abstract", "planar", "wheels"))
     p.add_argument("--out", required=True)
     p.add_argument("--updates", type=int, default=500, help="x 2 environments = episodes")
@@ -297,10 +334,10 @@ def main(argv=None) -> int:
         for name, seeds in (("tuning", TUNING_SEEDS), ("final", final_seeds)):
             print(f"## {name} seeds {seeds}\n\n{table(out, seeds)}\n")
         return 0
-    seeds = TUNING_SEEDS if args.phase == "tune" else final_seeds
+    seeds = {"tune": TUNING_SEEDS, "final": final_seeds}.get(args.phase, TUNING_SEEDS + final_seeds)
     if args.seeds:
         subset = tuple(int(x) for x in args.seeds.split(","))
-        if not set(subset) <= set(seeds):
+        if not set(subset) <= set(seeds):  # (teach: the tuning and the final seeds)
             raise SystemExit(f"--seeds {args.seeds}: the {args.phase} seeds are {seeds}")
         seeds = subset
     episodes = args.episodes or (50 if args.phase == "tune" else 100)
@@ -309,8 +346,8 @@ def main(argv=None) -> int:
     tasks = []
     for scheme in schemes:
         if scheme in LEARNERS:
-            cands = list(CANDIDATES) if args.phase == "tune" else [chosen.get(scheme, "tuned")]
-            if args.phase == "tune" and args.candidates:
+            cands = [chosen.get(scheme, "tuned")] if args.phase == "final" else list(CANDIDATES)
+            if args.phase != "final" and args.candidates:
                 cands = [c for c in cands if c in args.candidates.split(",")]
         else:
             cands = ["reference"]
@@ -321,19 +358,24 @@ def main(argv=None) -> int:
                     n = episodes
                     if scheme == "planner" and args.planner_episodes:
                         n = args.planner_episodes
-                    tasks.append((scheme, cand, seed, args.drive, args.updates, n, str(path)))
+                    task_args = (scheme, cand, seed, args.drive, args.updates, n, str(path))
+                    tasks.append((*task_args, args.round))
     print(f"{len(tasks)} task(s) to run; chosen: {chosen}", flush=True)
     # the planner's evaluations are the longest tasks: start them first
     tasks.sort(key=lambda t: t[0] != "planner")
-    teach = sorted(
-        {
-            (args.drive, t[2], str(demos_path(out, args.drive, t[2])))
-            for t in tasks
-            if any("teacher" in x for x in CANDIDATES.get(t[1], []))
-        }
-    )
+    teach = set()
+    for t in tasks:
+        if t[0] in LEARNERS:
+            cfg = learner_config(args.round, t[0], t[1], args.drive, args.updates)
+            if cfg.teacher != "none":
+                base = cfg.model.get("planner", {}).get("base", "rule")
+                teach.add((args.drive, t[2], str(demos_path(out, args.drive, t[2], base)), base))
+    if args.phase == "teach":  # only the demonstrations (e.g. while the learner's code changes)
+        tasks = []
     with mp.get_context("spawn").Pool(args.workers) as pool:
-        for line in pool.imap_unordered(play_teacher, teach):  # before the runs that read them
+        for line in pool.imap_unordered(
+            play_teacher, sorted(teach)
+        ):  # before the runs that read them
             print(line, flush=True)
         for r in pool.imap_unordered(task, tasks):
             print(
