@@ -2,7 +2,7 @@
 
 Each speed-up of the update (docs/benchmarks.md, "The learner at the machine's speed") is taken
 only when it changes no result: the compiled monomial loops against the tensor ops, the input
-gradient through them against autograd's, Adam's multi-tensor step against its loop, an update's
+gradient through them against autograd's (and taken inside them against the GEMM), Adam's multi-tensor step against its loop, an update's
 rule prior computed once against once per epoch.
 """
 
@@ -61,6 +61,35 @@ def test_actor_input_gradient_is_autograds_bits(monkeypatch):
         grads.append([p.grad.clone() for p in actor.parameters()])
     assert all(torch.equal(x, y) for x, y in zip(*grads, strict=True))
     assert grads[0][1].abs().sum() > 0  # the input weights' gradient is there
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_fused_input_gradient_is_the_two_nodes_bits(dtype, monkeypatch):
+    """``dL/dm = dense^T g`` taken term by term inside the compiled loop (one node) is the
+    GEMM's value, then the same loop (two nodes): the default actor's every parameter gradient,
+    both ways, for a loss whose gradient has exact zeros and both signs."""
+    obs = torch.rand(500, 8, dtype=dtype)
+    obs[:, :3] = torch.randint(0, 2, (500, 3)).to(dtype)
+    used, grads = [], []
+    fused = lightcone.LightconeOfKron.apply
+
+    def two_nodes(kron, theta, engine, plan):
+        c = engine.constants(kron.device, kron.dtype)
+        mono = lightcone.ChunkProduct.apply(kron, c["gather"], c["chunks"])
+        return lightcone.LightconeExpectation.apply(mono, theta, engine, plan)
+
+    for apply in (fused, two_nodes):
+        monkeypatch.setattr(
+            lightcone.LightconeOfKron,
+            "apply",
+            staticmethod(lambda *a, f=apply: used.append(f) or f(*a)),
+        )
+        actor = QuantumActor(8, 8, input_weights=True, output_weights=True, seed=4).to(dtype)
+        (actor(obs).clamp(-0.5, 0.5) * torch.linspace(-1, 1, 8, dtype=dtype)).sum().backward()
+        grads.append([p.grad.clone() for p in actor.parameters()])
+    assert used == [fused, two_nodes]  # (each path ran once)
+    assert all(torch.equal(x, y) for x, y in zip(*grads, strict=True))
+    assert grads[0][1].abs().sum() > 0  # (the input weights' gradient went through it)
 
 
 def _plain_apply(kron, gather, chunks):

@@ -20,7 +20,7 @@ os.environ.setdefault("NUMBA_DISABLE_INTEL_SVML", "1")  # (as factory3d: no SVML
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["chunk_product", "chunk_product_grad"]
+__all__ = ["chunk_product", "chunk_product_grad", "chunk_product_grad_of_outputs"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -47,21 +47,46 @@ def chunk_product_grad(kron, gather, chunks, grad, out):
     pre = np.empty((max(chunks - 1, 1), b), dtype=kron.dtype)  # prefix products p_0 ... p_c
     g = np.empty(b, dtype=kron.dtype)
     for t in range(n):
-        r = gather[t]
-        for j in range(b):
-            pre[0, j] = kron[r, j]
-        for ch in range(1, chunks - 1):
-            r = gather[ch * n + t]
-            for j in range(b):
-                pre[ch, j] = pre[ch - 1, j] * kron[r, j]
         for j in range(b):
             g[j] = grad[t, j]
-        for ch in range(chunks - 1, 0, -1):
-            r = gather[ch * n + t]
-            for j in range(b):
-                out[r, j] += g[j] * pre[ch - 1, j]
-            for j in range(b):
-                g[j] = g[j] * kron[r, j]
-        r = gather[t]
+        _add_term_grad(kron, gather, chunks, n, t, g, pre, out)
+
+
+@numba.njit(cache=True, nogil=True)
+def chunk_product_grad_of_outputs(kron, gather, chunks, grad_out, term_output, coef, out):
+    """:func:`chunk_product_grad` for ``dL/dm_t = coef_t * grad_out[term_output_t]``: the
+    light cone's ``dense^T g`` for one parameter set, whose column ``t`` holds one entry that
+    can be nonzero (term ``t``'s coefficient, in its output's row), so the GEMM's value is that
+    one product (its others are exact zeros); taken per term here, never stored as (N, B)."""
+    n = gather.shape[0] // chunks
+    b = grad_out.shape[1]
+    pre = np.empty((max(chunks - 1, 1), b), dtype=kron.dtype)
+    g = np.empty(b, dtype=kron.dtype)
+    for t in range(n):
+        o, w = term_output[t], coef[t]
         for j in range(b):
-            out[r, j] += g[j]
+            g[j] = w * grad_out[o, j]
+        _add_term_grad(kron, gather, chunks, n, t, g, pre, out)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _add_term_grad(kron, gather, chunks, n, t, g, pre, out):
+    """Term ``t``'s share of ``dL/d kron`` for ``dL/dm_t = g`` (B,); ``g`` and ``pre`` are
+    scratch."""
+    b = g.shape[0]
+    r = gather[t]
+    for j in range(b):
+        pre[0, j] = kron[r, j]
+    for ch in range(1, chunks - 1):
+        r = gather[ch * n + t]
+        for j in range(b):
+            pre[ch, j] = pre[ch - 1, j] * kron[r, j]
+    for ch in range(chunks - 1, 0, -1):
+        r = gather[ch * n + t]
+        for j in range(b):
+            out[r, j] += g[j] * pre[ch - 1, j]
+        for j in range(b):
+            g[j] = g[j] * kron[r, j]
+    r = gather[t]
+    for j in range(b):
+        out[r, j] += g[j]

@@ -50,8 +50,9 @@ factor's gradient is the product of the path's other factors) to the rotation en
 the angles by the entries' own derivatives, which the forward's single GEMM of trig products
 already tabled (``dR/da = Rz Ry dRx/da`` and so on, linear in the same 27 products). Only when
 the input needs a gradient (trainable input weights) does ``dL/dm = T^T g`` continue: into the
-chunks' Kronecker products by :class:`ChunkProduct`'s own backward (the compiled loop's twin),
-then by autograd through the Kronecker products and the encoder. All of it is real arithmetic;
+chunks' Kronecker products by :class:`ChunkProduct`'s own backward (the compiled loop's twin;
+on the CPU with one parameter set, :class:`LightconeOfKron` takes ``T^T g`` term by term inside
+that loop, each term having one output), then by autograd through the Kronecker products and the encoder. All of it is real arithmetic;
 nothing is complex.
 
 Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
@@ -118,6 +119,15 @@ class Plan:
             coeff = v
         self.width = table.shape[1]
         self.dense = coeff.view(-1, engine.structure.n_terms)  # the last layer's layout
+        self._own: torch.Tensor | None = None
+
+    def own_coefficients(self, engine: LightconeEngine) -> torch.Tensor:
+        """(N,) each term's coefficient in its own output's row of ``dense`` (one parameter
+        set): the only entry of its column that can be nonzero."""
+        if self._own is None:
+            rows = engine.constants(self.dense.device, self.dense.dtype)["term_output"]
+            self._own = self.dense.gather(0, rows[None])[0].contiguous()
+        return self._own
 
     def backward(self, engine: LightconeEngine, grad_dense: torch.Tensor) -> torch.Tensor:
         """``dL/dtheta`` (S, P) from ``dL/d dense`` (S, n_out * N)."""
@@ -158,6 +168,46 @@ class LightconeExpectation(torch.autograd.Function):
             grad_dense = (g @ mono.T).view(plan.theta.shape[0], -1)  # (S, O * N)
             grad_theta = plan.backward(ctx.engine, grad_dense)
         return grad_mono, grad_theta, None, None
+
+
+class LightconeOfKron(torch.autograd.Function):
+    """:class:`ChunkProduct` then :class:`LightconeExpectation` as one node, for one parameter
+    set on the CPU, when the input needs a gradient: the backward's ``dL/dm = dense^T g`` is
+    each term's coefficient times its output's row of ``g`` (the GEMM's value: a column of
+    ``dense`` holds one entry that can be nonzero), taken term by term inside the compiled loop
+    that sends it on into the Kronecker products (:func:`kernels.chunk_product_grad_of_outputs`),
+    so no (N, B) gradient is made. The same bits as the two nodes."""
+
+    @staticmethod
+    def forward(ctx, kron, theta, engine: LightconeEngine, plan: Plan):
+        c = engine.constants(kron.device, kron.dtype)
+        mono = _chunk_product(kron, c["gather"], c["chunks"])
+        ctx.engine, ctx.plan = engine, plan
+        ctx.save_for_backward(kron, mono)
+        return (plan.dense @ mono).view(1, -1, mono.shape[1]).transpose(1, 2)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        kron, mono = ctx.saved_tensors
+        engine, plan = ctx.engine, ctx.plan
+        g = grad_out.transpose(1, 2).reshape(-1, mono.shape[1])  # (O, B), a view or a copy
+        grad_kron = grad_theta = None
+        if ctx.needs_input_grad[0]:
+            c = engine.constants(kron.device, kron.dtype)
+            grad_kron = kron.new_zeros(kron.shape)
+            kernels.chunk_product_grad_of_outputs(
+                kron.detach().contiguous().numpy(),
+                c["gather"].numpy(),
+                c["chunks"],
+                g.contiguous().numpy(),  # (the GEMM below takes g as it is: its sums' order)
+                c["term_output"].numpy(),
+                plan.own_coefficients(engine).numpy(),
+                grad_kron.numpy(),
+            )
+        if ctx.needs_input_grad[1]:
+            grad_theta = plan.backward(engine, (g @ mono.T).view(1, -1))
+        return grad_kron, grad_theta, None, None
 
 
 class ChunkProduct(torch.autograd.Function):
@@ -324,6 +374,7 @@ class LightconeEngine(PlanCache):
             "d": d,
             "shared_letters": st.letters[0] if same and chunks * width == n else None,
             "letters": letters.reshape(-1).to(device),
+            "term_output": torch.tensor(outputs, device=device),  # (N,) each term's output
             "gather": gather.reshape(-1).to(device),
         }
 
@@ -339,6 +390,17 @@ class LightconeEngine(PlanCache):
 
     def monomials(self, x: torch.Tensor) -> torch.Tensor:
         """Every term's ``prod_q r_q[P_t(q)]`` (N, B) of the encoded inputs ``x`` (B, n_inputs)."""
+        return self._products(self.chunk_krons(x))
+
+    def _products(self, kron: torch.Tensor) -> torch.Tensor:
+        c = self.constants(kron.device, kron.dtype)
+        if kron.requires_grad:
+            return ChunkProduct.apply(kron, c["gather"], c["chunks"])
+        return _chunk_product(kron, c["gather"], c["chunks"])
+
+    def chunk_krons(self, x: torch.Tensor) -> torch.Tensor:
+        """The chunks' Kronecker products of the letter rows (C * d^w, B): the monomials are
+        products of their rows."""
         c = self.constants(x.device, x.dtype)
         chunks, width, b = c["chunks"], c["width"], x.shape[0]
         rows = self.letter_rows(x)
@@ -353,16 +415,21 @@ class LightconeEngine(PlanCache):
             kron = (left[:, :, None] * right[:, None]).reshape(-1, b)
         else:
             kron = _kron(picked.unbind(1), 0, width).reshape(-1, b)  # (C * d^w, B)
-        if kron.requires_grad:
-            return ChunkProduct.apply(kron, c["gather"], chunks)
-        return _chunk_product(kron, c["gather"], chunks)
+        return kron
 
     def expectations(self, x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``<O>`` (S, B, n_out) for inputs ``x`` (B, n_inputs) and parameters ``theta`` (S, P)."""
-        mono = self.monomials(x)
+        kron = self.chunk_krons(x)
         plan = self.plan(theta)
-        if torch.is_grad_enabled() and (theta.requires_grad or mono.requires_grad):
-            return LightconeExpectation.apply(mono, theta, self, plan)
+        if torch.is_grad_enabled() and (theta.requires_grad or kron.requires_grad):
+            if (
+                kron.requires_grad
+                and _compiled(kron)
+                and plan.dense.shape[0] == self.structure.n_outputs
+            ):  # the input gradient in one compiled pass (one parameter set)
+                return LightconeOfKron.apply(kron, theta, self, plan)
+            return LightconeExpectation.apply(self._products(kron), theta, self, plan)
+        mono = self._products(kron)
         return (plan.dense @ mono).view(theta.shape[0], -1, x.shape[0]).transpose(1, 2)
 
 
