@@ -28,6 +28,10 @@ def test_train_without_config_gets_the_tuned_settings_of_the_scheme(tmp_path):
         assert cfg.model[scheme]["readout"] == "factored"
         # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget
         assert (cfg.teacher, cfg.demonstration_episodes) == ("planner", 15)
+        # round 4: the tuned rule as the prior and as the teacher's base policy
+        assert cfg.model[scheme]["prior"] == "rule_tuned"
+        assert cfg.model["planner"]["base"] == "rule_tuned"
+    assert load_config(CONFIG_DIR / "planner.toml").model["planner"].get("base", "rule") == "rule"
     paper = resolve_config(
         _train_args(tmp_path, "--scheme", "proposed", "--config", str(CONFIG_DIR / "paper.toml"))
     )

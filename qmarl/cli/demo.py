@@ -18,9 +18,10 @@ from qmarl.cli.evaluate import LABELS, evaluate_run
 from qmarl.config import default_config_path, load_config
 from qmarl.errors import QmarlError
 
-DEMO_UPDATES = 150  # x 2 environments = 300 training episodes: the budget at which the tuned
-# proposed beats the random walk over 5 seeds (docs/learning.md); its curve is still at the
-# random walk's level after 50-100 episodes, so a shorter demo would show a policy that loses
+DEMO_UPDATES = 100  # x 2 environments = 200 training episodes (its teacher plays 10 more): with
+# its rule prior and the teacher the tuned proposed is far above the random walk from its first
+# updates (docs/learning.md), and on a fresh clone the physics of every round it meets is
+# simulated the first time, so the demo's budget is what keeps it within a few minutes there
 SCHEMES = ("proposed", "comp4", "rule")
 
 

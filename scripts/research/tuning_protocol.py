@@ -69,10 +69,11 @@ ROUND3 = {
 # round 4: what the tuned rule (configs/rule.toml) knows, on top of each scheme's config as it is
 # (round 3's choice): as the residual policy's prior, as the teacher's base policy, or both
 # (docs/learning.md, "Round 4")
+# ("default" spelled out: round 3's choice, which the configs held when round 4 ran)
 ROUND4 = {
-    "default": [],
-    "prior_best": ['model.prior="rule_tuned"'],
-    "teacher_best": ['model.planner.base="rule_tuned"'],
+    "default": ['model.prior="rule"', 'model.planner.base="rule"'],
+    "prior_best": ['model.prior="rule_tuned"', 'model.planner.base="rule"'],
+    "teacher_best": ['model.prior="rule"', 'model.planner.base="rule_tuned"'],
     "best": ['model.prior="rule_tuned"', 'model.planner.base="rule_tuned"'],
 }
 ROUNDS = {
@@ -95,8 +96,10 @@ TUNING_SEEDS = (0, 1, 2)
 def candidate_sets(rnd: int, scheme: str, candidate: str) -> list[str]:
     """The ``--set`` overrides of ``candidate`` (round ``rnd``) on ``configs/<scheme>.toml``."""
     sets = list(ROUNDS[rnd][0][candidate])
-    if rnd <= 3 and scheme in QUANTUM_ACTORS:  # (those rounds ran before these options)
-        sets = [*QUANTUM_ACTOR_OFF, *sets]
+    if rnd <= 3:  # (those rounds ran before these options: the teacher's base was the rule)
+        sets = ['model.planner.base="rule"', *sets]
+        if scheme in QUANTUM_ACTORS:
+            sets = [*QUANTUM_ACTOR_OFF, *sets]
     return sets
 
 
