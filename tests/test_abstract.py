@@ -193,7 +193,9 @@ def test_cli_trains_evaluates_and_renders_the_abstract_factory(tmp_path, capsys)
     assert "rounds of the abstract factory" in capsys.readouterr().out
 
 
-def test_the_learner_tells_the_paper_observation_from_the_full_one_by_the_state_size(tmp_path):
+def test_the_learner_tells_the_paper_observation_from_the_full_one_by_the_state_size(
+    tmp_path, capsys
+):
     from qmarl.errors import ConfigError
     from qmarl.models.codec import FactoryLayout
 
@@ -207,9 +209,15 @@ def test_the_learner_tells_the_paper_observation_from_the_full_one_by_the_state_
     run = tmp_path / "paper_obs"
     argv = ["train", "--scheme", "proposed", "--drive", "abstract", "--updates", "1"]
     cfg = tmp_path / "paper_obs.toml"
-    cfg.write_text(
-        'extends = "%s"\n[env]\nobservation = "paper"\n'
-        % (Path(__file__).parents[1] / "configs" / "proposed.toml")
+    head = 'extends = "%s"\n[env]\nobservation = "paper"\n' % (
+        Path(__file__).parents[1] / "configs" / "proposed.toml"
     )
-    assert main([*argv, "--config", str(cfg), "--out", str(run), "--quiet"]) == 0
+    # the CLI default's tuned rule (prior and teacher's base) reads the precision: refused in a
+    # line that names the fix, before anything is written
+    cfg.write_text(head)
+    assert main([*argv, "--config", str(cfg), "--out", str(run), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "observation = 'paper'" in err and 'prior = "rule"' in err and "\n" not in err
+    cfg.write_text(head + '[model.proposed]\nprior = "rule"\n[model.planner]\nbase = "rule"\n')
+    assert main([*argv, "--config", str(cfg), "--out", str(run), "--quiet", "--force"]) == 0
     assert 'observation = "paper"' in (run / "config.toml").read_text()

@@ -335,6 +335,13 @@ def _rule(
     and ``configs/rule.toml`` sets the tuned ones."""
     n, o, st, a = sizes
     layout = FactoryLayout.from_sizes(n, o, a, st)
+    if not layout.full and (qc_below > 0 or qc_defects > 0 or fit_after_qc):
+        raise ConfigError(
+            "the rule's QC options (qc_below, qc_defects, fit_after_qc; the tuned rule's) read "
+            "the load's precision, which the paper's observation (observation = 'paper') does "
+            "not hold: with it use the rule's defaults (prior = \"rule\", and the planner's "
+            'base = "rule" for its teacher)'
+        )
     return (
         RuleActor(
             layout,
