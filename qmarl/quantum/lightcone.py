@@ -52,8 +52,8 @@ already tabled (``dR/da = Rz Ry dRx/da`` and so on, linear in the same 27 produc
 the input needs a gradient (trainable input weights) does ``dL/dm = T^T g`` continue: into the
 chunks' Kronecker products by :class:`ChunkProduct`'s own backward (the compiled loop's twin;
 on the CPU with one parameter set, :class:`LightconeOfKron` takes ``T^T g`` term by term inside
-that loop, each term having one output), then by autograd through the Kronecker products and the encoder. All of it is real arithmetic;
-nothing is complex.
+that loop, each term having one output), then by autograd through the Kronecker products and
+the encoder. All of it is real arithmetic; nothing is complex.
 
 Everything that depends on ``theta`` alone is a :class:`Plan`, cached while ``theta``'s values
 are unchanged (compared by value, as the adjoint path's plan).
