@@ -21,14 +21,16 @@ sysdeps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
 	fi
 
+# --no-compile: no byte-compiling of every installed module (torch's alone are thousands, 45 s
+# of an 80 s install here); Python compiles the ones a command imports, once, when it imports them
 $(CORE_STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e .
+	$(BIN)/python -m pip install -q --no-compile -c constraints.txt -e .
 	touch $(CORE_STAMP)
 
 $(STAMP): $(CORE_STAMP)
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev,distributed,serve,rl]"
+	$(BIN)/python -m pip install -q --no-compile -c constraints.txt -e ".[dev,distributed,serve,rl]"
 	touch $(STAMP)
 
 demo: install-core

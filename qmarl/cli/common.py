@@ -68,6 +68,27 @@ def resolve_env(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def compile_physics(cfg: TrainConfig) -> None:
+    """Compile the fleet controller's kernels in this process, before it forks workers.
+
+    The kernels are Numba functions compiled on their first call and cached on disk beside
+    their modules; on a fresh clone that takes about 13 s per process. Worker processes forked
+    at once (the teacher's, the environments', a demo's references) would each compile them
+    at the same time on the same cores. One round simulated here, with the physics cache off
+    so that it always drives, compiles them once and the forks inherit them (a spawned worker
+    reads them from the disk cache). No result depends on it: the round is thrown away with
+    its environment.
+    """
+    if cfg.env.get("drive") == "abstract":  # (no physics)
+        return
+    env = env_factory(cfg, physics_cache="off")()
+    try:
+        env.reset(seed=0)
+        env.step(dict.fromkeys(env.agents, 0))
+    finally:
+        env.close()
+
+
 def log_physics(show: bool) -> None:
     """Show the factory's INFO lines on stderr (each environment says at close how many of its
     rounds were simulated and how many came from the physics cache: how, never what, so they

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import qmarl
 from qmarl.cli import render
-from qmarl.cli.common import env_factory, resolve_env
+from qmarl.cli.common import compile_physics, env_factory, resolve_env
 from qmarl.cli.evaluate import LABELS, evaluate_run
 from qmarl.config import default_config_path, load_config
 from qmarl.errors import QmarlError
@@ -99,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         f"on {cfg.scenario}{teacher} -> {out / 'proposed'}; meanwhile train comp4 and rule "
         f"(1 update each) and evaluate them on {args.eval_episodes} held-out episodes"
     )
+    compile_physics(cfg)  # (before the forks: every process would compile them at once)
     with mp.get_context("fork").Pool(1) as pool:
         pending = pool.map_async(_train_and_evaluate, refs)
         trainer = Trainer(cfg, env_factory(cfg), out=out / "proposed")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from qmarl.cli.common import (
     add_physics_cache_flag,
+    compile_physics,
     env_factory,
     log_physics,
     physics_cache_kwargs,
@@ -171,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
         extra["debug_replay"] = True
     extra |= cache
     log_physics(not args.quiet)
+    if cfg.workers or cfg.teacher != "none":  # (processes forked: compile the kernels first)
+        compile_physics(cfg)
     trainer = Trainer(cfg, env_factory(cfg, **extra), out=args.out, progress=not args.quiet)
     rows = trainer.train(resume=args.resume, force=args.force)
     t = trainer.timing
