@@ -58,12 +58,14 @@ def _train_and_evaluate(task) -> dict:
 def run(args: argparse.Namespace) -> int:
     import multiprocessing as mp
     import os
+    import time
 
     import mujoco  # (qmarl.cli.main imported factory3d first: the GL backend is chosen)
     import numpy
     import torch
 
     import factory3d
+    from qmarl.learn.teacher import demonstrations
     from qmarl.learn.trainer import Trainer  # (torch, as above: when it runs, not for --help)
 
     if args.updates < 1 or args.eval_episodes < 1:
@@ -100,10 +102,17 @@ def run(args: argparse.Namespace) -> int:
         f"(1 update each) and evaluate them on {args.eval_episodes} held-out episodes"
     )
     compile_physics(cfg)  # (before the forks: every process would compile them at once)
+    # the teacher's episodes first, on every core (their processes would share the cores with
+    # the references'); the run reads them back from its folder
+    t0 = time.perf_counter()
+    if cfg.teacher != "none":
+        demonstrations(cfg, env_factory(cfg), out / "proposed" / "teacher.npz", progress=True)
+    teacher_s = time.perf_counter() - t0
     with mp.get_context("fork").Pool(1) as pool:
         pending = pool.map_async(_train_and_evaluate, refs)
         trainer = Trainer(cfg, env_factory(cfg), out=out / "proposed")
         trainer.train(force=True)
+        trainer.timing["teacher"] += teacher_s
         print("time " + ", ".join(f"{k} {v:.1f} s" for k, v in trainer.timing.items()))
         print(f"\n== evaluate proposed on {args.eval_episodes} held-out episodes")
         results = {
