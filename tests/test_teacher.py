@@ -252,3 +252,44 @@ def quiet(*args):
 def test_bad_teacher_options_name_their_key(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         config(**kw)
+
+
+def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():
+    """Kickstarting's actor loss takes the update's batch and the cloning minibatch in one call
+    of the actor (losses.ActorLoss._logits): the logits and the loss's gradient are the two
+    separate passes' to float rounding."""
+    from qmarl.config import apply_overrides, default_config_path, load_config
+    from qmarl.learn.losses import ActorLoss
+    from qmarl.learn.teacher import cloning_loss_of_logits, demo_prior, minibatch
+    from qmarl.run.envpool import env_sizes
+
+    cfg = apply_overrides(load_config(default_config_path("proposed")), ['env.drive="abstract"'])
+    env = env_fn()
+    sizes = env_sizes(env)
+    env.close()
+    actor, _, _ = build_models(cfg, sizes)
+    rng = np.random.default_rng(0)
+    obs = torch.as_tensor(rng.random((360, sizes[1])), dtype=torch.float32)
+    dobs = torch.as_tensor(rng.random((900, sizes[1])), dtype=torch.float32)
+    dact = torch.as_tensor(rng.integers(0, sizes[3], 900))
+    loss = ActorLoss(cfg, actor, None, demos=(dobs, dact), gen=torch.Generator().manual_seed(1))
+    demos = minibatch(loss.demos, 256, torch.Generator().manual_seed(2))
+    prior = demo_prior(actor, obs)
+    assert prior is not None  # (the default actor has the rule as a prior)
+
+    def grads(one_pass: bool):
+        actor.zero_grad()
+        if one_pass:
+            logits, demo_logits = loss._logits(obs, prior, demos)
+        else:
+            logits, demo_logits = actor(obs, prior=prior), actor(demos[0], prior=demos[2])
+        total = logits.square().mean() + cloning_loss_of_logits(demo_logits, demos[1])
+        total.backward()
+        return logits, demo_logits, [p.grad.clone() for p in actor.parameters()]
+
+    one, two = grads(True), grads(False)
+    for a, b in zip(one[:2], two[:2], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(one[2], two[2], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    assert any(g.abs().max() > 0 for g in one[2])

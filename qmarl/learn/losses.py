@@ -18,7 +18,7 @@ import torch
 
 from qmarl.config import TrainConfig
 from qmarl.learn.advantage import factor_advantages, factor_log_probs, td_errors
-from qmarl.learn.teacher import cloning_loss, demo_prior, minibatch
+from qmarl.learn.teacher import cloning_loss_of_logits, demo_prior, minibatch
 
 __all__ = ["ActorLoss", "CriticLoss"]
 
@@ -81,7 +81,10 @@ class ActorLoss:
         obs = b["obs"].reshape(t * k * n, o)
         if b["obs"] is not self._obs:  # a new batch: its rule prior once for all its epochs
             self._obs, self._prior = b["obs"], demo_prior(self.actor, obs)
-        logits = self.actor(obs) if self._prior is None else self.actor(obs, prior=self._prior)
+        demos = None
+        if cfg.teacher_weight > 0 and self.demos is not None:  # kickstarting (qmarl.learn.teacher)
+            demos = minibatch(self.demos, cfg.teacher_batch, self.gen)
+        logits, demo_logits = self._logits(obs, self._prior, demos)
         log_pi = torch.log_softmax(logits, dim=-1)
         actions = b["actions"].reshape(-1).long()
         if factored:
@@ -103,7 +106,20 @@ class ActorLoss:
         entropy = -(log_pi.exp() * log_pi).sum(dim=-1).mean()
         if cfg.entropy_coef > 0:
             actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
-        if cfg.teacher_weight > 0 and self.demos is not None:  # kickstarting (qmarl.learn.teacher)
-            batch = minibatch(self.demos, cfg.teacher_batch, self.gen)
-            actor_loss = actor_loss + cfg.teacher_weight * cloning_loss(self.actor, *batch) * t * n
+        if demos is not None:
+            bc = cloning_loss_of_logits(demo_logits, demos[1])
+            actor_loss = actor_loss + cfg.teacher_weight * bc * t * n
         return actor_loss, entropy, old_logp
+
+    def _logits(self, obs, prior, demos):
+        """The actor's logits of the batch's observations and of the demonstrations' minibatch
+        (None without one), from one forward pass over both: the actor's cost is mostly per
+        call, not per row (docs/benchmarks.md)."""
+        if demos is None:
+            return (self.actor(obs) if prior is None else self.actor(obs, prior=prior)), None
+        both = torch.cat([obs, demos[0]])
+        if prior is None:
+            logits = self.actor(both)
+        else:
+            logits = self.actor(both, prior=torch.cat([prior, demos[2]]))
+        return logits[: len(obs)], logits[len(obs) :]

@@ -66,6 +66,7 @@ __all__ = [
     "Demonstrations",
     "cache_key",
     "cloning_loss",
+    "cloning_loss_of_logits",
     "default_cache_dir",
     "demonstrations",
     "resolve_cache_dir",
@@ -363,9 +364,12 @@ def cloning_loss(
 ) -> torch.Tensor:
     """``L_BC = -mean log pi(a* | z)`` (eq. BC of the module docstring) on a batch; ``prior``:
     the rule prior of ``obs`` (:func:`demo_prior`), for an actor that has one."""
-    logits = actor(obs) if prior is None else actor(obs, prior=prior)
-    log_pi = torch.log_softmax(logits, dim=-1)
-    return -log_pi.gather(1, actions[:, None]).mean()
+    return cloning_loss_of_logits(actor(obs) if prior is None else actor(obs, prior=prior), actions)
+
+
+def cloning_loss_of_logits(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """``L_BC`` (eq. BC) from the actor's logits of the demonstrations' observations."""
+    return -torch.log_softmax(logits, dim=-1).gather(1, actions[:, None]).mean()
 
 
 def demo_prior(actor: torch.nn.Module, obs: torch.Tensor) -> torch.Tensor | None:
@@ -385,7 +389,7 @@ def pretrain(actor, demos: Demonstrations, cfg: TrainConfig, gen: torch.Generato
     demonstrations whose greedy action the actor now agrees with."""
     obs = torch.as_tensor(demos.obs, device=cfg.device)
     actions = torch.as_tensor(demos.actions, device=cfg.device)
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, foreach=True)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, foreach=False)
     tensors = (obs, actions, demo_prior(actor, obs))
     with torch.no_grad():
         before = cloning_loss(actor, *tensors).item()

@@ -366,17 +366,19 @@ class Trainer:
 
 
 def _optimizers(cfg: TrainConfig, actor, critic):
-    """Adam for the actor (None when it has no parameters) and the critic (None without one)."""
+    """Adam for the actor (None when it has no parameters) and the critic (None without one):
+    the per-tensor step, the multi-tensor step's bits (tests/test_same_bits.py) and faster for
+    a few small tensors."""
     opt_a = (
         torch.optim.Adam(
-            actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay, foreach=True
+            actor.parameters(), lr=cfg.actor_lr, weight_decay=cfg.weight_decay, foreach=False
         )
         if count_parameters(actor)
         else None
     )
     opt_c = (
         torch.optim.Adam(
-            critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay, foreach=True
+            critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.weight_decay, foreach=False
         )
         if critic is not None
         else None
