@@ -145,3 +145,29 @@ def test_a_subcommand_that_imports_mujoco_first_still_gets_the_gl_backend():
     assert res["code"] == 0
     assert res["backend"] in ("egl", "osmesa")
     assert res["seen"] == [res["backend"]]
+
+
+_COMPILE = """
+import json, os, sqlite3, sys
+import factory3d
+from factory3d.fleet import tick
+from qmarl.cli.common import compile_physics
+from qmarl.config import TrainConfig
+before = len(tick.track.signatures)
+compile_physics(TrainConfig(env={"drive": "planar", "episode_rounds": 2}))
+path = os.environ["QMARL_PHYSICS_CACHE"]
+rows = sqlite3.connect(path).execute("SELECT COUNT(*) FROM rounds").fetchone()[0] if os.path.exists(path) else 0
+print(json.dumps({"before": before, "after": len(tick.track.signatures), "rows": rows}))
+"""
+
+
+def test_the_kernels_are_compiled_before_the_forks_and_nothing_is_cached(tmp_path):
+    """``compile_physics`` (called by ``qmarl train`` and ``qmarl demo`` before they fork
+    workers) drives one round in this process, so the kernels are compiled here once; with the
+    physics cache off, so the cache it would otherwise fill gets no row."""
+    env = os.environ | {"QMARL_PHYSICS_CACHE": str(tmp_path / "rounds.sqlite")}
+    out = subprocess.run([sys.executable, "-c", _COMPILE], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    facts = json.loads(out.stdout.splitlines()[-1])
+    assert facts["before"] == 0 and facts["after"] >= 1
+    assert facts["rows"] == 0
