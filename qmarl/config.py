@@ -124,6 +124,10 @@ class TrainConfig:
     teacher_weight: float = 0.0
     """weight of the cloning loss added to the actor loss in every update (0: pre-training
     only), scaled like the actor loss by the rounds and agents of one episode"""
+    teacher_dagger: int = 0
+    """DAgger (:mod:`qmarl.learn.dagger`): episodes the actor plays on its own, spread evenly
+    over the updates, every state it visits labelled with the teacher's choice and added to the
+    demonstrations (needs ``teacher_weight`` > 0); 0: none"""
     teacher_demos: str = ""
     """a demonstrations file several runs share (played and written when absent, refused when it
     was made for another env, planner or seed); empty: ``teacher.npz`` in the run directory"""
@@ -200,6 +204,12 @@ class TrainConfig:
             bad("teacher", f"must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.teacher != "none" and not SCHEMES[self.scheme].learns:
             bad("teacher", f"scheme {self.scheme} does not learn: it has nothing to clone into")
+        if self.teacher_dagger and (self.teacher == "none" or self.teacher_weight <= 0):
+            bad(
+                "teacher_dagger",
+                "labels the actor's states for kickstarting: needs a teacher "
+                "and teacher_weight > 0",
+            )
         if self.backend not in ("local", "ray"):
             bad("backend", f"must be local or ray, got {self.backend!r}")
         if self.backend == "ray" and self.workers < 1:
@@ -229,6 +239,7 @@ class TrainConfig:
             "teacher_steps",
             "teacher_batch",
             "teacher_workers",
+            "teacher_dagger",
         ):
             if getattr(self, key) < 0:
                 bad(key, f"must be >= 0, got {getattr(self, key)}")

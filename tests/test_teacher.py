@@ -293,3 +293,71 @@ def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():
     for a, b in zip(one[2], two[2], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
     assert any(g.abs().max() > 0 for g in one[2])
+
+
+def test_dagger_spreads_its_episodes_evenly_over_the_updates():
+    from qmarl.learn.dagger import dagger_updates
+
+    assert dagger_updates(4, 2) == [0, 2]
+    assert dagger_updates(500, 4) == [99, 199, 299, 399]
+    assert dagger_updates(3, 5) == [0, 1]  # (more episodes than updates: one per update at most)
+    assert dagger_updates(10, 0) == []
+
+
+def test_dagger_labels_the_actors_own_states_with_the_planners_choices(tmp_path):
+    """``teacher_dagger`` episodes: the actor drives, the planner labels every state it visits,
+    the labels join the kickstarting batch; a run stopped and resumed keeps them (the same
+    metrics.csv bytes as one that was not)."""
+    from dataclasses import replace
+
+    from qmarl.learn.teacher import _planner_policy
+
+    cfg = config(
+        updates=4,
+        teacher_weight=1.0,
+        teacher_batch=16,
+        teacher_dagger=2,
+        model={"comp2": {"prior": "rule"}},  # (the defaults' residual policy: its prior too)
+    )
+    t = Trainer(cfg, env_fn, out=tmp_path / "a", log=quiet, progress=False)
+    t.train(force=True)
+    n, rounds = 6, ENV["episode_rounds"]
+    own = cfg.demonstration_episodes * rounds * n
+    assert len(t.actor_loss.demos[0]) == len(t.actor_loss.demos[1]) == own + 2 * rounds * n
+    assert len(t.actor_loss.demos[2]) == own + 2 * rounds * n  # (the rule prior of each)
+    # the first label of iteration 1 is what a fresh planner of that iteration chooses in the
+    # state its episode was reset to
+    with EnvPool(env_fn, 1, 0) as pool:
+        planner = _planner_policy(replace(cfg, seed=cfg.seed * 1009 + 1), pool.sizes).actor
+        seed = TEACHER_SEED_OFFSET + cfg.seed * 1009 + cfg.demonstration_episodes + 1
+        obs, _ = pool.reset([seed])
+        first = planner.plan(pool.local_envs()[0], obs.reshape(n, -1))
+    np.testing.assert_array_equal(t.dagger.labels[1][:n], first)
+    np.testing.assert_array_equal(t.dagger.obs[1][:n], obs.reshape(n, -1))
+
+    class StopAfterTwo:
+        def on_train_start(self, trainer, start):
+            pass
+
+        def on_update_end(self, trainer, update, row):
+            if update == 1:
+                trainer._stop_signal = "test"
+
+        def on_train_end(self, trainer, rows):
+            pass
+
+    stopped = Trainer(cfg, env_fn, out=tmp_path / "b", log=quiet, progress=False)
+    stopped.callbacks.append(StopAfterTwo())
+    assert len(stopped.train(force=True)) == 2
+    resumed = Trainer(cfg, env_fn, out=tmp_path / "b", log=quiet, progress=False)
+    resumed.train(resume=True)
+    assert len(resumed.dagger.obs) == 2
+    a, b = ((tmp_path / d / "metrics.csv").read_text() for d in "ab")
+    assert a == b
+
+
+def test_dagger_needs_a_teacher_and_its_weight():
+    with pytest.raises(ConfigError, match="teacher_dagger"):
+        config(teacher_weight=0.0, teacher_dagger=2)
+    with pytest.raises(ConfigError, match="teacher_dagger"):
+        config(teacher="none", teacher_dagger=2)

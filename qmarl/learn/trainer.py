@@ -28,6 +28,7 @@ from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
 from qmarl.learn.advantage import gae, td_errors
 from qmarl.learn.callbacks import Callback
+from qmarl.learn.dagger import DAgger
 from qmarl.learn.losses import ActorLoss, CriticLoss
 from qmarl.learn.teacher import demonstrations
 from qmarl.learn.teacher import pretrain as pretrain_on_teacher
@@ -79,6 +80,8 @@ class Trainer:
         self.actor_loss: ActorLoss | None = None
         # seconds by phase (how, never what: printed and logged, never in metrics.csv)
         self.timing = dict.fromkeys(PHASES, 0.0)
+        self.dagger: DAgger | None = None  # (teacher_dagger: qmarl.learn.dagger)
+        self._restored: dict = {}  # the checkpoint a resumed run started from
 
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
@@ -105,6 +108,10 @@ class Trainer:
                     t0 = time.perf_counter()
                     losses = self._update(batch, update)
                     self.timing["update"] += time.perf_counter() - t0
+                    if self.dagger is not None:  # (before the checkpoint: it keeps the labels)
+                        t0 = time.perf_counter()
+                        if self.dagger.after_update(self, update):
+                            self.timing["teacher"] += time.perf_counter() - t0
                     if self.target is not None and (update + 1) % cfg.target_update == 0:
                         self.target.load_state_dict(self.critic.state_dict())
                     row = _row(update, cfg.envs, batch, infos, losses)
@@ -119,6 +126,8 @@ class Trainer:
                         break
             finally:
                 self._restore_signal_handlers(handlers)
+                if self.dagger is not None:
+                    self.dagger.close()
                 if board is not None:
                     board.close()
             if self.run is not None:
@@ -151,6 +160,9 @@ class Trainer:
         self.demos = self._teacher(pretrain=start == 0)
         self.critic_loss = CriticLoss(cfg, self.critic, self.target)
         self.actor_loss = ActorLoss(cfg, self.actor, self.layout, self.demos, self.gen)
+        self.dagger = DAgger(cfg, self.env_fn) if cfg.teacher_dagger else None
+        if self.dagger is not None and start:
+            self.dagger.restore(self, self._restored.get("dagger"))
         return start, rows
 
     def _teacher(self, pretrain: bool):
@@ -313,6 +325,7 @@ class Trainer:
                 "opt_actor": None if opt_a is None else opt_a.state_dict(),
                 "opt_critic": None if opt_c is None else opt_c.state_dict(),
                 "generator": gen.get_state(),
+                "dagger": None if self.dagger is None else self.dagger.state(),
             }
         )
 
@@ -323,6 +336,7 @@ class Trainer:
         opt_a, opt_c = self.opt_actor, self.opt_critic
         path = self.run.checkpoint
         state = self.run.load_checkpoint()
+        self._restored = state
         check_checkpoint(state, path, self.cfg.scheme, self.pool.sizes)
         for key, value in resume_config(self.cfg, state, path).items():
             setattr(self.cfg, key, value)  # (before config.toml and the teacher read them)
