@@ -22,7 +22,9 @@ reproduces the first round (its final seeds 30-34). ``--round 3`` measures the q
 named options (trainable input and output scaling, data re-uploading) against round 2's choice
 ``teach3``, each paired against it on the same seeds and episodes (final seeds 60-64).
 ``--round 4`` gives each scheme's config as it is (``default``, round 3's choice) what the tuned
-rule knows: as its prior, as its teacher's base policy, or both (final seeds 70-74). Phase
+rule knows: as its prior, as its teacher's base policy, or both (final seeds 70-74). ``--round 5``
+measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior against round 4's
+``best`` (final seeds 80-84). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -76,13 +78,25 @@ ROUND4 = {
     "teacher_best": ['model.prior="rule"', 'model.planner.base="rule_tuned"'],
     "best": ['model.prior="rule_tuned"', 'model.planner.base="rule_tuned"'],
 }
+# round 5: DAgger with the planner (its labels on 25 greedy episodes of the actor's own, spread
+# over the run and taken out of the budget) and a sharper prior (prior_weight 6: the sampled
+# policy nearer the tuned rule), alone and together, on top of round 4's choice (docs/learning.md,
+# "Round 5"); round 4's best spelled out, so the round runs as it ran whatever the configs hold
+BEST4 = ['model.prior="rule_tuned"', 'model.planner.base="rule_tuned"', "model.prior_weight=3.0"]
+ROUND5 = {
+    "best": [*BEST4, "train.teacher_dagger=0"],
+    "dagger": [*BEST4, "train.teacher_dagger=25"],
+    "sharp": [*BEST4, "train.teacher_dagger=0", "model.prior_weight=6.0"],
+    "dagger_sharp": [*BEST4, "train.teacher_dagger=25", "model.prior_weight=6.0"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
     3: (ROUND3, (60, 61, 62, 63, 64)),
     4: (ROUND4, (70, 71, 72, 73, 74)),
+    5: (ROUND5, (80, 81, 82, 83, 84)),
 }
-BASELINES = {3: "teach3", 4: "default"}  # a round's candidate every other one is paired against
+BASELINES = {3: "teach3", 4: "default", 5: "best"}  # a round's candidate every other one is paired against
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
@@ -130,8 +144,8 @@ def task(args) -> dict:
     if scheme in LEARNERS:
         cfg = learner_config(rnd, scheme, candidate, drive, updates)
         cfg.seed = seed
-        if cfg.teacher != "none":  # the teacher's episodes count in the budget
-            cfg.updates -= cfg.teacher_episodes // cfg.envs
+        if cfg.teacher != "none":  # the teacher's episodes (and DAgger's) count in the budget
+            cfg.updates -= (cfg.teacher_episodes + cfg.teacher_dagger) // cfg.envs
             base = cfg.model.get("planner", {}).get("base", "rule")
             cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, base))
             cfg.teacher_workers = 1
