@@ -145,7 +145,9 @@ def task(args) -> dict:
         cfg = learner_config(rnd, scheme, candidate, drive, updates)
         cfg.seed = seed
         if cfg.teacher != "none":  # the teacher's episodes (and DAgger's) count in the budget
+            teacher_episodes = cfg.demonstration_episodes  # (as each round had them)
             cfg.updates -= (cfg.teacher_episodes + cfg.teacher_dagger) // cfg.envs
+            cfg.teacher_episodes = teacher_episodes  # (DAgger's share leaves the teacher's as is)
             base = cfg.model.get("planner", {}).get("base", "rule")
             cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, base))
             cfg.teacher_workers = 1
