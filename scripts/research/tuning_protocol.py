@@ -96,7 +96,8 @@ ROUNDS = {
     4: (ROUND4, (70, 71, 72, 73, 74)),
     5: (ROUND5, (80, 81, 82, 83, 84)),
 }
-BASELINES = {3: "teach3", 4: "default", 5: "best"}  # a round's candidate every other one is paired against
+# a round's candidate every other one is paired against
+BASELINES = {3: "teach3", 4: "default", 5: "best"}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
