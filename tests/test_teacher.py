@@ -287,7 +287,12 @@ def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():
         total.backward()
         return logits, demo_logits, [p.grad.clone() for p in actor.parameters()]
 
-    one, two = grads(True), grads(False)
+    calls = []
+    hook = actor.register_forward_hook(lambda *a: calls.append(1))
+    one = grads(True)
+    assert len(calls) == 1  # (one call of the actor for both batches)
+    hook.remove()
+    two = grads(False)
     for a, b in zip(one[:2], two[:2], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     for a, b in zip(one[2], two[2], strict=True):
@@ -329,7 +334,7 @@ def test_dagger_labels_the_actors_own_states_with_the_planners_choices(tmp_path)
     # state its episode was reset to
     with EnvPool(env_fn, 1, 0) as pool:
         planner = _planner_policy(replace(cfg, seed=cfg.seed * 1009 + 1), pool.sizes).actor
-        seed = TEACHER_SEED_OFFSET + cfg.seed * 1009 + cfg.demonstration_episodes + 1
+        seed = teacher.teacher_seed(cfg, cfg.demonstration_episodes + 1)
         obs, _ = pool.reset([seed])
         first = planner.plan(pool.local_envs()[0], obs.reshape(n, -1))
     np.testing.assert_array_equal(t.dagger.labels[1][:n], first)

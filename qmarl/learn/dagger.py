@@ -13,7 +13,7 @@ demonstrations, so the kickstarting loss (``teacher_weight``) clones the aggrega
 
     D_i = D_0 + {(z^n_t, a^n_*(s_t)) : s_t visited by pi_theta_i}                       (DAgger)
 
-The episodes are reset with seeds after the teacher's own (``TEACHER_SEED_OFFSET``), never a
+The episodes are reset with seeds after the teacher's own (:func:`~qmarl.learn.teacher.teacher_seed`), never a
 training or evaluation seed; the planner of iteration ``i`` is fresh from the run's seed and
 ``i``, so a run stays a pure function of its config and seed. The labels are kept in the
 checkpoint, so a resumed run goes on with the aggregate of an uninterrupted one.
@@ -26,7 +26,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from qmarl.learn.teacher import TEACHER_SEED_OFFSET, _planner_policy, demo_prior
+from qmarl.learn.teacher import _planner_policy, demo_prior, teacher_seed
 from qmarl.run.envpool import EnvPool
 from qmarl.run.rollout import Policy, rollout
 
@@ -55,11 +55,7 @@ class DAgger:
         trainer's kickstarting batch. Returns whether it played."""
         if update not in self.at:
             return False
-        i = len(self.obs)
-        obs, labels = self._episode(trainer.actor, i)
-        self.obs.append(obs)
-        self.labels.append(labels)
-        self._add(trainer, obs, labels)
+        self._add(trainer, *self._episode(trainer.actor, len(self.obs)))
         return True
 
     def _episode(self, actor, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +72,7 @@ class DAgger:
             labels.append(np.asarray(planner.plan(env, flat.reshape(pool.n_agents, -1))))
             return learner.act(flat, greedy=True)
 
-        seed = TEACHER_SEED_OFFSET + cfg.seed * 1009 + cfg.demonstration_episodes + i
+        seed = teacher_seed(cfg, cfg.demonstration_episodes + i)
         was_training = actor.training
         actor.eval()
         try:
@@ -86,6 +82,9 @@ class DAgger:
         return ep.stacked("obs").reshape(-1, pool.obs_dim), np.concatenate(labels)
 
     def _add(self, trainer, obs: np.ndarray, labels: np.ndarray) -> None:
+        """Keep an iteration's labels and add them to the trainer's kickstarting batch."""
+        self.obs.append(obs)
+        self.labels.append(labels)
         loss = trainer.actor_loss
         dev = self.cfg.device
         o = torch.as_tensor(obs, dtype=loss.demos[0].dtype, device=dev)
@@ -106,10 +105,7 @@ class DAgger:
     def restore(self, trainer, state: dict | None) -> None:
         """The labels of a checkpoint's iterations, added to the trainer's kickstarting batch."""
         for o, a in zip((state or {}).get("obs", []), (state or {}).get("labels", []), strict=True):
-            o, a = np.asarray(o), np.asarray(a)
-            self.obs.append(o)
-            self.labels.append(a)
-            self._add(trainer, o, a)
+            self._add(trainer, np.asarray(o), np.asarray(a))
 
     def close(self) -> None:
         if self.pool is not None:

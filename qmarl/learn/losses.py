@@ -115,11 +115,9 @@ class ActorLoss:
         """The actor's logits of the batch's observations and of the demonstrations' minibatch
         (None without one), from one forward pass over both: the actor's cost is mostly per
         call, not per row (docs/benchmarks.md)."""
-        if demos is None:
-            return (self.actor(obs) if prior is None else self.actor(obs, prior=prior)), None
-        both = torch.cat([obs, demos[0]])
-        if prior is None:
-            logits = self.actor(both)
-        else:
-            logits = self.actor(both, prior=torch.cat([prior, demos[2]]))
-        return logits[: len(obs)], logits[len(obs) :]
+        n = len(obs)
+        if demos is not None:
+            obs = torch.cat([obs, demos[0]])
+            prior = None if prior is None else torch.cat([prior, demos[2]])
+        logits = self.actor(obs) if prior is None else self.actor(obs, prior=prior)
+        return logits[:n], (logits[n:] if demos is not None else None)

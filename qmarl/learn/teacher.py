@@ -96,9 +96,15 @@ class Demonstrations:
     """what they were made of: env, planner options, seeds (checked when read back)"""
 
 
+def teacher_seed(cfg: TrainConfig, e: int) -> int:
+    """The reset seed of the run's ``e``-th teacher episode (its demonstrations, then DAgger's
+    episodes after them): never a training or evaluation seed."""
+    return TEACHER_SEED_OFFSET + cfg.seed * 1009 + e
+
+
 def teacher_meta(cfg: TrainConfig) -> dict:
     """The inputs the demonstrations of ``cfg`` are a function of."""
-    seeds = [TEACHER_SEED_OFFSET + cfg.seed * 1009 + e for e in range(cfg.demonstration_episodes)]
+    seeds = [teacher_seed(cfg, e) for e in range(cfg.demonstration_episodes)]
     planner = get_scheme("planner").resolve(cfg.model.get("planner", {}))
     env = {k: v for k, v in cfg.env.items() if k != "physics_cache"}
     return {

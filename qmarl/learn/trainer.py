@@ -81,7 +81,7 @@ class Trainer:
         # seconds by phase (how, never what: printed and logged, never in metrics.csv)
         self.timing = dict.fromkeys(PHASES, 0.0)
         self.dagger: DAgger | None = None  # (teacher_dagger: qmarl.learn.dagger)
-        self._restored: dict = {}  # the checkpoint a resumed run started from
+        self._dagger_state: dict | None = None  # DAgger's labels in the checkpoint resumed from
 
     # -- the loop --------------------------------------------------------------------------
     def train(self, resume: bool = False, force: bool = False) -> list[dict]:
@@ -162,7 +162,7 @@ class Trainer:
         self.actor_loss = ActorLoss(cfg, self.actor, self.layout, self.demos, self.gen)
         self.dagger = DAgger(cfg, self.env_fn) if cfg.teacher_dagger else None
         if self.dagger is not None and start:
-            self.dagger.restore(self, self._restored.get("dagger"))
+            self.dagger.restore(self, self._dagger_state)
         return start, rows
 
     def _teacher(self, pretrain: bool):
@@ -336,7 +336,7 @@ class Trainer:
         opt_a, opt_c = self.opt_actor, self.opt_critic
         path = self.run.checkpoint
         state = self.run.load_checkpoint()
-        self._restored = state
+        self._dagger_state = state.get("dagger")
         check_checkpoint(state, path, self.cfg.scheme, self.pool.sizes)
         for key, value in resume_config(self.cfg, state, path).items():
             setattr(self.cfg, key, value)  # (before config.toml and the teacher read them)
