@@ -124,6 +124,11 @@ class TrainConfig:
     teacher_weight: float = 0.0
     """weight of the cloning loss added to the actor loss in every update (0: pre-training
     only), scaled like the actor loss by the rounds and agents of one episode"""
+    teacher_temperature: float = 1.0
+    """the cloning loss's temperature ``T``: the cross-entropy of ``softmax(logits / T)`` (eq.
+    BC_T of :mod:`qmarl.learn.teacher`), whose optimum is the teacher's choice distribution
+    given the observation raised to the power ``T``: above 1, the policy is sharper than what
+    it clones (sampled play strays less from the teacher's mode); 1: the plain cross-entropy"""
     teacher_dagger: int = 0
     """DAgger (:mod:`qmarl.learn.dagger`): episodes the actor plays on its own, spread evenly
     over the updates, every state it visits labelled with the teacher's choice and added to the
@@ -210,6 +215,8 @@ class TrainConfig:
                 "labels the actor's states for kickstarting: needs a teacher "
                 "and teacher_weight > 0",
             )
+        if not (math.isfinite(self.teacher_temperature) and self.teacher_temperature > 0.0):
+            bad("teacher_temperature", f"must be a finite number > 0, got {self.teacher_temperature}")
         if self.backend not in ("local", "ray"):
             bad("backend", f"must be local or ray, got {self.backend!r}")
         if self.backend == "ray" and self.workers < 1:

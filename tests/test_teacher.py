@@ -247,11 +247,53 @@ def quiet(*args):
         ({"scheme": "rule"}, "key 'teacher': scheme rule does not learn"),
         ({"teacher_episodes": -1}, "key 'teacher_episodes': must be >= 0"),
         ({"teacher_weight": -1.0}, "key 'teacher_weight': must be a finite number >= 0"),
+        ({"teacher_temperature": 0.0}, "key 'teacher_temperature': must be a finite number > 0"),
+        ({"teacher_temperature": float("nan")}, "key 'teacher_temperature': must be a finite"),
     ],
 )
 def test_bad_teacher_options_name_their_key(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         config(**kw)
+
+
+def test_cloning_at_a_temperature_sharpens_the_policy_to_the_teachers_choices_to_its_power():
+    """Eq. BC_T: the minimiser of the cross-entropy of softmax(logits / T) over free logits is
+    pi = softmax(logits) proportional to p*^T, p* the labels' frequencies; T = 1 is the plain
+    cross-entropy, bit for bit."""
+    labels = torch.tensor([0] * 6 + [1] * 3 + [2] * 1)  # p* = (0.6, 0.3, 0.1)
+    logits = torch.randn(10, 3, generator=torch.Generator().manual_seed(0))
+    plain = -torch.log_softmax(logits, -1).gather(1, labels[:, None]).mean()
+    assert torch.equal(teacher.cloning_loss_of_logits(logits, labels), plain)
+    assert torch.equal(teacher.cloning_loss_of_logits(logits, labels, 1.0), plain)
+    p_star = torch.tensor([0.6, 0.3, 0.1], dtype=torch.float64)
+    for temp in (1.0, 2.0, 4.0):
+        free = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        opt = torch.optim.LBFGS([free], max_iter=200, tolerance_grad=1e-12, tolerance_change=0)
+
+        def step(free=free, opt=opt, temp=temp):
+            opt.zero_grad()
+            loss = teacher.cloning_loss_of_logits(free.expand(10, 3), labels, temp)
+            loss.backward()
+            return loss
+
+        opt.step(step)
+        pi = torch.softmax(free.detach(), -1)
+        assert torch.allclose(pi, p_star**temp / (p_star**temp).sum(), atol=1e-6), (temp, pi)
+    assert pi[0] > 0.94  # T = 4: the teacher's mode, 0.6 of its choices, 94 % of the time
+
+
+def test_a_temperature_changes_the_cloned_actor_and_one_is_the_plain_loss(tmp_path):
+    cfg, hot = config(), config(teacher_temperature=3.0)
+    demos = demonstrations(cfg, env_fn, None, log=lambda *a: None)
+    obs = torch.as_tensor(demos.obs)
+
+    def cloned(c):
+        actor, _, _ = build_models(c, (6, 8, 16, 8))
+        pretrain(actor, demos, c, torch.Generator().manual_seed(0), log=lambda *a: None)
+        with torch.no_grad():
+            return torch.softmax(actor(obs), -1).max(-1).values.mean().item()
+
+    assert cloned(hot) > cloned(cfg) + 0.05  # sharper: more weight on each decision's mode
 
 
 def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():

@@ -107,7 +107,7 @@ class ActorLoss:
         if cfg.entropy_coef > 0:
             actor_loss = actor_loss - cfg.entropy_coef * entropy * t * n
         if demos is not None:
-            bc = cloning_loss_of_logits(demo_logits, demos[1])
+            bc = cloning_loss_of_logits(demo_logits, demos[1], cfg.teacher_temperature)
             actor_loss = actor_loss + cfg.teacher_weight * bc * t * n
         return actor_loss, entropy, old_logp
 

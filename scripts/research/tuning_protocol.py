@@ -24,7 +24,8 @@ named options (trainable input and output scaling, data re-uploading) against ro
 ``--round 4`` gives each scheme's config as it is (``default``, round 3's choice) what the tuned
 rule knows: as its prior, as its teacher's base policy, or both (final seeds 70-74). ``--round 5``
 measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior against round 4's
-``best`` (final seeds 80-84). Phase
+``best`` (final seeds 80-84); ``--round 6`` the cloning loss at a temperature
+(``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -89,15 +90,26 @@ ROUND5 = {
     "sharp": [*BEST4, "train.teacher_dagger=0", "model.prior_weight=6.0"],
     "dagger_sharp": [*BEST4, "train.teacher_dagger=25", "model.prior_weight=6.0"],
 }
+# round 6: the cloning loss at a temperature (train.teacher_temperature: the policy is the
+# teacher's choice distribution to the power T, sharper than it for T > 1; round 5 measured the
+# sampled gap as the policy's spread: its logits doubled at evaluation closed most of it), on top
+# of round 5's choice (docs/learning.md, "Round 6")
+BEST5 = [*BEST4, "train.teacher_dagger=0"]
+ROUND6 = {
+    "best": [*BEST5, "train.teacher_temperature=1.0"],
+    "temp2": [*BEST5, "train.teacher_temperature=2.0"],
+    "temp4": [*BEST5, "train.teacher_temperature=4.0"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
     3: (ROUND3, (60, 61, 62, 63, 64)),
     4: (ROUND4, (70, 71, 72, 73, 74)),
     5: (ROUND5, (80, 81, 82, 83, 84)),
+    6: (ROUND6, (90, 91, 92, 93, 94)),
 }
 # a round's candidate every other one is paired against
-BASELINES = {3: "teach3", 4: "default", 5: "best"}
+BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best"}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
