@@ -216,7 +216,10 @@ class TrainConfig:
                 "and teacher_weight > 0",
             )
         if not (math.isfinite(self.teacher_temperature) and self.teacher_temperature > 0.0):
-            bad("teacher_temperature", f"must be a finite number > 0, got {self.teacher_temperature}")
+            bad(
+                "teacher_temperature",
+                f"must be a finite number > 0, got {self.teacher_temperature}",
+            )
         if self.backend not in ("local", "ray"):
             bad("backend", f"must be local or ray, got {self.backend!r}")
         if self.backend == "ray" and self.workers < 1:
