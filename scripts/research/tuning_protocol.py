@@ -25,7 +25,9 @@ named options (trainable input and output scaling, data re-uploading) against ro
 rule knows: as its prior, as its teacher's base policy, or both (final seeds 70-74). ``--round 5``
 measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior against round 4's
 ``best`` (final seeds 80-84); ``--round 6`` the cloning loss at a temperature
-(``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94). Phase
+(``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94); ``--round 7``
+the cloning's weight raised with its temperature, against round 6's ``temp2`` (final seeds
+100-104). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -100,6 +102,15 @@ ROUND6 = {
     "temp2": [*BEST5, "train.teacher_temperature=2.0"],
     "temp4": [*BEST5, "train.teacher_temperature=4.0"],
 }
+# round 7: the cloning's pull kept at temperature T (its gradient in the logits is 1/T of the
+# plain loss's, so round 6's temp4 pulled the policy a quarter as hard beside the policy
+# gradient): teacher_weight T with teacher_temperature T, against round 6's temp2
+# (docs/learning.md, "Round 7")
+ROUND7 = {
+    "temp2": ROUND6["temp2"],
+    "temp2w2": [*ROUND6["temp2"], "train.teacher_weight=2.0"],
+    "temp4w4": [*ROUND6["temp4"], "train.teacher_weight=4.0"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -107,9 +118,10 @@ ROUNDS = {
     4: (ROUND4, (70, 71, 72, 73, 74)),
     5: (ROUND5, (80, 81, 82, 83, 84)),
     6: (ROUND6, (90, 91, 92, 93, 94)),
+    7: (ROUND7, (100, 101, 102, 103, 104)),
 }
 # a round's candidate every other one is paired against
-BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best"}
+BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2"}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
