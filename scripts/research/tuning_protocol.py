@@ -27,7 +27,7 @@ measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior 
 ``best`` (final seeds 80-84); ``--round 6`` the cloning loss at a temperature
 (``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94); ``--round 7``
 the cloning's weight raised with its temperature, against round 6's ``temp2`` (final seeds
-100-104). Phase
+100-104); ``--round 8`` a temperature of 3 (final seeds 110-114). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -111,6 +111,13 @@ ROUND7 = {
     "temp2w2": [*ROUND6["temp2"], "train.teacher_weight=2.0"],
     "temp4w4": [*ROUND6["temp4"], "train.teacher_weight=4.0"],
 }
+# round 8: a temperature between round 6's 2 (sampled play a point behind greedy) and 4 (sampled
+# level with greedy, greedy play lost), against each scheme's default (docs/learning.md, "Round 8")
+ROUND8 = {
+    "best": ROUND6["best"],
+    "temp2": ROUND6["temp2"],
+    "temp3": [*BEST5, "train.teacher_temperature=3.0"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -119,6 +126,7 @@ ROUNDS = {
     5: (ROUND5, (80, 81, 82, 83, 84)),
     6: (ROUND6, (90, 91, 92, 93, 94)),
     7: (ROUND7, (100, 101, 102, 103, 104)),
+    8: (ROUND8, (110, 111, 112, 113, 114)),
 }
 # a round's candidate every other one is paired against
 BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2"}
