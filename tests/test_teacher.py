@@ -282,7 +282,7 @@ def test_cloning_at_a_temperature_sharpens_the_policy_to_the_teachers_choices_to
     assert pi[0] > 0.94  # T = 4: the teacher's mode, 0.6 of its choices, 94 % of the time
 
 
-def test_a_temperature_changes_the_cloned_actor_and_one_is_the_plain_loss(tmp_path):
+def test_a_temperature_above_one_clones_a_sharper_actor(tmp_path):
     cfg, hot = config(), config(teacher_temperature=3.0)
     demos = demonstrations(cfg, env_fn, None, log=lambda *a: None)
     obs = torch.as_tensor(demos.obs)
@@ -294,6 +294,27 @@ def test_a_temperature_changes_the_cloned_actor_and_one_is_the_plain_loss(tmp_pa
             return torch.softmax(actor(obs), -1).max(-1).values.mean().item()
 
     assert cloned(hot) > cloned(cfg) + 0.05  # sharper: more weight on each decision's mode
+
+
+def test_the_runs_temperature_reaches_pretraining_and_kickstarting(tmp_path, monkeypatch):
+    from qmarl.learn import losses
+
+    seen = {"pretrain": [], "kickstart": []}
+
+    def recording(where, inner):
+        def f(logits, actions, temperature=1.0):
+            seen[where].append(temperature)
+            return inner(logits, actions, temperature)
+
+        return f
+
+    plain = teacher.cloning_loss_of_logits
+    monkeypatch.setattr(teacher, "cloning_loss_of_logits", recording("pretrain", plain))
+    monkeypatch.setattr(losses, "cloning_loss_of_logits", recording("kickstart", plain))
+    cfg = config(teacher_temperature=2.5, teacher_weight=1.0, updates=1)
+    Trainer(cfg, env_fn, out=tmp_path, log=lambda *a: None, progress=False).train(force=True)
+    assert len(seen["pretrain"]) >= cfg.teacher_steps and len(seen["kickstart"]) >= cfg.epochs
+    assert set(seen["pretrain"]) == set(seen["kickstart"]) == {2.5}
 
 
 def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():
