@@ -143,6 +143,8 @@ TUNING_SEEDS = (0, 1, 2)
 def candidate_sets(rnd: int, scheme: str, candidate: str) -> list[str]:
     """The ``--set`` overrides of ``candidate`` (round ``rnd``) on ``configs/<scheme>.toml``."""
     sets = list(ROUNDS[rnd][0][candidate])
+    if rnd <= 5:  # (those rounds ran before the cloning loss had a temperature: it was 1)
+        sets = ["train.teacher_temperature=1.0", *sets]
     if rnd <= 3:  # (those rounds ran before these options: the teacher's base was the rule)
         sets = ['model.planner.base="rule"', *sets]
         if scheme in QUANTUM_ACTORS:
