@@ -126,7 +126,7 @@ class TrainConfig:
     only), scaled like the actor loss by the rounds and agents of one episode"""
     teacher_temperature: float = 1.0
     """the cloning loss's temperature ``T``: the cross-entropy of ``softmax(logits / T)`` (eq.
-    BC_T of :mod:`qmarl.learn.teacher`), whose optimum is the teacher's choice distribution
+    BC_T of :mod:`qmarl.learn.cloning`), whose optimum is the teacher's choice distribution
     given the observation raised to the power ``T``: above 1, the policy is sharper than what
     it clones (sampled play strays less from the teacher's mode); 1: the plain cross-entropy"""
     teacher_dagger: int = 0

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from qmarl.learn.teacher import cloning_loss, demo_prior, minibatch
+from qmarl.learn.cloning import cloning_loss, demo_prior, minibatch
 from qmarl.models.nets import QuantumActor
 from qmarl.quantum import lightcone
 

@@ -11,13 +11,12 @@ import torch
 from factory3d import make_env
 from qmarl.config import TrainConfig
 from qmarl.errors import ConfigError
-from qmarl.learn import teacher
+from qmarl.learn import cloning, teacher
+from qmarl.learn.cloning import cloning_loss, pretrain
 from qmarl.learn.teacher import (
     TEACHER_SEED_OFFSET,
     cache_key,
-    cloning_loss,
     demonstrations,
-    pretrain,
     resolve_cache_dir,
     teacher_meta,
 )
@@ -263,8 +262,8 @@ def test_cloning_at_a_temperature_sharpens_the_policy_to_the_teachers_choices_to
     labels = torch.tensor([0] * 6 + [1] * 3 + [2] * 1)  # p* = (0.6, 0.3, 0.1)
     logits = torch.randn(10, 3, generator=torch.Generator().manual_seed(0))
     plain = -torch.log_softmax(logits, -1).gather(1, labels[:, None]).mean()
-    assert torch.equal(teacher.cloning_loss_of_logits(logits, labels), plain)
-    assert torch.equal(teacher.cloning_loss_of_logits(logits, labels, 1.0), plain)
+    assert torch.equal(cloning.cloning_loss_of_logits(logits, labels), plain)
+    assert torch.equal(cloning.cloning_loss_of_logits(logits, labels, 1.0), plain)
     p_star = torch.tensor([0.6, 0.3, 0.1], dtype=torch.float64)
     for temp in (1.0, 2.0, 4.0):
         free = torch.zeros(3, dtype=torch.float64, requires_grad=True)
@@ -272,7 +271,7 @@ def test_cloning_at_a_temperature_sharpens_the_policy_to_the_teachers_choices_to
 
         def step(free=free, opt=opt, temp=temp):
             opt.zero_grad()
-            loss = teacher.cloning_loss_of_logits(free.expand(10, 3), labels, temp)
+            loss = cloning.cloning_loss_of_logits(free.expand(10, 3), labels, temp)
             loss.backward()
             return loss
 
@@ -308,8 +307,8 @@ def test_the_runs_temperature_reaches_pretraining_and_kickstarting(tmp_path, mon
 
         return f
 
-    plain = teacher.cloning_loss_of_logits
-    monkeypatch.setattr(teacher, "cloning_loss_of_logits", recording("pretrain", plain))
+    plain = cloning.cloning_loss_of_logits
+    monkeypatch.setattr(cloning, "cloning_loss_of_logits", recording("pretrain", plain))
     monkeypatch.setattr(losses, "cloning_loss_of_logits", recording("kickstart", plain))
     cfg = config(teacher_temperature=2.5, teacher_weight=1.0, updates=1)
     Trainer(cfg, env_fn, out=tmp_path, log=lambda *a: None, progress=False).train(force=True)
@@ -322,8 +321,8 @@ def test_one_forward_over_the_batch_and_the_demonstrations_is_the_two_passes():
     of the actor (losses.ActorLoss._logits): the logits and the loss's gradient are the two
     separate passes' to float rounding."""
     from qmarl.config import apply_overrides, default_config_path, load_config
+    from qmarl.learn.cloning import cloning_loss_of_logits, demo_prior, minibatch
     from qmarl.learn.losses import ActorLoss
-    from qmarl.learn.teacher import cloning_loss_of_logits, demo_prior, minibatch
     from qmarl.run.envpool import env_sizes
 
     cfg = apply_overrides(load_config(default_config_path("proposed")), ['env.drive="abstract"'])

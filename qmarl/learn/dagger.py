@@ -26,7 +26,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from qmarl.learn.teacher import _planner_policy, demo_prior, teacher_seed
+from qmarl.learn.cloning import demo_prior
+from qmarl.learn.teacher import _planner_policy, teacher_seed
 from qmarl.run.envpool import EnvPool
 from qmarl.run.rollout import Policy, rollout
 

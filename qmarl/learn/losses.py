@@ -18,7 +18,7 @@ import torch
 
 from qmarl.config import TrainConfig
 from qmarl.learn.advantage import factor_advantages, factor_log_probs, td_errors
-from qmarl.learn.teacher import cloning_loss_of_logits, demo_prior, minibatch
+from qmarl.learn.cloning import cloning_loss_of_logits, demo_prior, minibatch
 
 __all__ = ["ActorLoss", "CriticLoss"]
 

@@ -28,10 +28,10 @@ from qmarl.errors import CheckpointError, QmarlError
 from qmarl.io import atomic_write_text
 from qmarl.learn.advantage import gae, td_errors
 from qmarl.learn.callbacks import Callback
+from qmarl.learn.cloning import pretrain as pretrain_on_teacher
 from qmarl.learn.dagger import DAgger
 from qmarl.learn.losses import ActorLoss, CriticLoss
 from qmarl.learn.teacher import demonstrations
-from qmarl.learn.teacher import pretrain as pretrain_on_teacher
 from qmarl.metrics import TABLE4_KEYS
 from qmarl.models.codec import FactoryLayout
 from qmarl.models.nets import count_parameters
