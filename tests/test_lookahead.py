@@ -102,6 +102,34 @@ def test_a_fresh_planner_that_skips_rounds_draws_what_one_that_planned_them_draw
     assert fresh.rng.bit_generator.state == planned.rng.bit_generator.state
 
 
+def test_a_margin_keeps_the_base_rules_choice_on_near_ties():
+    """``margin``: an AMR leaves its action only for a gain in Q above it; so a margin above
+    every gain plays the base rule, and a small one plays the rule on more AMRs than margin 0
+    while still scoring its plan at least the rule's on the plan's own sampled futures."""
+    env = abstract_env()
+    obs, _ = env.reset(seed=2)
+    obs = np.stack([obs[a] for a in env.possible_agents])
+    snap, plans = env.snapshot(), {}
+    for margin in (0.0, 0.05, 1e6):
+        planner, _ = get_scheme("planner").build(SIZES, seed=0, options={"margin": margin})
+        futures = planner.rng.bit_generator.state
+        plans[margin] = planner.plan(env, obs)
+        planner.rng.bit_generator.state = futures  # the plan's own sampled futures
+        seeds = planner._futures()
+        gain = planner._q(env, snap, seeds, plans[margin]) - planner._q(
+            env, snap, seeds, planner.rule.choose(obs)
+        )
+        env.restore(snap)
+        assert gain >= 0.0 and (gain > margin or gain == 0.0)
+    rule = planner.rule.choose(obs)
+    assert np.array_equal(plans[1e6], rule)
+    assert not np.array_equal(plans[0.0], rule)  # this state has gains to take
+    assert (plans[0.05] == rule).sum() > (plans[0.0] == rule).sum()  # a near-tie kept
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(QmarlError, match="margin must be a finite number >= 0"):
+            get_scheme("planner").build(SIZES, seed=0, options={"margin": bad})
+
+
 def test_planner_beats_the_rule_on_held_out_episodes():
     def evaluate(scheme):
         cfg = TrainConfig(scheme=scheme, env={"drive": "abstract", "episode_rounds": 8})

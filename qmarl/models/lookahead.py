@@ -13,6 +13,16 @@ actions is tried with the others fixed, the best kept, for at most ``passes`` pa
 planner is never worse than the rule on its own sampled futures, and any gain over the rule
 measures how much a policy could still win by coordination and look-ahead.
 
+With ``margin`` > 0 an AMR's action is changed only for a gain in ``Q`` above it,
+
+    a^n <- a'  only if  Q(s, a') > Q(s, a) + margin,
+
+so near-ties (actions a few sampled futures cannot tell apart) keep the base rule's choice:
+the plan is then a steadier function of the state. That is for the planner as a *teacher*
+(:mod:`qmarl.learn.teacher`): at margin 0 it chooses the same action for an AMR on the same state
+with other sampled futures 61 % of the time, and a clone of such labels spreads its probability
+over the near-ties (docs/learning.md, "Round 9").
+
 It sees the whole state (the environment's ``snapshot()``) but not the future: the sampled
 futures come from its own seeded generator (``restore(snapshot, seed)``), never from the
 episode's draws. It needs the environments in-process (``workers = 0``), and each planned
@@ -47,6 +57,7 @@ class PlannerActor(nn.Module):
         passes: int,
         gamma: float,
         seed: int,
+        margin: float = 0.0,
     ):
         super().__init__()
         for name, v, lo in (("samples", samples, 1), ("depth", depth, 0), ("passes", passes, 1)):
@@ -54,8 +65,11 @@ class PlannerActor(nn.Module):
                 raise QmarlError(f"planner: {name} must be >= {lo}, got {v}")
         if not 0.0 <= gamma <= 1.0:
             raise QmarlError(f"planner: gamma must be in [0, 1], got {gamma}")
+        if not 0.0 <= margin < float("inf"):
+            raise QmarlError(f"planner: margin must be a finite number >= 0, got {margin}")
         self.rule, self.n_actions = rule, n_actions
         self.samples, self.depth, self.passes, self.gamma = samples, depth, passes, gamma
+        self.margin = float(margin)  # the least gain in Q that changes an AMR's action
         self.rng = np.random.default_rng(seed)
         self.steps = 0  # environment steps spent looking ahead (a cost, never a result)
 
@@ -81,7 +95,7 @@ class PlannerActor(nn.Module):
                     joint = best.copy()
                     joint[k] = a
                     q = self._q(env, snap, seeds, joint)
-                    if q > best_q + 1e-12:
+                    if q > best_q + max(self.margin, 1e-12):
                         best, best_q, improved = joint, q, True
             if not improved:
                 break

@@ -368,13 +368,15 @@ def _planner(
     passes: int = 1,
     gamma: float = 0.99,
     base: str = "rule",
+    margin: float = 0.0,
 ):
     """The look-ahead planner; ``base``: the rule its futures roll forward, with its defaults
-    (``"rule"``) or the tuned options (``"rule_tuned"``)."""
+    (``"rule"``) or the tuned options (``"rule_tuned"``); ``margin``: the least gain in ``Q``
+    (reward units) for which an AMR leaves its current action (0: any gain)."""
     if base not in BASES:
         raise ConfigError(f"base must be one of {', '.join(BASES)}, got {base!r}")
     rule = _rule_actor(sizes, base)
-    return PlannerActor(rule, sizes[3], samples, depth, passes, gamma, seed), None
+    return PlannerActor(rule, sizes[3], samples, depth, passes, gamma, seed, margin), None
 
 
 SCHEMES: dict[str, Scheme] = {

@@ -27,7 +27,8 @@ measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior 
 ``best`` (final seeds 80-84); ``--round 6`` the cloning loss at a temperature
 (``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94); ``--round 7``
 the cloning's weight raised with its temperature, against round 6's ``temp2`` (final seeds
-100-104); ``--round 8`` a temperature of 3 (final seeds 110-114). Phase
+100-104); ``--round 8`` a temperature of 3 (final seeds 110-114); ``--round 9`` a teacher that
+keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -118,6 +119,14 @@ ROUND8 = {
     "temp2": ROUND6["temp2"],
     "temp3": [*BEST5, "train.teacher_temperature=3.0"],
 }
+# round 9: a steadier teacher (model.planner.margin: an AMR leaves the base rule's choice only
+# for a gain in Q above the margin; at 0 the planner agrees with itself on the same state, other
+# sampled futures, 61 % of the time), on top of round 6's choice (docs/learning.md, "Round 9")
+ROUND9 = {
+    "temp2": ROUND6["temp2"],
+    "m03": [*ROUND6["temp2"], "model.planner.margin=0.03"],
+    "m10": [*ROUND6["temp2"], "model.planner.margin=0.1"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -127,9 +136,10 @@ ROUNDS = {
     6: (ROUND6, (90, 91, 92, 93, 94)),
     7: (ROUND7, (100, 101, 102, 103, 104)),
     8: (ROUND8, (110, 111, 112, 113, 114)),
+    9: (ROUND9, (120, 121, 122, 123, 124)),
 }
 # a round's candidate every other one is paired against
-BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2"}
+BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2", 9: "temp2"}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
@@ -183,8 +193,7 @@ def task(args) -> dict:
             teacher_episodes = cfg.demonstration_episodes  # (as each round had them)
             cfg.updates -= (cfg.teacher_episodes + cfg.teacher_dagger) // cfg.envs
             cfg.teacher_episodes = teacher_episodes  # (DAgger's share leaves the teacher's as is)
-            base = cfg.model.get("planner", {}).get("base", "rule")
-            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, base))
+            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, *teacher(cfg)))
             cfg.teacher_workers = 1
         cfg = resolve_env(cfg)
         lines: list[str] = []
@@ -223,19 +232,22 @@ def task(args) -> dict:
     return res
 
 
-def demos_path(out: Path, drive: str, seed: int, base: str = "rule") -> Path:
-    """The teacher's demonstrations of one (factory, seed, planner's base policy), shared by
-    every scheme's run."""
-    return (
-        out
-        / "teacher"
-        / (f"{drive}_s{seed}.npz" if base == "rule" else f"{drive}_s{seed}_{base}.npz")
-    )
+def teacher(cfg) -> tuple[str, float]:
+    """The teacher's options a round varies: the planner's base policy and its margin."""
+    planner = cfg.model.get("planner", {})
+    return planner.get("base", "rule"), float(planner.get("margin", 0.0))
+
+
+def demos_path(out: Path, drive: str, seed: int, base: str = "rule", margin: float = 0.0) -> Path:
+    """The teacher's demonstrations of one (factory, seed, planner's base policy and margin),
+    shared by every scheme's run."""
+    name = f"{drive}_s{seed}" + ("" if base == "rule" else f"_{base}")
+    return out / "teacher" / (name + (f"_m{margin:g}" if margin else "") + ".npz")
 
 
 def play_teacher(args) -> str:
     """Play (or find) the teacher's demonstrations of one seed; the training tasks read them."""
-    drive, seed, path, base = args
+    drive, seed, path, base, margin = args
     from qmarl.runtime import configure_torch
 
     configure_torch()
@@ -244,13 +256,14 @@ def play_teacher(args) -> str:
     from qmarl.learn.teacher import demonstrations
 
     sets = [f'env.drive="{drive}"', *TEACHER, f'model.planner.base="{base}"']
+    sets.append(f"model.planner.margin={margin!r}")
     cfg = apply_overrides(load_config("configs/proposed.toml"), sets)
     cfg.seed, cfg.teacher_demos = seed, path
     cfg.teacher_workers = 1  # a pool worker has no children (the same demonstrations either way)
     cfg = resolve_env(cfg)
     demos = demonstrations(cfg, env_factory(cfg), path, log=lambda *a: None)
     return (
-        f"teacher   {drive} s{seed} ({base}): {len(demos.actions)} decisions, "
+        f"teacher   {drive} s{seed} ({base}, margin {margin:g}): {len(demos.actions)} decisions, "
         f"mean {demos.returns.mean():.1f}"
     )
 
@@ -422,8 +435,8 @@ def main(argv=None) -> int:
         if t[0] in LEARNERS:
             cfg = learner_config(args.round, t[0], t[1], args.drive, args.updates)
             if cfg.teacher != "none":
-                base = cfg.model.get("planner", {}).get("base", "rule")
-                teach.add((args.drive, t[2], str(demos_path(out, args.drive, t[2], base)), base))
+                key = teacher(cfg)
+                teach.add((args.drive, t[2], str(demos_path(out, args.drive, t[2], *key)), *key))
     if args.phase == "teach":  # only the demonstrations (e.g. while the learner's code changes)
         tasks = []
     with mp.get_context("spawn").Pool(args.workers) as pool:
