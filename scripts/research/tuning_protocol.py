@@ -123,6 +123,7 @@ ROUND8 = {
 # for a gain in Q above the margin; at 0 the planner agrees with itself on the same state, other
 # sampled futures, 61 % of the time), on top of round 6's choice (docs/learning.md, "Round 9")
 ROUND9 = {
+    "best": ROUND6["best"],
     "temp2": ROUND6["temp2"],
     "m03": [*ROUND6["temp2"], "model.planner.margin=0.03"],
     "m10": [*ROUND6["temp2"], "model.planner.margin=0.1"],
@@ -153,6 +154,8 @@ TUNING_SEEDS = (0, 1, 2)
 def candidate_sets(rnd: int, scheme: str, candidate: str) -> list[str]:
     """The ``--set`` overrides of ``candidate`` (round ``rnd``) on ``configs/<scheme>.toml``."""
     sets = list(ROUNDS[rnd][0][candidate])
+    if rnd <= 9:  # (rounds 1-8 and round 9's defaults ran with a planner taking any gain)
+        sets = ["model.planner.margin=0.0", *sets]
     if rnd <= 5:  # (those rounds ran before the cloning loss had a temperature: it was 1)
         sets = ["train.teacher_temperature=1.0", *sets]
     if rnd <= 3:  # (those rounds ran before these options: the teacher's base was the rule)
