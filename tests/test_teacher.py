@@ -58,6 +58,22 @@ def test_demonstrations_are_the_planners_own_choices_on_their_own_seeds(tmp_path
     np.testing.assert_array_equal(again.actions, demos.actions)
 
 
+def test_the_teachers_margin_reaches_its_planner(tmp_path):
+    """``[model.planner] margin``: with a margin above every gain in Q the teacher labels every
+    state with its base rule's choice; at margin 0 it leaves the rule on some of them."""
+    with EnvPool(env_fn, 1, 0) as pool:
+        rule, _, _ = build_models(TrainConfig(scheme="rule", env=dict(ENV)), pool.sizes)
+    agree = {}
+    for margin in (0.0, 1e6):
+        cfg = config(model={"planner": {"margin": margin}})
+        assert teacher_meta(cfg)["planner"]["margin"] == margin
+        demos = demonstrations(cfg, env_fn, tmp_path / f"m{margin}.npz", log=lambda *a: None)
+        obs = torch.as_tensor(demos.obs).reshape(-1, 6, 8)
+        chosen = np.concatenate([rule.choose(o.numpy()) for o in obs])
+        agree[margin] = (chosen == demos.actions).mean()
+    assert agree[1e6] == 1.0 and agree[0.0] < 0.9
+
+
 def test_the_teacher_plays_five_percent_of_the_budget_unless_told():
     assert config(teacher_episodes=0, updates=500, envs=2).demonstration_episodes == 50
     assert config(teacher_episodes=0, updates=1, envs=2).demonstration_episodes == 1
