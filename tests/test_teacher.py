@@ -68,8 +68,7 @@ def test_the_teachers_margin_reaches_its_planner(tmp_path):
         cfg = config(model={"planner": {"margin": margin}})
         assert teacher_meta(cfg)["planner"]["margin"] == margin
         demos = demonstrations(cfg, env_fn, tmp_path / f"m{margin}.npz", log=lambda *a: None)
-        obs = torch.as_tensor(demos.obs).reshape(-1, 6, 8)
-        chosen = np.concatenate([rule.choose(o.numpy()) for o in obs])
+        chosen = np.concatenate([rule.choose(o) for o in demos.obs.reshape(-1, 6, 8)])
         agree[margin] = (chosen == demos.actions).mean()
     assert agree[1e6] == 1.0 and agree[0.0] < 0.9
 
