@@ -28,7 +28,8 @@ measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior 
 (``train.teacher_temperature``) against round 5's ``best`` (final seeds 90-94); ``--round 7``
 the cloning's weight raised with its temperature, against round 6's ``temp2`` (final seeds
 100-104); ``--round 8`` a temperature of 3 (final seeds 110-114); ``--round 9`` a teacher that
-keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124). Phase
+keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124);
+``--round 10`` a wider margin and a sharper clone of that teacher (final seeds 130-134). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -128,6 +129,13 @@ ROUND9 = {
     "m03": [*ROUND6["temp2"], "model.planner.margin=0.03"],
     "m10": [*ROUND6["temp2"], "model.planner.margin=0.1"],
 }
+# round 10: a wider margin, and the steadier teacher cloned at temperature 3, against round 9's
+# m10 (docs/learning.md, "Round 10")
+ROUND10 = {
+    "m10": ROUND9["m10"],
+    "m20": [*ROUND6["temp2"], "model.planner.margin=0.2"],
+    "m10t3": [*ROUND9["m10"], "train.teacher_temperature=3.0"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -138,9 +146,10 @@ ROUNDS = {
     7: (ROUND7, (100, 101, 102, 103, 104)),
     8: (ROUND8, (110, 111, 112, 113, 114)),
     9: (ROUND9, (120, 121, 122, 123, 124)),
+    10: (ROUND10, (130, 131, 132, 133, 134)),
 }
 # a round's candidate every other one is paired against
-BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2", 9: "temp2"}
+BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2", 9: "temp2", 10: "m10"}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
