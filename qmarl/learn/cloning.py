@@ -14,10 +14,11 @@ whose minimiser over all policies is ``softmax(logits / T) = p*(a | z)``, the te
 distribution given the observation, so that ``pi = softmax(logits) ∝ p*(a | z)^T``: for ``T > 1``
 the actor is sharper than what it clones (the planner's choices are not a function of ``z^n``:
 cloned at ``T = 1``, sampled play spreads over them as widely as the planner's choices do on
-similar observations). It is minimised for ``teacher_steps`` Adam steps before the first update (pre-training), and added to
-Algorithm 1's actor loss with weight ``teacher_weight`` in every update after it (the policy is
-kept near the teacher while the policy gradient corrects it: "kickstarting", Schmitt et al.
-2018), scaled like the actor loss, by the rounds and the agents of one episode.
+similar observations). It is minimised for ``teacher_steps`` Adam steps before the first
+update (pre-training), and added to Algorithm 1's actor loss with weight ``teacher_weight`` in
+every update after it (the policy is kept near the teacher while the policy gradient corrects
+it: "kickstarting", Schmitt et al. 2018), scaled like the actor loss, by the rounds and the
+agents of one episode.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def pretrain(actor, demos: Demonstrations, cfg: TrainConfig, gen: torch.Generato
         loss.backward()
         opt.step()
     with torch.no_grad():
-        after = cloning_loss(actor, obs, actions, temperature=temp).item()
+        after = cloning_loss(actor, *tensors, temperature=temp).item()
         agree = float((actor(obs).argmax(dim=-1) == actions).float().mean())
     log(
         f"teacher: cloned {len(actions)} decisions in {cfg.teacher_steps} steps: loss "

@@ -205,7 +205,9 @@ def task(args) -> dict:
             teacher_episodes = cfg.demonstration_episodes  # (as each round had them)
             cfg.updates -= (cfg.teacher_episodes + cfg.teacher_dagger) // cfg.envs
             cfg.teacher_episodes = teacher_episodes  # (DAgger's share leaves the teacher's as is)
-            cfg.teacher_demos = str(demos_path(Path(path).parents[2], drive, seed, *teacher(cfg)))
+            cfg.teacher_demos = str(
+                demos_path(Path(path).parents[2], drive, seed, *teacher_key(cfg))
+            )
             cfg.teacher_workers = 1
         cfg = resolve_env(cfg)
         lines: list[str] = []
@@ -244,7 +246,7 @@ def task(args) -> dict:
     return res
 
 
-def teacher(cfg) -> tuple[str, float]:
+def teacher_key(cfg) -> tuple[str, float]:
     """The teacher's options a round varies: the planner's base policy and its margin."""
     planner = cfg.model.get("planner", {})
     return planner.get("base", "rule"), float(planner.get("margin", 0.0))
@@ -447,7 +449,7 @@ def main(argv=None) -> int:
         if t[0] in LEARNERS:
             cfg = learner_config(args.round, t[0], t[1], args.drive, args.updates)
             if cfg.teacher != "none":
-                key = teacher(cfg)
+                key = teacher_key(cfg)
                 teach.add((args.drive, t[2], str(demos_path(out, args.drive, t[2], *key)), *key))
     if args.phase == "teach":  # only the demonstrations (e.g. while the learner's code changes)
         tasks = []
