@@ -29,7 +29,8 @@ measures DAgger with the planner (``train.teacher_dagger``) and a sharper prior 
 the cloning's weight raised with its temperature, against round 6's ``temp2`` (final seeds
 100-104); ``--round 8`` a temperature of 3 (final seeds 110-114); ``--round 9`` a teacher that
 keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124);
-``--round 10`` a wider margin and a sharper clone of that teacher (final seeds 130-134). Phase
+``--round 10`` a wider margin and a sharper clone of that teacher (final seeds 130-134);
+``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -48,9 +49,12 @@ import numpy as np
 from qmarl.config import apply_overrides  # noqa: E402
 
 LEARNERS = ("proposed", "comp1", "comp2", "comp3")
-REFERENCES = ("comp4", "rule", "rule_tuned", "planner")
+REFERENCES = ("comp4", "rule", "rule_tuned", "planner", "teacher")
 # rule: the rule with its defaults (the learners' prior and the planner's base, every round's
-# yardstick); rule_tuned: configs/rule.toml's tuned rule (docs/learning.md, "The best hand rule")
+# yardstick); rule_tuned: configs/rule.toml's tuned rule (docs/learning.md, "The best hand rule");
+# planner: the look-ahead with its defaults (base "rule", margin 0: every round's ceiling);
+# teacher: the look-ahead with the CLI default teacher's options (configs/proposed.toml's
+# [model.planner]: since round 9 base "rule_tuned", margin 0.1), the ceiling the learners clone
 # the same candidates for every learning scheme: (name, [--set overrides on its config])
 ROUND1 = {  # (the configs as they were when round 1 ran: no teacher)
     "tuned": ['model.prior="none"', 'train.teacher="none"'],
@@ -136,6 +140,12 @@ ROUND10 = {
     "m20": [*ROUND6["temp2"], "model.planner.margin=0.2"],
     "m10t3": [*ROUND9["m10"], "train.teacher_temperature=3.0"],
 }
+# round 11: comp1 and comp3 (rounds 4-10 ran proposed and comp2 only) as they are (round 3's
+# choice) and at the options rounds 4-9 chose for the other two, m10 (docs/learning.md, "Round 11")
+ROUND11 = {
+    "asis": [],
+    "m10": ROUND9["m10"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -147,9 +157,20 @@ ROUNDS = {
     8: (ROUND8, (110, 111, 112, 113, 114)),
     9: (ROUND9, (120, 121, 122, 123, 124)),
     10: (ROUND10, (130, 131, 132, 133, 134)),
+    # (round 9's final seeds: comp1 and comp3 never ran there, the other schemes did)
+    11: (ROUND11, (120, 121, 122, 123, 124)),
 }
 # a round's candidate every other one is paired against
-BASELINES = {3: "teach3", 4: "default", 5: "best", 6: "best", 7: "temp2", 9: "temp2", 10: "m10"}
+BASELINES = {
+    3: "teach3",
+    4: "default",
+    5: "best",
+    6: "best",
+    7: "temp2",
+    9: "temp2",
+    10: "m10",
+    11: "asis",
+}
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
 # make default now
@@ -221,6 +242,11 @@ def task(args) -> dict:
             cfg = apply_overrides(load_config("configs/rule.toml"), [f'env.drive="{drive}"'])
             cfg.seed = seed
             cfg = resolve_env(cfg)
+        elif scheme == "teacher":
+            planner = load_config("configs/proposed.toml").model["planner"]
+            cfg = TrainConfig(scheme="planner", env={"drive": drive}, seed=seed)
+            cfg = resolve_env(apply_overrides(cfg, [f"model.planner.{k}={v!r}" for k, v in
+                                                    planner.items()]))  # fmt: skip
         else:
             cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
         probe = env_factory(cfg)()
@@ -306,6 +332,16 @@ def choose(out: Path) -> dict[str, str]:
     return {s: max(c, key=lambda k: np.mean(c[k])) for s, c in best.items() if c}  # type: ignore[arg-type]
 
 
+def paired_to(rs: list[dict], of: dict[int, float]) -> str:
+    """``rs`` minus a reference on the same seeds' held-out episodes (greedy / sampled)."""
+    if not (all(r["seed"] in of for r in rs) and len(rs) > 1):
+        return ""
+    return " / ".join(
+        "{:+.1f} +- {:.1f}".format(*mean_ci([r[m] - of[r["seed"]] for r in rs]))
+        for m in ("greedy", "sampled")
+    )
+
+
 def table(out: Path, seeds: tuple[int, ...]) -> str:
     rows = [r for r in results(out) if r["seed"] in seeds]
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -316,11 +352,13 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
     }
     rule_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "rule"}
     tuned_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "rule_tuned"}
+    teacher_of = {r["seed"]: r["greedy"] for r in rows if r["scheme"] == "teacher"}
     lines = [
         "| scheme | candidate | seeds | greedy | sampled | normalised to rule (g / s) | "
         "fraction to planner (g / s) | minus rule, paired (g / s) | "
-        "minus tuned rule, paired (g / s) | warehouse underflow kg (g) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "minus tuned rule, paired (g / s) | minus teacher, paired (g / s) | "
+        "warehouse underflow kg (g) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (scheme, cand), rs in sorted(groups.items()):
         cells = []
@@ -371,17 +409,12 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
                         ]
                     ),
                 )
-        tuned = ""
-        if all(r["seed"] in tuned_of for r in rs) and len(rs) > 1:
-            tuned = " / ".join(
-                "{:+.1f} +- {:.1f}".format(*mean_ci([r[m] - tuned_of[r["seed"]] for r in rs]))
-                for m in ("greedy", "sampled")
-            )
+        tuned, teach = (paired_to(rs, of) for of in (tuned_of, teacher_of))
         under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
         seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
         lines.append(
             f"| {scheme} | {cand} | {seeds_txt} | {cells[0]} | {cells[1]} | {norm} | {frac} | "
-            f"{paired} | {tuned} | {under:.0f} |"
+            f"{paired} | {tuned} | {teach} | {under:.0f} |"
         )
     return "\n".join(lines)
 
@@ -437,13 +470,13 @@ def main(argv=None) -> int:
                 path = out / scheme / cand / f"s{seed}"
                 if not (path / "result.json").exists():
                     n = episodes
-                    if scheme == "planner" and args.planner_episodes:
+                    if scheme in ("planner", "teacher") and args.planner_episodes:
                         n = args.planner_episodes
                     task_args = (scheme, cand, seed, args.drive, args.updates, n, str(path))
                     tasks.append((*task_args, args.round))
     print(f"{len(tasks)} task(s) to run; chosen: {chosen}", flush=True)
     # the planner's evaluations are the longest tasks: start them first
-    tasks.sort(key=lambda t: t[0] != "planner")
+    tasks.sort(key=lambda t: t[0] not in ("planner", "teacher"))
     teach = set()
     for t in tasks:
         if t[0] in LEARNERS:
