@@ -143,8 +143,12 @@ ROUND10 = {
 # round 11: comp1 and comp3 (rounds 4-10 ran proposed and comp2 only) as they are (round 3's
 # choice) and at the options rounds 4-9 chose for the other two, m10 (docs/learning.md, "Round 11")
 ROUND11 = {
-    "asis": [],
+    "asis": [],  # (round 3's options spelled out per scheme: AS_IS11)
     "m10": ROUND9["m10"],
+}
+AS_IS11 = {
+    "comp1": ['model.prior="rule"', "model.prior_weight=3.0"],
+    "comp3": ['model.prior="none"'],
 }
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
@@ -184,6 +188,13 @@ TUNING_SEEDS = (0, 1, 2)
 def candidate_sets(rnd: int, scheme: str, candidate: str) -> list[str]:
     """The ``--set`` overrides of ``candidate`` (round ``rnd``) on ``configs/<scheme>.toml``."""
     sets = list(ROUNDS[rnd][0][candidate])
+    if rnd == 11 and candidate == "asis":  # (so it runs as it ran whatever the configs hold)
+        sets = [
+            *AS_IS11[scheme],
+            'model.planner.base="rule"',
+            "model.planner.margin=0.0",
+            "train.teacher_temperature=1.0",
+        ]
     if rnd <= 9:  # (rounds 1-8 and round 9's defaults ran with a planner taking any gain)
         sets = ["model.planner.margin=0.0", *sets]
     if rnd <= 5:  # (those rounds ran before the cloning loss had a temperature: it was 1)
