@@ -30,7 +30,8 @@ the cloning's weight raised with its temperature, against round 6's ``temp2`` (f
 100-104); ``--round 8`` a temperature of 3 (final seeds 110-114); ``--round 9`` a teacher that
 keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124);
 ``--round 10`` a wider margin and a sharper clone of that teacher (final seeds 130-134);
-``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124). Phase
+``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124);
+``--round 12`` the teacher's Q from 4 sampled futures (final seeds 140-144). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -63,7 +64,8 @@ ROUND1 = {  # (the configs as they were when round 1 ran: no teacher)
 }
 # round 2: the planner as a teacher (50 of its episodes cloned, then the policy gradient with
 # the cloning loss beside it), without and with the rule prior; its 50 episodes come out of the
-# 1,000-episode budget (task() trains 25 updates fewer)
+# 1,000-episode budget (task() trains 25 updates fewer). Rounds 4 on leave teacher_episodes at 0
+# (5 % of the budget, as the configs do): those runs train all 500 updates, the 50 on top
 TEACHER = ['train.teacher="planner"', "train.teacher_episodes=50", "train.teacher_weight=1.0"]
 ROUND2 = ROUND1 | {
     "teach": ['model.prior="none"', *TEACHER],
@@ -150,6 +152,12 @@ AS_IS11 = {
     "comp1": ['model.prior="rule"', "model.prior_weight=3.0"],
     "comp3": ['model.prior="none"'],
 }
+# round 12: the teacher's Q from 4 sampled futures instead of 2 (its labels' noise halved in
+# variance) at round 9's margin, against m10 (docs/learning.md, "Round 12")
+ROUND12 = {
+    "m10": ROUND9["m10"],
+    "m10k4": [*ROUND9["m10"], "model.planner.samples=4"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -163,6 +171,7 @@ ROUNDS = {
     10: (ROUND10, (130, 131, 132, 133, 134)),
     # (round 9's final seeds: comp1 and comp3 never ran there, the other schemes did)
     11: (ROUND11, (120, 121, 122, 123, 124)),
+    12: (ROUND12, (140, 141, 142, 143, 144)),
 }
 # a round's candidate every other one is paired against
 BASELINES = {
@@ -174,6 +183,7 @@ BASELINES = {
     9: "temp2",
     10: "m10",
     11: "asis",
+    12: "m10",
 }
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs
@@ -283,22 +293,39 @@ def task(args) -> dict:
     return res
 
 
-def teacher_key(cfg) -> tuple[str, float]:
-    """The teacher's options a round varies: the planner's base policy and its margin."""
+def teacher_key(cfg) -> tuple[str, float, int, int]:
+    """The teacher's options a round varies: the planner's base policy, its margin, its sampled
+    futures and the episodes it plays."""
     planner = cfg.model.get("planner", {})
-    return planner.get("base", "rule"), float(planner.get("margin", 0.0))
+    return (
+        planner.get("base", "rule"),
+        float(planner.get("margin", 0.0)),
+        int(planner.get("samples", 2)),
+        cfg.demonstration_episodes,
+    )
 
 
-def demos_path(out: Path, drive: str, seed: int, base: str = "rule", margin: float = 0.0) -> Path:
-    """The teacher's demonstrations of one (factory, seed, planner's base policy and margin),
-    shared by every scheme's run."""
+def demos_path(
+    out: Path,
+    drive: str,
+    seed: int,
+    base: str = "rule",
+    margin: float = 0.0,
+    samples: int = 2,
+    episodes: int = 50,
+) -> Path:
+    """The teacher's demonstrations of one (factory, seed, planner's base policy, margin,
+    sampled futures, episodes), shared by every scheme's run."""
     name = f"{drive}_s{seed}" + ("" if base == "rule" else f"_{base}")
-    return out / "teacher" / (name + (f"_m{margin:g}" if margin else "") + ".npz")
+    name += f"_m{margin:g}" if margin else ""
+    name += f"_k{samples}" if samples != 2 else ""
+    name += f"_e{episodes}" if episodes != 50 else ""
+    return out / "teacher" / (name + ".npz")
 
 
 def play_teacher(args) -> str:
     """Play (or find) the teacher's demonstrations of one seed; the training tasks read them."""
-    drive, seed, path, base, margin = args
+    drive, seed, path, base, margin, samples, episodes = args
     from qmarl.runtime import configure_torch
 
     configure_torch()
@@ -307,15 +334,16 @@ def play_teacher(args) -> str:
     from qmarl.learn.teacher import demonstrations
 
     sets = [f'env.drive="{drive}"', *TEACHER, f'model.planner.base="{base}"']
-    sets.append(f"model.planner.margin={margin!r}")
+    sets += [f"model.planner.margin={margin!r}", f"model.planner.samples={samples}"]
+    sets.append(f"train.teacher_episodes={episodes}")
     cfg = apply_overrides(load_config("configs/proposed.toml"), sets)
     cfg.seed, cfg.teacher_demos = seed, path
     cfg.teacher_workers = 1  # a pool worker has no children (the same demonstrations either way)
     cfg = resolve_env(cfg)
     demos = demonstrations(cfg, env_factory(cfg), path, log=lambda *a: None)
     return (
-        f"teacher   {drive} s{seed} ({base}, margin {margin:g}): {len(demos.actions)} decisions, "
-        f"mean {demos.returns.mean():.1f}"
+        f"teacher   {drive} s{seed} ({base}, margin {margin:g}, {samples} futures, {episodes} "
+        f"episodes): {len(demos.actions)} decisions, mean {demos.returns.mean():.1f}"
     )
 
 
