@@ -46,6 +46,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from protocol_rounds import (  # (beside this script)
+    BASELINES,
+    ROUND2,
+    ROUNDS,
+    TEACHER,
+    candidate_sets,
+)
 
 from qmarl.config import apply_overrides  # noqa: E402
 
@@ -56,13 +63,6 @@ REFERENCES = ("comp4", "rule", "rule_tuned", "planner", "teacher")
 # planner: the look-ahead with its defaults (base "rule", margin 0: every round's ceiling);
 # teacher: the look-ahead with the CLI default teacher's options (configs/proposed.toml's
 # [model.planner]: since round 9 base "rule_tuned", margin 0.1), the ceiling the learners clone
-from protocol_rounds import (  # noqa: E402  (beside this script)
-    BASELINES,
-    ROUND2,
-    ROUNDS,
-    TEACHER,
-    candidate_sets,
-)
 
 CANDIDATES = ROUND2
 BASELINE: str | None = None
@@ -117,10 +117,9 @@ def task(args) -> dict:
             cfg.seed = seed
             cfg = resolve_env(cfg)
         elif scheme == "teacher":
-            planner = load_config("configs/proposed.toml").model["planner"]
-            cfg = TrainConfig(scheme="planner", env={"drive": drive}, seed=seed)
-            cfg = resolve_env(apply_overrides(cfg, [f"model.planner.{k}={v!r}" for k, v in
-                                                    planner.items()]))  # fmt: skip
+            model = {"planner": dict(load_config("configs/proposed.toml").model["planner"])}
+            cfg = TrainConfig(scheme="planner", env={"drive": drive}, seed=seed, model=model)
+            cfg = resolve_env(cfg)
         else:
             cfg = resolve_env(TrainConfig(scheme=scheme, env={"drive": drive}, seed=seed))
         probe = env_factory(cfg)()
