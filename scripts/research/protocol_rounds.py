@@ -107,6 +107,12 @@ ROUND12 = {
     "m10": ROUND9["m10"],
     "m10k4": [*ROUND9["m10"], "model.planner.samples=4"],
 }
+# round 13: round 10's sharper clone again, chosen on the physics factory's tuning seeds (the
+# goal left is sampled play there; docs/learning.md, "Round 13")
+ROUND13 = {
+    "m10": ROUND9["m10"],
+    "m10t3": ROUND10["m10t3"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -121,6 +127,7 @@ ROUNDS = {
     # (round 9's final seeds: comp1 and comp3 never ran there, the other schemes did)
     11: (ROUND11, (120, 121, 122, 123, 124)),
     12: (ROUND12, (140, 141, 142, 143, 144)),
+    13: (ROUND13, (150, 151, 152, 153, 154)),
 }
 # a round's candidate every other one is paired against
 BASELINES = {
@@ -133,6 +140,7 @@ BASELINES = {
     10: "m10",
     11: "asis",
     12: "m10",
+    13: "m10",
 }
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs

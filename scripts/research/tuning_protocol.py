@@ -31,7 +31,9 @@ the cloning's weight raised with its temperature, against round 6's ``temp2`` (f
 keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds 120-124);
 ``--round 10`` a wider margin and a sharper clone of that teacher (final seeds 130-134);
 ``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124);
-``--round 12`` the teacher's Q from 4 sampled futures (final seeds 140-144). Phase
+``--round 12`` the teacher's Q from 4 sampled futures (final seeds 140-144); ``--round 13``
+round 10's sharper clone, chosen on the physics factory (``tune --drive planar``; final seeds
+150-154). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
