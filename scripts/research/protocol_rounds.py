@@ -113,6 +113,12 @@ ROUND13 = {
     "m10": ROUND9["m10"],
     "m10t3": ROUND10["m10t3"],
 }
+# round 14: comp1 with proposed's actor (trainable input and output scaling, round 3's choice
+# for proposed), so that the two differ in the critic alone (docs/learning.md, "Round 14")
+ROUND14 = {
+    "m10": ROUND9["m10"],
+    "m10s": [*ROUND9["m10"], "model.input_weights=true", "model.output_weights=true"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -128,6 +134,8 @@ ROUNDS = {
     11: (ROUND11, (120, 121, 122, 123, 124)),
     12: (ROUND12, (140, 141, 142, 143, 144)),
     13: (ROUND13, (150, 151, 152, 153, 154)),
+    # (round 13's final seeds: comp1 never ran there, proposed did)
+    14: (ROUND14, (150, 151, 152, 153, 154)),
 }
 # a round's candidate every other one is paired against
 BASELINES = {
@@ -141,6 +149,7 @@ BASELINES = {
     11: "asis",
     12: "m10",
     13: "m10",
+    14: "m10",
 }
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs

@@ -33,7 +33,7 @@ keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds
 ``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124);
 ``--round 12`` the teacher's Q from 4 sampled futures (final seeds 140-144); ``--round 13``
 round 10's sharper clone, chosen on the physics factory (``tune --drive planar``; final seeds
-150-154). Phase
+150-154); ``--round 14`` comp1 with proposed's actor (final seeds 150-154, round 13's). Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
