@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 CORE_STAMP := $(VENV)/.installed-core
-APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
+APT_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 mosquitto openssl
 
 .PHONY: install install-core sysdeps demo test test-fast test-avx2 lint format bench clean
 

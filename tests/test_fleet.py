@@ -402,10 +402,18 @@ def test_recorded_rounds_are_bit_identical():
 
 
 def _simd_loops() -> list[str]:
-    """NumPy's dispatched SIMD targets in use on this CPU."""
+    """NumPy's dispatched SIMD targets in use in this process (not the ones it was started with
+    ``NPY_DISABLE_CPU_FEATURES`` naming, e.g. the AVX-512 ones under tests/cpu_profile.py)."""
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
     return [f for f in __cpu_dispatch__ if __cpu_features__[f]]
+
+
+def _all_simd_loops() -> list[str]:
+    """Every dispatched SIMD target of this CPU: the ones in use here and the ones this process
+    was started with disabled (a child given only the first would turn the others back on)."""
+    disabled = os.environ.get("NPY_DISABLE_CPU_FEATURES", "").replace(",", " ").split()
+    return sorted(set(_simd_loops()) | set(disabled))
 
 
 _PROBE = """
@@ -425,7 +433,7 @@ def test_recorded_rounds_do_not_depend_on_the_cpu():
     native = openblas_core()
     env = os.environ | {
         "OPENBLAS_CORETYPE": "Prescott",
-        "NPY_DISABLE_CPU_FEATURES": " ".join(_simd_loops()),
+        "NPY_DISABLE_CPU_FEATURES": " ".join(_all_simd_loops()),
         "NUMBA_CPU_NAME": "generic",
         "NUMBA_CACHE_DIR": str(Path(os.environ.get("TMPDIR", "/tmp")) / "qmarl-numba-generic"),
     }
