@@ -73,11 +73,13 @@ def test_default_actor_is_the_papers_bit_for_bit():
         )
     cfg = load_config("configs/paper.toml")
     assert not set(OPTIONS) & set(cfg.model.get(cfg.scheme, {}))
-    # round 3 of the tuning protocol made the scaling proposed's CLI default (docs/learning.md)
-    cfg = load_config("configs/proposed.toml")
-    actor, critic, _ = build_models(cfg, list(SIZES))
-    assert (actor.input_weights is not None, actor.output_weights is not None) == (True, True)
-    assert count_parameters(actor) + count_parameters(critic) == 68 + 54
+    # rounds 3 and 14 of the tuning protocol made the scaling the CLI default of proposed and
+    # comp1 (docs/learning.md): the same actor, the critics differ
+    for scheme, critic_parameters in (("proposed", 54), ("comp1", 46)):
+        cfg = load_config(f"configs/{scheme}.toml")
+        actor, critic, _ = build_models(cfg, list(SIZES))
+        assert (actor.input_weights is not None, actor.output_weights is not None) == (True, True)
+        assert count_parameters(actor) + count_parameters(critic) == 68 + critic_parameters
 
 
 def test_input_weights_at_one_change_nothing_and_keep_the_light_cone():

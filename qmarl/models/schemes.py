@@ -16,7 +16,8 @@ critic reads four qubits), comp1 54 + 46 = 100, comp2 66 + 43 = 109, comp3 20,67
 The quantum actors' named options (off by default, :class:`qmarl.models.nets.QuantumActor`):
 ``input_weights = true`` adds 8 (one per encoded angle and encoding layer), ``output_weights =
 true`` one per readout (6 with the factored readout), ``reupload = L`` none (the encoding
-repeated before L of the same blocks; with ``input_weights`` 8 L).
+repeated before L of the same blocks; with ``input_weights`` 8 L). The CLI defaults of
+proposed and comp1 turn both weights on (68-parameter actors: 122 and 114 in all).
 
 Each scheme is one builder function; its keyword-only arguments are the scheme's model
 options (the ``[model.<scheme>]`` table of a config), with the paper's values as defaults.
