@@ -2,7 +2,8 @@
 
 Slow: it trains 800 physics rounds of comp1 (the quantum actor with a classical critic; measured
 with its CLI default's actor, trainable input and output scaling: greedy -19.2 and sampled -19.6
-against the random walk's -32.3 over the same 10 held-out ten-round episodes); the exact round cache in a temporary file keeps the evaluation cheap.
+against the random walk's -32.3 over the same 10 held-out ten-round episodes); the exact round
+cache in a temporary file keeps the evaluation cheap.
 proposed needs more than this budget with the default config (-36.4 / -34.1 here, -31.1 / -26.6
 after three times as many rounds; docs/learning.md has its 300-episode results). Everything is
 seeded, so the numbers are the same on every run.
