@@ -26,8 +26,10 @@ def test_train_without_config_gets_the_tuned_settings_of_the_scheme(tmp_path):
         # the learning options docs/learning.md measured, not the paper's literal loop
         assert (cfg.advantage, cfg.credit, cfg.envs, cfg.epochs) == ("gae", "factors", 2, 8)
         assert cfg.model[scheme]["readout"] == "factored"
-        # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget
-        assert (cfg.teacher, cfg.demonstration_episodes) == ("planner", 15)
+        # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget; round 15:
+        # the protocol's budget, 1,000 training episodes
+        assert (cfg.updates, cfg.episodes) == (500, 1000)
+        assert (cfg.teacher, cfg.demonstration_episodes) == ("planner", 50)
         # round 4: the tuned rule as the prior and as the teacher's base policy
         assert cfg.model[scheme]["prior"] == "rule_tuned"
         assert cfg.model["planner"]["base"] == "rule_tuned"

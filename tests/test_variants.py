@@ -13,7 +13,7 @@ from factory3d.rounds.errands import jam_errands, random_errands
 from qmarl.cli import main
 
 VARIANTS = Path(__file__).resolve().parents[1] / "assets" / "mjcf" / "variants"
-NAMES = ("door_closed", "columns_moved", "capacities", "warehouse_moved")
+NAMES = ("door_closed", "columns_moved", "capacities", "warehouse_moved", "qc_moved")
 
 
 def _footprints(sc) -> dict[str, tuple]:
@@ -50,9 +50,13 @@ def test_each_variant_is_the_default_plan_with_its_one_change(default, name):
         ),
         "capacities": (set(), set(), set(), {"W1", "W2", "amr_capacity"}),
         "warehouse_moved": ({"w2_rack_a", "w2_rack_b"}, set(), set(), set()),
+        "qc_moved": ({"qc_bench", "defect_bin"}, set(), {"b_rack_south"}, set()),
     }[name]
     assert (moved, added, removed, changed) == want
     assert np.allclose(w2, w2_base) == (name != "warehouse_moved")
+    for station in ("qc", "defect"):
+        same = np.allclose(getattr(sc, station).pos, getattr(default, station).pos)
+        assert same == (name != "qc_moved")
 
 
 @pytest.mark.parametrize("name", NAMES)
