@@ -119,6 +119,13 @@ ROUND14 = {
     "m10": ROUND9["m10"],
     "m10s": [*ROUND9["m10"], "model.input_weights=true", "model.output_weights=true"],
 }
+# round 16: comp3's late drift (round 11's collapsed seed): the update's step for its 41K-parameter
+# actor, decayed to 0 over the run or halved, against m10 (docs/learning.md, "Round 16")
+ROUND16 = {
+    "m10": ROUND9["m10"],
+    "m10d": [*ROUND9["m10"], "train.lr_decay=true"],
+    "m10h": [*ROUND9["m10"], "train.actor_lr=0.0005"],
+}
 ROUNDS = {
     1: (ROUND1, (30, 31, 32, 33, 34)),
     2: (ROUND2, (40, 41, 42, 43, 44)),
@@ -136,7 +143,11 @@ ROUNDS = {
     13: (ROUND13, (150, 151, 152, 153, 154)),
     # (round 13's final seeds: comp1 never ran there, proposed did)
     14: (ROUND14, (150, 151, 152, 153, 154)),
+    16: (ROUND16, tuple(range(160, 170))),
 }
+# a round's tuning seeds where they are not 0-2: round 16 looks for a failure one seed in five
+# showed, so it tunes on ten
+ROUND_TUNING_SEEDS = {16: tuple(range(10))}
 # a round's candidate every other one is paired against
 BASELINES = {
     3: "teach3",
@@ -150,6 +161,7 @@ BASELINES = {
     12: "m10",
     13: "m10",
     14: "m10",
+    16: "m10",
 }
 # the quantum actor's options as every round before round 3's choice measured them (off), under
 # every candidate of the two quantum schemes, so each round runs as it ran whatever the configs

@@ -33,7 +33,9 @@ keeps its base rule's choice on near-ties (``model.planner.margin``, final seeds
 ``--round 11`` comp1 and comp3 as they are and at round 9's ``m10`` (final seeds 120-124);
 ``--round 12`` the teacher's Q from 4 sampled futures (final seeds 140-144); ``--round 13``
 round 10's sharper clone, chosen on the physics factory (``tune --drive planar``; final seeds
-150-154); ``--round 14`` comp1 with proposed's actor (final seeds 150-154, round 13's). Phase
+150-154); ``--round 14`` comp1 with proposed's actor (final seeds 150-154, round 13's);
+``--round 16`` comp3's update step (lr decay, a halved learning rate) on tuning seeds 0-9, final
+seeds 160-169. Phase
 ``teach`` only plays the teacher's demonstrations the phases after it read (tuning and final
 seeds, or ``--seeds``).
 """
@@ -51,6 +53,7 @@ import numpy as np
 from protocol_rounds import (  # (beside this script)
     BASELINES,
     ROUND2,
+    ROUND_TUNING_SEEDS,
     ROUNDS,
     TEACHER,
     candidate_sets,
@@ -68,7 +71,8 @@ REFERENCES = ("comp4", "rule", "rule_tuned", "planner", "teacher")
 
 CANDIDATES = ROUND2
 BASELINE: str | None = None
-TUNING_SEEDS = (0, 1, 2)
+TUNING_SEEDS = (0, 1, 2)  # (a round's own in ROUND_TUNING_SEEDS)
+COLLAPSE = 2.0  # a seed more than this far below the tuned rule on its episodes has collapsed
 
 
 def learner_config(rnd: int, scheme: str, candidate: str, drive: str, updates: int):
@@ -250,8 +254,8 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
         "| scheme | candidate | seeds | greedy | sampled | normalised to rule (g / s) | "
         "fraction to planner (g / s) | minus rule, paired (g / s) | "
         "minus tuned rule, paired (g / s) | minus teacher, paired (g / s) | "
-        "warehouse underflow kg (g) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"warehouse underflow kg (g) | seeds > {COLLAPSE:g} below the tuned rule (g / s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (scheme, cand), rs in sorted(groups.items()):
         cells = []
@@ -305,9 +309,15 @@ def table(out: Path, seeds: tuple[int, ...]) -> str:
         tuned, teach = (paired_to(rs, of) for of in (tuned_of, teacher_of))
         under = np.mean([r["greedy_table4"]["warehouse_underflow"] for r in rs])
         seeds_txt = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
+        collapsed = ""
+        if all(r["seed"] in tuned_of for r in rs) and scheme in LEARNERS:
+            collapsed = " / ".join(
+                str(sum(r[m] - tuned_of[r["seed"]] < -COLLAPSE for r in rs))
+                for m in ("greedy", "sampled")
+            )
         lines.append(
             f"| {scheme} | {cand} | {seeds_txt} | {cells[0]} | {cells[1]} | {norm} | {frac} | "
-            f"{paired} | {tuned} | {teach} | {under:.0f} |"
+            f"{paired} | {tuned} | {teach} | {under:.0f} | {collapsed} |"
         )
     return "\n".join(lines)
 
@@ -330,9 +340,10 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--round", type=int, default=2, choices=sorted(ROUNDS))
     args = p.parse_args(argv)
-    global CANDIDATES, BASELINE
+    global CANDIDATES, BASELINE, TUNING_SEEDS
     CANDIDATES, final_seeds = ROUNDS[args.round]
     BASELINE = BASELINES.get(args.round)
+    TUNING_SEEDS = ROUND_TUNING_SEEDS.get(args.round, TUNING_SEEDS)
     import factory3d  # noqa: F401  (GL backend before mujoco)
 
     out = Path(args.out)
