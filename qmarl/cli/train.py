@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--updates",
         type=int,
         help="training updates; each trains on one episode of every environment "
-        "(training episodes = updates x envs)",
+        "(training episodes = updates x envs; the learners' configs/<scheme>.toml: 500 x 2)",
     )
     p.add_argument("--episodes", type=int, help=argparse.SUPPRESS)  # renamed: refused in run()
     p.add_argument(
