@@ -26,14 +26,24 @@ def test_train_without_config_gets_the_tuned_settings_of_the_scheme(tmp_path):
         # the learning options docs/learning.md measured, not the paper's literal loop
         assert (cfg.advantage, cfg.credit, cfg.envs, cfg.epochs) == ("gae", "factors", 2, 8)
         assert cfg.model[scheme]["readout"] == "factored"
-        # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget; round 15:
-        # the protocol's budget, 1,000 training episodes
-        assert (cfg.updates, cfg.episodes) == (500, 1000)
+        # round 2 of the tuning protocol: the planner as a teacher, 5 % of the budget
         assert (cfg.teacher, cfg.demonstration_episodes) == ("planner", 50)
         # round 4: the tuned rule as the prior and as the teacher's base policy
         assert cfg.model[scheme]["prior"] == "rule_tuned"
         assert cfg.model["planner"]["base"] == "rule_tuned"
     assert load_config(CONFIG_DIR / "planner.toml").model["planner"].get("base", "rule") == "rule"
+    # round 15: every learner trains the protocol's 1,000 episodes; the yardsticks play 300
+    for scheme, episodes in (
+        ("proposed", 1000),
+        ("comp1", 1000),
+        ("comp2", 1000),
+        ("comp3", 1000),
+        ("comp4", 300),
+        ("rule", 300),
+        ("planner", 300),
+    ):
+        cfg = resolve_config(_train_args(tmp_path, "--scheme", scheme))
+        assert (cfg.scheme, cfg.episodes) == (scheme, episodes)
     paper = resolve_config(
         _train_args(tmp_path, "--scheme", "proposed", "--config", str(CONFIG_DIR / "paper.toml"))
     )
